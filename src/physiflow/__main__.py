@@ -1,0 +1,3 @@
+from physiflow.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,197 @@
+"""The ``physiflow`` command: train / eval / plot / demo.
+
+Each subcommand is a typed dataclass; tyro turns its fields and docstrings into flags and
+``--help``. Errors in user input print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from physiflow.errors import UserError
+
+USAGE = """usage: physiflow <command> [options]
+
+commands:
+  train ppo   train PPO on an env (CartPole-v1, any Gymnasium id, physiflow envs)
+  eval DIR    evaluate a run or checkpoint directory; prints one JSON object
+  plot DIR... plot learning curves to a PNG
+  demo        train PPO on CartPole-v1, evaluate it and plot its learning curve
+
+Run `physiflow <command> --help` for the options of each."""
+
+
+@dataclass(frozen=True)
+class EvalArgs:
+    """Evaluate a trained policy; prints one JSON object on stdout."""
+
+    path: tyro.conf.Positional[Path]
+    """A run directory (its latest checkpoint) or a checkpoint directory."""
+    episodes: int = 20
+    env: str | None = None
+    """Env to evaluate on; defaults to the env the policy was trained on."""
+    seed: int = 10_000
+    stochastic: bool = False
+    """Sample actions instead of taking the most likely one."""
+    video: Path | None = None
+    """Also render one episode to this .mp4 (or .gif) file."""
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class PlotArgs:
+    """Plot episode return against environment steps for one or more runs."""
+
+    runs: tyro.conf.Positional[tuple[Path, ...]]
+    output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("curve.png")
+    """PNG file to write."""
+    metric: str = "episode_return"
+
+
+@dataclass(frozen=True)
+class DemoArgs:
+    """The main job: train PPO on CartPole-v1, evaluate it, write a learning-curve PNG."""
+
+    out: Path = Path("runs/cartpole")
+    seed: int = 0
+    episodes: int = 20
+
+
+def _train_ppo(argv: list[str]) -> int:
+    from physiflow.rl.config import TrainConfig, from_dict, preset
+    from physiflow.rl.runner import PPORunner
+
+    # --preset and --resume choose the defaults that the other flags then override.
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="default")
+    pre.add_argument("--resume", type=Path, default=None)
+    known, _ = pre.parse_known_args(argv)
+    if known.resume is not None:
+        run = known.resume
+        if not (run / "config.json").is_file():
+            raise UserError(
+                f"--resume {run} is not a run directory (expected {run}/config.json and "
+                f"{run}/checkpoints/ written by `physiflow train`)"
+            )
+        try:
+            base = from_dict(json.loads((run / "config.json").read_text()))
+        except (json.JSONDecodeError, TypeError, KeyError) as e:
+            raise UserError(
+                f"--resume {run}: config.json is not a physiflow config ({e})"
+            ) from None
+        base = dataclasses.replace(base, resume=run, out=run)
+    else:
+        base = preset(known.preset)
+    cfg = tyro.cli(
+        TrainConfig,
+        args=argv,
+        default=base,
+        prog="physiflow train ppo",
+        config=(tyro.conf.OmitArgPrefixes,),
+    )
+    if cfg.out is None:
+        raise UserError("--out is required: the run directory to write")
+    resume = cfg.resume is not None
+    if resume and cfg.out != cfg.resume:
+        raise UserError(
+            f"--out {cfg.out} differs from --resume {cfg.resume}; a resumed run "
+            "continues in its own directory"
+        )
+    if not resume and (cfg.out / "config.json").exists():
+        raise UserError(
+            f"{cfg.out} already holds a run; pass --resume {cfg.out} to continue it "
+            "or choose another --out"
+        )
+    summary = PPORunner(cfg, cfg.out, resume=resume).train()
+    print(json.dumps(summary))
+    return 0
+
+
+def _eval(argv: list[str]) -> int:
+    from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
+
+    args = tyro.cli(EvalArgs, args=argv, prog="physiflow eval")
+    model, c = load_policy(args.path, device=args.device)
+    env = args.env or c.meta.get("env") or c.config.get("env")
+    result = evaluate_policy(
+        model, env, args.episodes, seed=args.seed, deterministic=not args.stochastic
+    )
+    result["checkpoint"] = str(c.path)
+    result["step"] = c.meta.get("step")
+    if args.video is not None:
+        result["video"] = str(args.video)
+        result["video_frames"] = record_video(model, env, args.video, seed=args.seed)
+    print(json.dumps(result))
+    return 0
+
+
+def _plot(argv: list[str]) -> int:
+    from physiflow.utils.plot import plot_runs
+
+    args = tyro.cli(PlotArgs, args=argv, prog="physiflow plot")
+    plot_runs(list(args.runs), args.output, metric=args.metric)
+    print(json.dumps({"plot": str(args.output)}))
+    return 0
+
+
+def _demo(argv: list[str]) -> int:
+    from physiflow.rl.config import preset
+    from physiflow.rl.evaluate import evaluate_policy, load_policy
+    from physiflow.rl.runner import PPORunner
+    from physiflow.utils.plot import plot_runs
+
+    args = tyro.cli(DemoArgs, args=argv, prog="physiflow demo")
+    if (args.out / "config.json").exists():
+        raise UserError(f"{args.out} already holds a run; choose another --out")
+    cfg = dataclasses.replace(preset("default"), out=args.out, seed=args.seed)
+    summary = PPORunner(cfg, args.out).train()
+    model, _ = load_policy(args.out)
+    result = evaluate_policy(model, cfg.env, args.episodes)
+    plot_runs([args.out], args.out / "learning_curve.png")
+    result.update(
+        train_wall_s=summary["wall_s"],
+        train_steps=summary["final_step"],
+        plot=str(args.out / "learning_curve.png"),
+        run=str(args.out),
+    )
+    print(json.dumps(result))
+    return 0
+
+
+COMMANDS = {"eval": _eval, "plot": _plot, "demo": _demo}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        if not argv or argv[0] in ("-h", "--help"):
+            print(USAGE)
+            return 0 if argv else 2
+        command, rest = argv[0], argv[1:]
+        if command == "train":
+            algos = {"ppo": _train_ppo}
+            if not rest or rest[0] not in algos:
+                got = rest[0] if rest else "nothing"
+                raise UserError(
+                    f"`physiflow train` needs an algorithm, one of {sorted(algos)}; got {got}"
+                )
+            return algos[rest[0]](rest[1:])
+        if command not in COMMANDS:
+            raise UserError(
+                f"unknown command {command!r}; expected one of train, {', '.join(COMMANDS)}"
+            )
+        return COMMANDS[command](rest)
+    except UserError as e:
+        print(f"physiflow: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("physiflow: interrupted", file=sys.stderr)
+        return 130

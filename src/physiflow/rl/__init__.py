@@ -1,0 +1,1 @@
+"""Reinforcement learning: actor-critic models, rollout storage, PPO, and its runner."""

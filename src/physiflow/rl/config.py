@@ -1,0 +1,246 @@
+"""Typed, frozen PPO and training configs, validated on construction, and named presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from physiflow.errors import UserError
+
+
+class ConfigError(UserError):
+    """A config value is out of range."""
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO-Clip with GAE (text §3.2). Flag names follow the text's symbols."""
+
+    num_envs: int = 16
+    """Parallel environments per rank."""
+    num_steps: int = 32
+    """Steps per environment per rollout (the longest episode in ``episode`` mode)."""
+    rollout: Literal["steps", "episode"] = "steps"
+    """``steps``: fixed-length rollouts across episode boundaries. ``episode``: one episode per
+    update, the env reset before each (the text's loop; needs num_envs = 1)."""
+
+    gamma: float = 0.99
+    """Discount factor gamma."""
+    gae_lambda: float = 0.95
+    """GAE lambda: 0 is the one-step TD error, 1 the Monte-Carlo return minus V."""
+    advantage: Literal["gae", "mc"] = "gae"
+    """``gae``: A_t from GAE(gamma, lambda). ``mc``: the text's estimator, normalised Monte-Carlo
+    returns minus the current critic's V(s_t), recomputed every epoch."""
+    clip_eps: float = 0.2
+    """Clip range epsilon of L^CLIP."""
+    clip_value: bool = False
+    """Clip the value update to +/- clip_eps around the rollout's values."""
+    value_coef: float = 0.5
+    """Weight of L^VF in the loss."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    normalize_advantages: bool = True
+    """Normalise advantages per minibatch to zero mean and unit std."""
+
+    lr: float = 3e-4
+    """Adam learning rate."""
+    lr_schedule: Literal["constant", "linear", "kl"] = "linear"
+    """``linear`` anneals lr (and clip_eps when anneal_clip) to 0; ``kl`` adapts lr to keep
+    the approximate KL near desired_kl."""
+    anneal_clip: bool = False
+    """Anneal clip_eps linearly to 0 together with a linear lr schedule."""
+    desired_kl: float = 0.01
+    """KL the ``kl`` schedule aims for."""
+    target_kl: float | None = None
+    """Stop the epoch loop early once the approximate KL exceeds this."""
+    epochs: int = 10
+    """K: passes over each rollout."""
+    minibatch_size: int | None = 256
+    """Samples per gradient step; None uses the whole rollout."""
+    max_grad_norm: float | None = 0.5
+    """Clip the global gradient norm; None disables."""
+    adam_eps: float = 1e-5
+
+    layout: Literal["separate", "shared"] = "separate"
+    """``shared``: the text's one-trunk network; ``separate``: actor and critic MLPs."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    activation: Literal["tanh", "relu", "elu"] = "tanh"
+    init_log_std: float = 0.0
+    """Initial log-std of the Gaussian policy (continuous actions)."""
+    normalize_obs: bool = False
+    """Running mean/std observation normalisation (stored in the model)."""
+    scale_rewards: bool = False
+    """Divide rewards by the running std of the discounted return."""
+    critic_obs: tuple[str, ...] = ("policy",)
+    """Observation groups the critic reads (add ``privileged`` for an asymmetric critic)."""
+
+    def __post_init__(self) -> None:
+        _check(self.num_envs >= 1, f"--num-envs must be >= 1, got {self.num_envs}")
+        _check(self.num_steps >= 1, f"--num-steps must be >= 1, got {self.num_steps}")
+        _check(0.0 <= self.gamma <= 1.0, f"--gamma must lie in [0, 1], got {self.gamma}")
+        _check(
+            0.0 <= self.gae_lambda <= 1.0, f"--gae-lambda must lie in [0, 1], got {self.gae_lambda}"
+        )
+        _check(self.clip_eps > 0.0, f"--clip-eps must be > 0, got {self.clip_eps}")
+        _check(self.lr > 0.0, f"--lr must be > 0, got {self.lr}")
+        _check(self.epochs >= 1, f"--epochs must be >= 1, got {self.epochs}")
+        _check(self.value_coef >= 0.0, f"--value-coef must be >= 0, got {self.value_coef}")
+        _check(self.entropy_coef >= 0.0, f"--entropy-coef must be >= 0, got {self.entropy_coef}")
+        _check(self.desired_kl > 0.0, f"--desired-kl must be > 0, got {self.desired_kl}")
+        _check(len(self.hidden_sizes) >= 1, "--hidden-sizes needs at least one layer")
+        if self.max_grad_norm is not None:
+            _check(self.max_grad_norm > 0, f"--max-grad-norm must be > 0, got {self.max_grad_norm}")
+        if self.rollout == "episode":
+            _check(self.num_envs == 1, f"--rollout episode needs --num-envs 1, got {self.num_envs}")
+        if self.minibatch_size is not None:
+            _check(
+                self.minibatch_size >= 1,
+                f"--minibatch-size must be >= 1, got {self.minibatch_size}",
+            )
+            if self.rollout == "steps":
+                _check(
+                    self.batch_size % self.minibatch_size == 0,
+                    f"--minibatch-size {self.minibatch_size} must divide the batch "
+                    f"num_envs x num_steps = {self.batch_size}",
+                )
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per rollout (per rank), in ``steps`` mode."""
+        return self.num_envs * self.num_steps
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """``physiflow train ppo``: which env, how long, where to write."""
+
+    env: str = "CartPole-v1"
+    """Env id: a physiflow env or any Gymnasium id."""
+    seed: int = 0
+    total_steps: int = 100_000
+    """Environment steps to train for (summed over envs and ranks)."""
+    out: Path | None = None
+    """Run directory to write."""
+    resume: Path | None = None
+    """Continue the run in this directory from its latest checkpoint."""
+    preset: str = "default"
+    """Named settings to start from; explicit flags override them."""
+    device: str = "auto"
+    """``auto`` (cuda if available), ``cpu`` or ``cuda[:i]``."""
+    torch_threads: int = 1
+    """CPU threads for torch; small networks run fastest on one."""
+    log_interval: int = 1
+    """Iterations between metrics rows."""
+    save_interval: int = 25
+    """Iterations between checkpoints (a final one is always written)."""
+    keep_checkpoints: int = 3
+    progress: bool = True
+    """Show a progress bar on stderr."""
+    tensorboard: bool = True
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.total_steps >= 1, f"--total-steps must be >= 1, got {self.total_steps}")
+        _check(self.log_interval >= 1, f"--log-interval must be >= 1, got {self.log_interval}")
+        _check(self.save_interval >= 1, f"--save-interval must be >= 1, got {self.save_interval}")
+        _check(self.keep_checkpoints >= 1, "--keep-checkpoints must be >= 1")
+        _check(self.torch_threads >= 1, f"--torch-threads must be >= 1, got {self.torch_threads}")
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    for key in ("out", "resume"):
+        d[key] = None if d[key] is None else str(d[key])
+    return d
+
+
+def from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    ppo = dict(d.pop("ppo"))
+    for key in ("hidden_sizes", "critic_obs"):
+        ppo[key] = tuple(ppo[key])
+    known = {f.name for f in dataclasses.fields(PPOConfig)}
+    unknown = set(ppo) - known
+    if unknown:
+        raise ConfigError(f"config has unknown PPO fields {sorted(unknown)}")
+    for key in ("out", "resume"):
+        d[key] = None if d.get(key) is None else Path(d[key])
+    return TrainConfig(**d, ppo=PPOConfig(**ppo))
+
+
+# -- presets -------------------------------------------------------------------------------
+
+
+def _default() -> TrainConfig:
+    # Tuned for wall-clock time to solve CartPole-v1 on a 2-core CPU (see benchmarks/).
+    return TrainConfig(
+        total_steps=70_000,
+        ppo=PPOConfig(
+            num_envs=8,
+            num_steps=32,
+            gamma=0.98,
+            gae_lambda=0.8,
+            lr=2e-3,
+            epochs=8,
+            minibatch_size=128,
+            lr_schedule="linear",
+            anneal_clip=True,
+        ),
+    )
+
+
+def _seed() -> TrainConfig:
+    # The text's PPO exactly: one episode (at most 300 steps) per update, Monte-Carlo returns
+    # normalised, shared 128-unit ReLU trunk, K = 4 full-batch epochs, no gradient clipping.
+    return TrainConfig(
+        total_steps=300_000,
+        save_interval=200,
+        log_interval=10,
+        ppo=PPOConfig(
+            num_envs=1,
+            num_steps=300,
+            rollout="episode",
+            gamma=0.99,
+            advantage="mc",
+            clip_eps=0.2,
+            value_coef=0.5,
+            entropy_coef=0.01,
+            normalize_advantages=False,
+            lr=0.002,
+            lr_schedule="constant",
+            epochs=4,
+            minibatch_size=None,
+            max_grad_norm=None,
+            adam_eps=1e-8,
+            layout="shared",
+            hidden_sizes=(128,),
+            activation="relu",
+        ),
+    )
+
+
+def _debug() -> TrainConfig:
+    # Tiny and quick: what the tests train, kill and resume.
+    return TrainConfig(
+        total_steps=2_048,
+        save_interval=2,
+        progress=False,
+        tensorboard=False,
+        ppo=PPOConfig(num_envs=4, num_steps=32, epochs=2, minibatch_size=64, hidden_sizes=(16,)),
+    )
+
+
+PRESETS = {"default": _default, "seed": _seed, "debug": _debug}
+
+
+def preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise UserError(f"unknown preset {name!r}; expected one of {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()

@@ -1,0 +1,138 @@
+"""Load a trained policy from a run or checkpoint directory and measure it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physiflow.envs import make
+from physiflow.errors import UserError
+from physiflow.rl.models import ActorCritic, ModelSpec
+from physiflow.utils import checkpoint as ckpt
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """A run directory means its latest checkpoint; a checkpoint directory means itself."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path} does not exist; expected a run directory or a checkpoint")
+    if (path / "checkpoints").is_dir():
+        latest = ckpt.latest_checkpoint(path / "checkpoints")
+        if latest is None:
+            raise UserError(f"run directory {path} has no complete checkpoint yet")
+        return latest
+    if path.is_dir() and any((path / f).exists() for f in ckpt.FILES):
+        return path
+    raise UserError(
+        f"{path} is neither a run directory (with checkpoints/) nor a checkpoint directory "
+        f"(with {', '.join(ckpt.FILES)})"
+    )
+
+
+def load_policy(path: Path, device: str = "cpu") -> tuple[ActorCritic, ckpt.Checkpoint]:
+    c = ckpt.load_checkpoint(resolve_checkpoint(path))
+    try:
+        spec = ModelSpec.from_dict(c.meta["model_spec"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise UserError(f"checkpoint {c.path}: meta.json has no valid model_spec ({e})") from None
+    model = ActorCritic(spec)
+    ckpt.load_into(model, c.model, c.path)
+    return model.to(device).eval(), c
+
+
+@torch.no_grad()
+def evaluate_policy(
+    model: ActorCritic,
+    env_name: str,
+    episodes: int,
+    seed: int = 10_000,
+    deterministic: bool = True,
+    max_parallel: int = 128,
+) -> dict:
+    """Run ``episodes`` full episodes (batched) and report the return statistics.
+
+    Each env in the batch contributes its first complete episode, so the result does not
+    favour short episodes.
+    """
+    if episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {episodes}")
+    device = next(model.parameters()).device
+    returns: list[float] = []
+    lengths: list[int] = []
+    successes: list[float] = []
+    batch_seed = seed
+    while len(returns) < episodes:
+        n = min(episodes - len(returns), max_parallel)
+        env = make(env_name, num_envs=n, seed=batch_seed)
+        _check_spec(model.spec, env.spec, env_name)
+        obs = env.reset()
+        ep_ret = np.zeros(n)
+        ep_len = np.zeros(n, dtype=np.int64)
+        finished = np.zeros(n, dtype=bool)
+        while not finished.all():
+            obs_t = {g: torch.from_numpy(obs[g]).to(device) for g in obs}
+            if deterministic:
+                action = model.policy(obs_t)
+            else:
+                action, _, _ = model.act(model.normalize(obs_t))
+            obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
+            live = ~finished
+            ep_ret[live] += reward[live]
+            ep_len[live] += 1
+            done = (terminated | truncated) & live
+            if done.any() and "success" in info:
+                successes.extend(np.asarray(info["success"])[done].astype(float).tolist())
+            finished |= done
+        env.close()
+        returns.extend(ep_ret.tolist())
+        lengths.extend(ep_len.tolist())
+        batch_seed += 7919
+    result = {
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "mean_length": float(np.mean(lengths)),
+        "episodes": len(returns),
+    }
+    if env.spec.has_success:
+        result["success_rate"] = float(np.mean(successes)) if successes else 0.0
+    return result
+
+
+def _check_spec(spec: ModelSpec, env_spec, env_name: str) -> None:
+    for g in spec.actor_obs:
+        if env_spec.obs_shapes.get(g) != spec.obs_shapes[g]:
+            raise UserError(
+                f"policy expects observation {g!r} of shape {spec.obs_shapes[g]}, "
+                f"but {env_name} gives {env_spec.obs_shapes.get(g)}"
+            )
+    if env_spec.action_space.dim != spec.action_space.dim:
+        raise UserError(
+            f"policy outputs {spec.action_space.dim} actions, {env_name} expects "
+            f"{env_spec.action_space.dim}"
+        )
+
+
+@torch.no_grad()
+def record_video(model: ActorCritic, env_name: str, path: Path, seed: int = 10_000) -> int:
+    """Render one deterministic episode to ``path`` (mp4 or gif); returns the frame count."""
+    import imageio.v2 as imageio
+
+    env = make(env_name, num_envs=1, seed=seed, render_mode="rgb_array")
+    if not hasattr(env, "render"):
+        raise UserError(f"env {env_name} cannot render; --video needs an env with render()")
+    device = next(model.parameters()).device
+    obs = env.reset()
+    frames = [env.render()]
+    fps = int(round(1.0 / env.spec.control_dt)) if env.spec.control_dt > 0 else 50
+    for _ in range(env.spec.max_episode_steps):
+        action = model.policy({g: torch.from_numpy(x).to(device) for g, x in obs.items()})
+        obs, _, terminated, truncated, _ = env.step(action.cpu().numpy())
+        if terminated[0] or truncated[0]:
+            break
+        frames.append(env.render())
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimwrite(str(path), frames, fps=fps, macro_block_size=1)
+    env.close()
+    return len(frames)

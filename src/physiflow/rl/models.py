@@ -1,0 +1,184 @@
+"""Actor-critic networks (text §3.1.2): the actor outputs pi_theta(a|s), the critic V(s; w).
+
+Two layouts: ``shared`` is the text's network (one Linear-128 + ReLU trunk feeding a softmax
+actor head and a linear critic head); ``separate`` gives actor and critic their own MLPs, which
+is what works best in practice for continuous control (Andrychowicz et al. 2021,
+https://arxiv.org/abs/2006.05990). The critic may read more observation groups than the actor
+(an asymmetric actor-critic: ``privileged`` state for the critic only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from physiflow.envs.base import ActionSpace
+from physiflow.rl.distributions import Categorical, DiagGaussian
+from physiflow.rl.normalizer import RunningNorm
+
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Everything needed to rebuild an ActorCritic; stored in every checkpoint."""
+
+    obs_shapes: dict[str, tuple[int, ...]]
+    action_space: ActionSpace
+    actor_obs: tuple[str, ...] = ("policy",)
+    critic_obs: tuple[str, ...] = ("policy",)
+    layout: str = "separate"
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    init_log_std: float = 0.0
+    normalize_obs: bool = False
+
+    def __post_init__(self) -> None:
+        if self.layout not in ("separate", "shared"):
+            raise ValueError(f"layout must be 'separate' or 'shared', got {self.layout!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}")
+        if self.layout == "shared" and self.actor_obs != self.critic_obs:
+            raise ValueError("a shared trunk needs the same observation groups for both heads")
+        for group in (*self.actor_obs, *self.critic_obs):
+            if group not in self.obs_shapes:
+                raise ValueError(f"observation group {group!r} not in {sorted(self.obs_shapes)}")
+
+    def in_dim(self, groups: tuple[str, ...]) -> int:
+        return sum(math.prod(self.obs_shapes[g]) for g in groups)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> ModelSpec:
+        d = dict(d)
+        a = dict(d.pop("action_space"))
+        for k in ("shape", "low", "high"):
+            a[k] = tuple(a[k])
+        return ModelSpec(
+            obs_shapes={g: tuple(s) for g, s in d.pop("obs_shapes").items()},
+            action_space=ActionSpace(**a),
+            actor_obs=tuple(d.pop("actor_obs")),
+            critic_obs=tuple(d.pop("critic_obs")),
+            hidden_sizes=tuple(d.pop("hidden_sizes")),
+            **d,
+        )
+
+
+def mlp(
+    in_dim: int, hidden: tuple[int, ...], out_dim: int, act: str, out_gain: float
+) -> nn.Sequential:
+    """MLP with orthogonal init: sqrt(2) on hidden layers, ``out_gain`` on the output layer
+    (0.01 for the policy so that it starts near uniform, 1 for the value)."""
+    layers: list[nn.Module] = []
+    dims = (in_dim, *hidden)
+    for d_in, d_out in zip(dims[:-1], dims[1:], strict=True):
+        layers += [_orthogonal(nn.Linear(d_in, d_out), math.sqrt(2)), ACTIVATIONS[act]()]
+    layers.append(_orthogonal(nn.Linear(dims[-1], out_dim), out_gain))
+    return nn.Sequential(*layers)
+
+
+def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class ActorCritic(nn.Module):
+    """pi_theta(a|s) and V(s). Inputs are dicts of observation groups, already normalised by
+    ``normalize`` (the runner stores normalised observations so the update sees exactly what
+    the rollout saw)."""
+
+    def __init__(self, spec: ModelSpec):
+        super().__init__()
+        self.spec = spec
+        self.discrete = spec.action_space.kind == "discrete"
+        act_dim = spec.action_space.dim
+        groups = sorted(set(spec.actor_obs) | set(spec.critic_obs))
+        self.obs_norm = nn.ModuleDict(
+            {g: RunningNorm(spec.obs_shapes[g]) for g in groups} if spec.normalize_obs else {}
+        )
+        actor_in, critic_in = spec.in_dim(spec.actor_obs), spec.in_dim(spec.critic_obs)
+        if spec.layout == "shared":
+            width = spec.hidden_sizes[-1]
+            self.trunk = mlp(actor_in, spec.hidden_sizes[:-1], width, spec.activation, math.sqrt(2))
+            self.trunk.append(ACTIVATIONS[spec.activation]())
+            self.actor = _orthogonal(nn.Linear(width, act_dim), 0.01)
+            self.critic = _orthogonal(nn.Linear(width, 1), 1.0)
+        else:
+            self.trunk = None
+            self.actor = mlp(actor_in, spec.hidden_sizes, act_dim, spec.activation, 0.01)
+            self.critic = mlp(critic_in, spec.hidden_sizes, 1, spec.activation, 1.0)
+        if not self.discrete:
+            self.log_std = nn.Parameter(torch.full((act_dim,), spec.init_log_std))
+
+    # -- observation handling -------------------------------------------------------------
+    def normalize(self, obs: dict[str, Tensor]) -> dict[str, Tensor]:
+        if not self.obs_norm:
+            return obs
+        return {g: self.obs_norm[g](x) if g in self.obs_norm else x for g, x in obs.items()}
+
+    def observe(self, obs: dict[str, Tensor]) -> None:
+        for g, norm in self.obs_norm.items():
+            norm.observe(obs[g])
+
+    def commit_normalizers(self) -> None:
+        for norm in self.obs_norm.values():
+            norm.commit()
+
+    @staticmethod
+    def _cat(obs: dict[str, Tensor], groups: tuple[str, ...]) -> Tensor:
+        if len(groups) == 1:
+            return obs[groups[0]].flatten(1)
+        return torch.cat([obs[g].flatten(1) for g in groups], dim=-1)
+
+    # -- heads ------------------------------------------------------------------------------
+    def _heads(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(actor output, value) in one pass; the actor output is logits or the Gaussian mean."""
+        if self.trunk is not None:
+            h = self.trunk(self._cat(obs, self.spec.actor_obs))
+            return self.actor(h), self.critic(h).squeeze(-1)
+        out = self.actor(self._cat(obs, self.spec.actor_obs))
+        return out, self.critic(self._cat(obs, self.spec.critic_obs)).squeeze(-1)
+
+    def value(self, obs: dict[str, Tensor]) -> Tensor:
+        if self.trunk is not None:
+            return self.critic(self.trunk(self._cat(obs, self.spec.actor_obs))).squeeze(-1)
+        return self.critic(self._cat(obs, self.spec.critic_obs)).squeeze(-1)
+
+    def act(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """Sample a ~ pi(.|s); return (action, log pi(a|s), V(s))."""
+        out, value = self._heads(obs)
+        if self.discrete:
+            action = Categorical.sample(out)
+            return action, Categorical.log_prob(out, action), value
+        action = DiagGaussian.sample(out, self.log_std)
+        return action, DiagGaussian.log_prob(out, self.log_std, action), value
+
+    def evaluate(self, obs: dict[str, Tensor], actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(log pi(a|s), entropy of pi(.|s), V(s)) for stored actions, with gradients."""
+        out, value = self._heads(obs)
+        if self.discrete:
+            return Categorical.log_prob(out, actions), Categorical.entropy(out), value
+        return (
+            DiagGaussian.log_prob(out, self.log_std, actions),
+            DiagGaussian.entropy(out, self.log_std),
+            value,
+        )
+
+    def act_inference(self, obs: dict[str, Tensor]) -> Tensor:
+        """The deterministic action (argmax or mean) for normalised observations."""
+        if self.trunk is not None:
+            out = self.actor(self.trunk(self._cat(obs, self.spec.actor_obs)))
+        else:
+            out = self.actor(self._cat(obs, self.spec.actor_obs))
+        return Categorical.mode(out) if self.discrete else DiagGaussian.mode(out)
+
+    def policy(self, obs: dict[str, Tensor]) -> Tensor:
+        """Raw observations in, deterministic action out: what deployment and export call."""
+        return self.act_inference(self.normalize(obs))

@@ -1,0 +1,90 @@
+"""Running statistics for observation normalisation and return-based reward scaling."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+class RunningNorm(nn.Module):
+    """x -> clip((x - mean) / sqrt(var + eps)), with mean and var over everything observed.
+
+    Statistics are buffers (saved with the model, so inference normalises exactly as training
+    did). ``observe`` only accumulates; ``commit`` folds the accumulated batch into the running
+    statistics (Chan et al.'s parallel update). The runner commits once per rollout, so every
+    observation of one rollout is normalised with the same statistics and PPO's probability
+    ratio starts at exactly 1.
+    """
+
+    def __init__(self, shape: tuple[int, ...], eps: float = 1e-8, clip: float = 10.0):
+        super().__init__()
+        self.eps, self.clip = eps, clip
+        self.register_buffer("mean", torch.zeros(shape, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(shape, dtype=torch.float64))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self._sum: Tensor | None = None
+        self._sumsq: Tensor | None = None
+        self._n = 0
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.count == 0:
+            return x
+        std = torch.sqrt(self.var + self.eps).to(x.dtype)
+        return torch.clamp((x - self.mean.to(x.dtype)) / std, -self.clip, self.clip)
+
+    @torch.no_grad()
+    def observe(self, x: Tensor) -> None:
+        x = x.reshape(-1, *self.mean.shape).to(torch.float64)
+        s, ss = x.sum(0), (x * x).sum(0)
+        self._sum = s if self._sum is None else self._sum + s
+        self._sumsq = ss if self._sumsq is None else self._sumsq + ss
+        self._n += x.shape[0]
+
+    @torch.no_grad()
+    def commit(self) -> None:
+        if self._n == 0:
+            return
+        n = float(self._n)
+        batch_mean = self._sum / n
+        batch_var = torch.clamp(self._sumsq / n - batch_mean**2, min=0.0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        new_mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.mean.copy_(new_mean)
+        self.var.copy_(m2 / total)
+        self.count.fill_(total)
+        self._sum = self._sumsq = None
+        self._n = 0
+
+
+class RewardScaler:
+    """Divide rewards by the running std of the discounted return (as in Engstrom et al. 2020,
+    "Implementation Matters in Deep Policy Gradients", https://arxiv.org/abs/2005.12729)."""
+
+    def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8):
+        self.gamma, self.eps = gamma, eps
+        self.ret = torch.zeros(num_envs, dtype=torch.float64)
+        self.stats = RunningNorm(())
+
+    def __call__(self, reward: Tensor, done: Tensor) -> Tensor:
+        self.ret = self.ret * self.gamma + reward.to(torch.float64)
+        self.stats.observe(self.ret)
+        self.stats.commit()
+        self.ret = torch.where(done, torch.zeros_like(self.ret), self.ret)
+        scale = torch.sqrt(self.stats.var + self.eps).to(reward.dtype)
+        return reward / scale
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return {
+            "ret": self.ret,
+            "mean": self.stats.mean,
+            "var": self.stats.var,
+            "count": self.stats.count,
+        }
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        self.ret = state["ret"].clone()
+        self.stats.mean.copy_(state["mean"])
+        self.stats.var.copy_(state["var"])
+        self.stats.count.copy_(state["count"])

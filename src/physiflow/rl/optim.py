@@ -1,0 +1,82 @@
+"""Adam and global-norm gradient clipping over flat parameter lists.
+
+Why not ``torch.optim.Adam``: constructing any ``torch.optim.Optimizer`` imports TorchDynamo
+(about 1.5 s of start-up on this CPU, longer than training CartPole), and its per-step
+bookkeeping costs more than the small networks of RL. This is the same update rule
+(Kingma & Ba 2015, https://arxiv.org/abs/1412.6980, with torch's placement of eps) in a few
+``torch._foreach`` calls; a test checks it against ``torch.optim.Adam``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import torch
+from torch import Tensor, nn
+
+
+class Adam:
+    def __init__(
+        self,
+        params: Iterable[nn.Parameter],
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ):
+        self.params = [p for p in params if p.requires_grad]
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.steps = 0
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def grads(self) -> list[Tensor]:
+        return [torch.zeros_like(p) if p.grad is None else p.grad for p in self.params]
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        grads = self.grads()
+        self.steps += 1
+        torch._foreach_lerp_(self.exp_avg, grads, 1.0 - beta1)
+        torch._foreach_mul_(self.exp_avg_sq, beta2)
+        torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1.0 - beta2)
+        bias1 = 1.0 - beta1**self.steps
+        bias2 = 1.0 - beta2**self.steps
+        denom = torch._foreach_sqrt(self.exp_avg_sq)
+        torch._foreach_div_(denom, math.sqrt(bias2))
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / bias1)
+
+    def state_tensors(self) -> dict[str, Tensor]:
+        out = {"adam.steps": torch.tensor(self.steps)}
+        for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True)):
+            out[f"adam.exp_avg.{i}"] = m
+            out[f"adam.exp_avg_sq.{i}"] = v
+        return out
+
+    def load_state_tensors(self, state: dict[str, Tensor]) -> None:
+        for i, p in enumerate(self.params):
+            for name, buf in (("exp_avg", self.exp_avg[i]), ("exp_avg_sq", self.exp_avg_sq[i])):
+                saved = state[f"adam.{name}.{i}"]
+                if saved.shape != p.shape:
+                    raise ValueError(
+                        f"adam.{name}.{i} has shape {tuple(saved.shape)}, "
+                        f"parameter has {tuple(p.shape)}"
+                    )
+                buf.copy_(saved)
+        self.steps = int(state["adam.steps"])
+
+
+@torch.no_grad()
+def clip_grad_norm(params: list[nn.Parameter], max_norm: float) -> Tensor:
+    """Scale all gradients so their joint L2 norm is at most ``max_norm``; returns the norm."""
+    grads = [p.grad for p in params if p.grad is not None]
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    scale = torch.clamp(max_norm / (total + 1e-6), max=1.0)
+    torch._foreach_mul_(grads, scale)
+    return total

@@ -1,0 +1,338 @@
+"""The PPO runner: steps batched envs, hands transitions to PPO, logs, and checkpoints.
+
+A run directory holds ``config.json``, ``metrics.jsonl``, ``tensorboard/``,
+``checkpoints/<step>/`` with ``checkpoints/latest``, and ``summary.json`` at the end.
+``resume`` continues from the latest checkpoint: model, optimizer, RNG streams, normalisers,
+the env's own state where it can give it, and the observation the rollout had reached.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physiflow import __version__
+from physiflow.envs import make
+from physiflow.errors import UserError
+from physiflow.rl.config import TrainConfig, to_dict
+from physiflow.rl.models import ActorCritic, ModelSpec
+from physiflow.rl.normalizer import RewardScaler
+from physiflow.rl.ppo import PPO
+from physiflow.rl.storage import RolloutStorage
+from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.logging import MetricsLogger, truncate_metrics
+from physiflow.utils.seeding import seed_everything
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise UserError(f"unknown device {name!r}; expected auto, cpu or cuda[:i]") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"device {name!r} requested but CUDA is not available; use --device cpu")
+    return device
+
+
+def build_model(cfg: TrainConfig, spec) -> ActorCritic:
+    p = cfg.ppo
+    actor_obs = ("policy",)
+    model_spec = ModelSpec(
+        obs_shapes=dict(spec.obs_shapes),
+        action_space=spec.action_space,
+        actor_obs=actor_obs,
+        critic_obs=actor_obs if p.layout == "shared" else p.critic_obs,
+        layout=p.layout,
+        hidden_sizes=p.hidden_sizes,
+        activation=p.activation,
+        init_log_std=p.init_log_std,
+        normalize_obs=p.normalize_obs,
+    )
+    return ActorCritic(model_spec)
+
+
+class PPORunner:
+    def __init__(self, cfg: TrainConfig, out: Path, resume: bool = False):
+        self.cfg, self.out = cfg, Path(out)
+        p = cfg.ppo
+        torch.set_num_threads(cfg.torch_threads)
+        self.device = resolve_device(cfg.device)
+        self.generator = seed_everything(cfg.seed)
+        self.rank, self.world = _distributed_rank_world()
+
+        self.env = make(cfg.env, num_envs=p.num_envs, seed=cfg.seed + 1000 * self.rank)
+        spec = self.env.spec
+        missing = [g for g in p.critic_obs if g not in spec.obs_shapes]
+        if missing:
+            raise UserError(
+                f"--critic-obs names {missing}, but {cfg.env} has observation groups "
+                f"{sorted(spec.obs_shapes)}"
+            )
+        self.model = build_model(cfg, spec).to(self.device)
+        groups = sorted(set(self.model.spec.actor_obs) | set(self.model.spec.critic_obs))
+        self.groups = groups
+        action_shape = () if spec.action_space.kind == "discrete" else spec.action_space.shape
+        self.storage = RolloutStorage(
+            p.num_steps,
+            p.num_envs,
+            {g: spec.obs_shapes[g] for g in groups},
+            action_shape,
+            spec.action_space.kind == "discrete",
+            self.device,
+        )
+        self.steps_per_iter = p.batch_size * self.world
+        self.num_iterations = max(1, math.ceil(cfg.total_steps / self.steps_per_iter))
+        self.algo = PPO(self.model, p, self.storage, self.num_iterations, self.generator)
+        self.algo._ddp_world = self.world
+        self.reward_scaler = RewardScaler(p.num_envs, p.gamma) if p.scale_rewards else None
+
+        self.global_step = 0
+        self.iteration = 0
+        self.wall_offset = 0.0
+        self.episodes = 0
+        self.ep_return = np.zeros(p.num_envs)
+        self.ep_length = np.zeros(p.num_envs, dtype=np.int64)
+        self.recent_returns: deque[float] = deque(maxlen=100)
+        self.recent_lengths: deque[int] = deque(maxlen=100)
+        self.obs = self._to_torch(self.env.reset())
+        if resume:
+            self._load_latest()
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _to_torch(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {g: torch.from_numpy(obs[g]).to(self.device) for g in self.groups}
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    # -- sampling -----------------------------------------------------------------------------
+    def _rollout(self) -> None:
+        p = self.cfg.ppo
+        if p.rollout == "episode":
+            # The text's loop: a fresh episode for every update.
+            self.obs = self._to_torch(self.env.reset())
+            self.ep_return[:] = 0.0
+            self.ep_length[:] = 0
+        for _ in range(p.num_steps):
+            obs_n = self.model.normalize(self.obs)
+            action, log_prob, value = self.algo.act(obs_n)
+            next_obs, reward, terminated, truncated, info = self.env.step(action.cpu().numpy())
+            done = terminated | truncated
+            self.ep_return += reward
+            self.ep_length += 1
+            reward_t = torch.from_numpy(reward).to(self.device)
+            done_t = torch.from_numpy(done).to(self.device)
+            if self.reward_scaler is not None:
+                reward_t = self.reward_scaler(reward_t, done_t.cpu()).to(self.device)
+            truncated_t = torch.from_numpy(truncated).to(self.device)
+            t = self.storage.add(
+                obs_n,
+                action,
+                log_prob,
+                value,
+                reward_t,
+                torch.from_numpy(terminated).to(self.device),
+                truncated_t,
+            )
+            self.global_step += p.num_envs * self.world
+            self.obs = self._to_torch(next_obs)
+            self.model.observe(self.obs)
+            if done.any():
+                if truncated.any():
+                    final = self.model.normalize(self._to_torch(info["final_obs"]))
+                    self.algo.bootstrap_truncated(t, final, truncated_t)
+                for i in np.flatnonzero(done):
+                    self.recent_returns.append(float(self.ep_return[i]))
+                    self.recent_lengths.append(int(self.ep_length[i]))
+                    self.episodes += 1
+                self.ep_return[done] = 0.0
+                self.ep_length[done] = 0
+                if p.rollout == "episode":
+                    break
+        self.algo.compute_returns(self.model.normalize(self.obs))
+
+    def _explained_variance(self) -> float:
+        n = self.storage.size
+        values = self.storage.values[:n].flatten()
+        returns = self.storage.returns[:n].flatten()
+        var = returns.var()
+        return float("nan") if var == 0 else float(1.0 - (returns - values).var() / var)
+
+    # -- main loop ----------------------------------------------------------------------------
+    def train(self, callback: Callable[[PPORunner], bool] | None = None) -> dict:
+        cfg = self.cfg
+        logger = None
+        if self.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            config_path = self.out / "config.json"
+            if not config_path.exists() or self.iteration == 0:
+                config_path.write_text(json.dumps(to_dict(cfg), indent=2, sort_keys=True))
+            logger = MetricsLogger(self.out, tensorboard=cfg.tensorboard)
+        bar = _progress(cfg, self.global_step, enabled=cfg.progress and self.is_main)
+        start = time.perf_counter()
+        last_log_time, last_log_step = start, self.global_step
+        try:
+            while self.global_step < cfg.total_steps:
+                self._rollout()
+                stats = self.algo.update()
+                stats["explained_variance"] = self._explained_variance()
+                self.model.commit_normalizers()
+                self.storage.clear()
+                self.iteration += 1
+
+                if self.iteration % cfg.log_interval == 0 and self.is_main:
+                    now = time.perf_counter()
+                    sps = (self.global_step - last_log_step) / max(now - last_log_time, 1e-9)
+                    last_log_time, last_log_step = now, self.global_step
+                    row = {
+                        "step": self.global_step,
+                        "iteration": self.iteration,
+                        "wall_s": round(self.wall_offset + now - start, 4),
+                        "steps_per_s": round(sps, 1),
+                        "episode_return": _mean(self.recent_returns),
+                        "episode_length": _mean(self.recent_lengths),
+                        "episodes": self.episodes,
+                        **stats,
+                    }
+                    logger.log(row)
+                    ret = row["episode_return"]
+                    bar.set_postfix(ret="-" if ret is None else f"{ret:.1f}", sps=f"{sps:,.0f}")
+                bar.update(self.global_step - bar.n)
+                done = self.global_step >= cfg.total_steps
+                if self.is_main and (self.iteration % cfg.save_interval == 0 or done):
+                    self.save(self.wall_offset + time.perf_counter() - start)
+                if callback is not None and callback(self):
+                    self.save(self.wall_offset + time.perf_counter() - start)
+                    break
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close()
+        wall = self.wall_offset + time.perf_counter() - start
+        summary = {
+            "final_step": self.global_step,
+            "iterations": self.iteration,
+            "wall_s": round(wall, 3),
+            "episode_return": _mean(self.recent_returns),
+            "episodes": self.episodes,
+        }
+        if self.is_main:
+            (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def save(self, wall_s: float) -> Path:
+        trainer = {
+            **self.algo.optimizer.state_tensors(),
+            "torch_rng": torch.get_rng_state(),
+            "shuffle_rng": self.generator.get_state(),
+            "global_step": torch.tensor(self.global_step),
+            "iteration": torch.tensor(self.iteration),
+            "ep_return": torch.from_numpy(self.ep_return.copy()),
+            "ep_length": torch.from_numpy(self.ep_length.copy()),
+            **{f"obs.{g}": x for g, x in self.obs.items()},
+        }
+        if self.reward_scaler is not None:
+            trainer.update(
+                {f"reward_scaler.{k}": v for k, v in self.reward_scaler.state_dict().items()}
+            )
+        extra = {
+            "lr": self.algo.lr,
+            "clip_eps": self.algo.clip_eps,
+            "updates_done": self.algo.updates_done,
+            "wall_s": wall_s,
+            "episodes": self.episodes,
+            "recent_returns": list(self.recent_returns),
+            "recent_lengths": list(self.recent_lengths),
+            "env_state": self.env.state_dict() if hasattr(self.env, "state_dict") else None,
+        }
+        meta = {
+            "kind": "ppo",
+            "step": self.global_step,
+            "iteration": self.iteration,
+            "env": self.cfg.env,
+            "model_spec": self.model.spec.to_dict(),
+            "physiflow_version": __version__,
+            "torch_version": torch.__version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        return ckpt.save_checkpoint(
+            self.out / "checkpoints",
+            str(self.global_step),
+            config=to_dict(self.cfg),
+            model=self.model.state_dict(),
+            trainer=trainer,
+            trainer_extra=extra,
+            meta=meta,
+            keep=self.cfg.keep_checkpoints,
+        )
+
+    def _load_latest(self) -> None:
+        path = ckpt.latest_checkpoint(self.out / "checkpoints")
+        if path is None:
+            truncate_metrics(self.out / "metrics.jsonl", 0)
+            return
+        c = ckpt.load_checkpoint(path)
+        ckpt.load_into(self.model, c.model, path)
+        t, extra = c.trainer, c.trainer_extra
+        try:
+            self.algo.optimizer.load_state_tensors(t)
+            torch.set_rng_state(t["torch_rng"])
+            self.generator.set_state(t["shuffle_rng"])
+            self.global_step = int(t["global_step"])
+            self.iteration = int(t["iteration"])
+            if self.reward_scaler is not None:
+                self.reward_scaler.load_state_dict(
+                    {k.split(".", 1)[1]: v for k, v in t.items() if k.startswith("reward_scaler.")}
+                )
+            if extra.get("env_state") is not None and hasattr(self.env, "load_state_dict"):
+                self.env.load_state_dict(extra["env_state"])
+                self.obs = {g: t[f"obs.{g}"].to(self.device) for g in self.groups}
+                self.ep_return = t["ep_return"].numpy().copy()
+                self.ep_length = t["ep_length"].numpy().copy()
+        except (KeyError, ValueError, RuntimeError) as e:
+            raise UserError(f"checkpoint {path} does not match this run ({e})") from None
+        self.algo.lr = extra["lr"]
+        self.algo.clip_eps = extra["clip_eps"]
+        self.algo.updates_done = extra["updates_done"]
+        self.wall_offset = extra["wall_s"]
+        self.episodes = extra["episodes"]
+        self.recent_returns.extend(extra["recent_returns"])
+        self.recent_lengths.extend(extra["recent_lengths"])
+        truncate_metrics(self.out / "metrics.jsonl", self.global_step)
+
+
+def _mean(values) -> float | None:
+    return float(np.mean(values)) if len(values) else None
+
+
+def _progress(cfg: TrainConfig, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(
+        total=cfg.total_steps,
+        initial=initial,
+        unit="step",
+        unit_scale=True,
+        disable=not enabled,
+        dynamic_ncols=True,
+        desc=f"ppo {cfg.env}",
+    )
+
+
+def _distributed_rank_world() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1

@@ -1,0 +1,1 @@
+"""Checkpoints, logging, seeding and plotting shared by every trainer."""

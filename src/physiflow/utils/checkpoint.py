@@ -171,7 +171,9 @@ def load_checkpoint(path: Path) -> Checkpoint:
     try:
         extra = json.loads(metadata.get("extra", "{}"))
     except json.JSONDecodeError as e:
-        raise UserError(f"checkpoint file {path / 'trainer_state.safetensors'}: bad metadata ({e})")
+        raise UserError(
+            f"checkpoint file {path / 'trainer_state.safetensors'}: bad metadata ({e})"
+        ) from None
     return Checkpoint(path, config, model, trainer, extra, meta)
 
 

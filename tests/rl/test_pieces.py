@@ -1,0 +1,113 @@
+"""Distributions, models, optimizer and normaliser against torch's reference implementations."""
+
+import numpy as np
+import pytest
+import torch
+from torch import distributions as D
+
+from physiflow.envs.base import ActionSpace
+from physiflow.rl.distributions import Categorical, DiagGaussian
+from physiflow.rl.models import ActorCritic, ModelSpec
+from physiflow.rl.normalizer import RunningNorm
+from physiflow.rl.optim import Adam, clip_grad_norm
+
+
+def test_categorical_matches_torch():
+    logits = torch.randn(5, 3)
+    actions = torch.tensor([0, 1, 2, 1, 0])
+    ref = D.Categorical(logits=logits)
+    torch.testing.assert_close(Categorical.log_prob(logits, actions), ref.log_prob(actions))
+    torch.testing.assert_close(Categorical.entropy(logits), ref.entropy())
+
+
+def test_gaussian_matches_torch():
+    mean, log_std = torch.randn(4, 2), torch.randn(2)
+    actions = torch.randn(4, 2)
+    ref = D.Normal(mean, log_std.exp())
+    torch.testing.assert_close(
+        DiagGaussian.log_prob(mean, log_std, actions), ref.log_prob(actions).sum(-1)
+    )
+    torch.testing.assert_close(DiagGaussian.entropy(mean, log_std), ref.entropy().sum(-1))
+
+
+def test_shared_layout_is_the_texts_network():
+    spec = ModelSpec(
+        obs_shapes={"policy": (4,)},
+        action_space=ActionSpace("discrete", n=2),
+        layout="shared",
+        hidden_sizes=(128,),
+        activation="relu",
+    )
+    model = ActorCritic(spec)
+    linears = [m for m in model.modules() if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(4, 128), (128, 2), (128, 1)]
+    action, log_prob, value = model.act({"policy": torch.randn(7, 4)})
+    assert action.shape == log_prob.shape == value.shape == (7,)
+
+
+def test_gaussian_policy_has_state_independent_log_std():
+    spec = ModelSpec(
+        obs_shapes={"policy": (3,)},
+        action_space=ActionSpace("continuous", shape=(2,)),
+        init_log_std=-0.5,
+    )
+    model = ActorCritic(spec)
+    assert model.log_std.shape == (2,)
+    assert torch.allclose(model.log_std, torch.full((2,), -0.5))
+
+
+def test_asymmetric_critic_reads_privileged_obs():
+    spec = ModelSpec(
+        obs_shapes={"policy": (3,), "privileged": (5,)},
+        action_space=ActionSpace("continuous", shape=(2,)),
+        critic_obs=("policy", "privileged"),
+    )
+    model = ActorCritic(spec)
+    assert model.critic[0].in_features == 8 and model.actor[0].in_features == 3
+
+
+def test_adam_matches_torch_adam():
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    ours = Adam(a.parameters(), lr=1e-2, eps=1e-5)
+    ref = torch.optim.Adam(b.parameters(), lr=1e-2, eps=1e-5)
+    for _ in range(20):
+        x = torch.randn(8, 4)
+        for net, opt in ((a, ours), (b, ref)):
+            opt.zero_grad()
+            (net(x) ** 2).mean().backward()
+            opt.step()
+    for p, q in zip(a.parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+def test_clip_grad_norm_matches_torch():
+    p = torch.nn.Parameter(torch.zeros(3))
+    q = torch.nn.Parameter(torch.zeros(3))
+    p.grad, q.grad = torch.tensor([3.0, 0.0, 0.0]), torch.tensor([3.0, 0.0, 0.0])
+    clip_grad_norm([p], 1.0)
+    torch.nn.utils.clip_grad_norm_([q], 1.0)
+    torch.testing.assert_close(p.grad, q.grad)
+
+
+def test_running_norm_matches_numpy():
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(3.0, 2.0, size=(n, 2)) for n in (5, 17, 64)]
+    norm = RunningNorm((2,))
+    for c in chunks:
+        norm.observe(torch.from_numpy(c))
+        norm.commit()
+    data = np.concatenate(chunks)
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(0), rtol=1e-10)
+    np.testing.assert_allclose(norm.var.numpy(), data.var(0), rtol=1e-10)
+    assert norm(torch.from_numpy(data)).mean().abs() < 1e-6
+
+
+def test_running_norm_is_frozen_until_commit():
+    norm = RunningNorm((1,))
+    norm.observe(torch.ones(4, 1))
+    norm.commit()
+    before = norm(torch.tensor([[3.0]]))
+    norm.observe(torch.full((100, 1), 50.0))
+    assert norm(torch.tensor([[3.0]])) == pytest.approx(before.item())

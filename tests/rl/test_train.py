@@ -1,0 +1,192 @@
+"""Train tiny presets end to end: CLI, determinism, kill-and-resume, every preset, eval."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from physiflow.cli import main
+from physiflow.rl.config import PRESETS
+from physiflow.rl.runner import PPORunner
+from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.logging import read_metrics
+
+TIMING_KEYS = {"wall_s", "steps_per_s"}
+
+
+def _train(out: Path, *extra: str) -> int:
+    return main(["train", "ppo", "--preset", "debug", "--out", str(out), *extra])
+
+
+def _rows(out: Path) -> list[dict]:
+    return [
+        {k: v for k, v in r.items() if k not in TIMING_KEYS}
+        for r in read_metrics(out / "metrics.jsonl")
+    ]
+
+
+def test_debug_run_writes_the_run_directory(tmp, capsys):
+    assert _train(tmp / "run") == 0
+    run = tmp / "run"
+    for f in ("config.json", "metrics.jsonl", "summary.json"):
+        assert (run / f).is_file()
+    latest = ckpt.latest_checkpoint(run / "checkpoints")
+    assert latest is not None and latest.name == "2048"
+    assert sorted(p.name for p in latest.iterdir()) == sorted(ckpt.FILES)
+    rows = read_metrics(run / "metrics.jsonl")
+    for key in (
+        "step",
+        "wall_s",
+        "approx_kl",
+        "clip_fraction",
+        "explained_variance",
+        "entropy",
+        "loss/policy",
+        "loss/value",
+        "steps_per_s",
+    ):
+        assert key in rows[-1]
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "3"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 3 and result["mean_return"] > 0
+    assert {"mean_return", "std_return", "episodes"} <= set(result)
+
+
+def test_same_seed_same_metrics(tmp):
+    assert _train(tmp / "a", "--seed", "3") == 0
+    assert _train(tmp / "b", "--seed", "3") == 0
+    assert _train(tmp / "c", "--seed", "4") == 0
+    assert _rows(tmp / "a") == _rows(tmp / "b")
+    assert _rows(tmp / "a") != _rows(tmp / "c")
+
+
+def test_resume_continues_exactly(tmp):
+    # Stop after 7 of 16 iterations (as if killed right after a checkpoint), then resume.
+    assert _train(tmp / "full") == 0
+    cfg = dataclasses.replace(PRESETS["debug"](), out=tmp / "part")
+    PPORunner(cfg, tmp / "part").train(callback=lambda runner: runner.iteration == 7)
+    assert ckpt.latest_checkpoint(tmp / "part" / "checkpoints").name == str(7 * 128)
+    assert main(["train", "ppo", "--resume", str(tmp / "part")]) == 0
+    assert _rows(tmp / "part") == _rows(tmp / "full")
+
+
+def test_sigkill_midway_then_resume_reaches_the_same_step(tmp):
+    run = tmp / "killed"
+    args = [
+        sys.executable,
+        "-m",
+        "physiflow",
+        "train",
+        "ppo",
+        "--preset",
+        "debug",
+        "--total-steps",
+        "40000",
+        "--save-interval",
+        "3",
+        "--out",
+        str(run),
+    ]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        found = ckpt.list_checkpoints(run / "checkpoints")
+        if found and int(found[-1].name) >= 6000:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = int(ckpt.latest_checkpoint(run / "checkpoints").name)
+    assert killed_at < 40000, "the run finished before it could be killed"
+    # Every checkpoint directory left behind is complete and loads.
+    for p in ckpt.list_checkpoints(run / "checkpoints"):
+        ckpt.load_checkpoint(p)
+    leftovers = [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
+    for p in leftovers:  # a half-written temporary is never mistaken for a checkpoint
+        assert p not in ckpt.list_checkpoints(run / "checkpoints")
+
+    assert main(["train", "ppo", "--resume", str(run)]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "ppo",
+                "--preset",
+                "debug",
+                "--total-steps",
+                "40000",
+                "--save-interval",
+                "3",
+                "--out",
+                str(tmp / "straight"),
+            ]
+        )
+        == 0
+    )
+    resumed = json.loads((run / "summary.json").read_text())
+    straight = json.loads((tmp / "straight" / "summary.json").read_text())
+    assert resumed["final_step"] == straight["final_step"] == 40064
+    assert _rows(run) == _rows(tmp / "straight")
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_trains_briefly(tmp, name):
+    out = tmp / name
+    assert (
+        main(
+            [
+                "train",
+                "ppo",
+                "--preset",
+                name,
+                "--total-steps",
+                "600",
+                "--out",
+                str(out),
+                "--no-progress",
+                "--no-tensorboard",
+            ]
+        )
+        == 0
+    )
+    assert ckpt.latest_checkpoint(out / "checkpoints") is not None
+
+
+def test_continuous_control_trains_and_evaluates(tmp, capsys):
+    out = tmp / "pendulum"
+    assert _train(out, "--env", "Pendulum-v1", "--normalize-obs", "--scale-rewards") == 0
+    capsys.readouterr()
+    assert main(["eval", str(out), "--episodes", "2"]) == 0
+    assert json.loads(capsys.readouterr().out)["mean_length"] == 200
+
+
+def test_eval_video_and_plot(tmp, capsys):
+    assert _train(tmp / "run") == 0
+    video = tmp / "ep.mp4"
+    assert main(["eval", str(tmp / "run"), "--episodes", "1", "--video", str(video)]) == 0
+    assert video.stat().st_size > 0
+    png = tmp / "curve.png"
+    assert main(["plot", str(tmp / "run"), "-o", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_seed_preset_is_the_texts_algorithm():
+    cfg = PRESETS["seed"]()
+    p = cfg.ppo
+    assert (p.lr, p.gamma, p.clip_eps, p.epochs, p.entropy_coef, p.value_coef) == (
+        0.002,
+        0.99,
+        0.2,
+        4,
+        0.01,
+        0.5,
+    )
+    assert (p.layout, p.hidden_sizes, p.advantage, p.rollout) == ("shared", (128,), "mc", "episode")
+    assert p.minibatch_size is None and p.num_steps == 300

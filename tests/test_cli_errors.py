@@ -1,0 +1,90 @@
+"""Bad input: one line on stderr naming the problem, exit status 2, no traceback."""
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from physiflow.cli import main
+
+
+def _error(capsys, argv) -> str:
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "run"
+    assert main(["train", "ppo", "--preset", "debug", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [
+        (["--env", "NoSuchEnv-v0"], "unknown env id 'NoSuchEnv-v0'"),
+        (["--lr", "0"], "--lr must be > 0"),
+        (["--lr", "-1e-3"], "--lr must be > 0"),
+        (["--clip-eps", "0"], "--clip-eps must be > 0"),
+        (["--gamma", "1.5"], "--gamma must lie in [0, 1]"),
+        (["--gamma", "-0.1"], "--gamma must lie in [0, 1]"),
+        (["--gae-lambda", "2"], "--gae-lambda must lie in [0, 1]"),
+        (["--minibatch-size", "100"], "--minibatch-size 100 must divide the batch"),
+        (["--epochs", "0"], "--epochs must be >= 1"),
+        (["--preset", "nope"], "unknown preset 'nope'"),
+    ],
+)
+def test_bad_training_flags(capsys, tmp_path, flags, expected):
+    err = _error(
+        capsys, ["train", "ppo", "--preset", "debug", "--out", str(tmp_path / "r"), *flags]
+    )
+    assert expected in err
+
+
+def test_missing_checkpoint(capsys, tmp_path):
+    assert "does not exist" in _error(capsys, ["eval", str(tmp_path / "nothing")])
+
+
+def test_not_a_checkpoint(capsys, tmp_path):
+    assert "neither a run directory" in _error(capsys, ["eval", str(tmp_path)])
+
+
+def test_truncated_checkpoint(capsys, trained, tmp_path):
+    src = trained / "checkpoints" / "latest"
+    bad = tmp_path / "ckpt"
+    shutil.copytree(src.resolve(), bad)
+    data = (bad / "model.safetensors").read_bytes()
+    (bad / "model.safetensors").write_bytes(data[: len(data) // 2])
+    assert "truncated or corrupt" in _error(capsys, ["eval", str(bad)])
+
+
+def test_checkpoint_missing_a_file(capsys, trained, tmp_path):
+    bad = tmp_path / "ckpt"
+    shutil.copytree((trained / "checkpoints" / "latest").resolve(), bad)
+    (bad / "trainer_state.safetensors").unlink()
+    err = _error(capsys, ["eval", str(bad)])
+    assert "incomplete" in err and "trainer_state.safetensors" in err
+
+
+def test_checkpoint_from_a_different_model_shape(capsys, trained, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    err = _error(capsys, ["train", "ppo", "--resume", str(run), "--hidden-sizes", "32"])
+    assert "does not match the model" in err and "shape" in err
+
+
+def test_resume_of_a_directory_that_is_not_a_run(capsys, tmp_path):
+    assert "is not a run directory" in _error(capsys, ["train", "ppo", "--resume", str(tmp_path)])
+
+
+def test_refuses_to_overwrite_a_run(capsys, trained):
+    assert "already holds a run" in _error(capsys, ["train", "ppo", "--out", str(trained)])
+
+
+def test_unknown_command(capsys):
+    assert "unknown command" in _error(capsys, ["fly"])

@@ -66,11 +66,13 @@ def test_asymmetric_critic_reads_privileged_obs():
     assert model.critic[0].in_features == 8 and model.actor[0].in_features == 3
 
 
-def test_adam_matches_torch_adam():
+@pytest.mark.parametrize("fused", [True, False])
+def test_adam_matches_torch_adam(fused):
     torch.manual_seed(0)
     a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
     b.load_state_dict(a.state_dict())
     ours = Adam(a.parameters(), lr=1e-2, eps=1e-5)
+    ours.fused = fused and ours.fused
     ref = torch.optim.Adam(b.parameters(), lr=1e-2, eps=1e-5)
     for _ in range(20):
         x = torch.randn(8, 4)

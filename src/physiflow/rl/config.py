@@ -47,7 +47,7 @@ class PPOConfig:
     entropy_coef: float = 0.0
     """Weight of the entropy bonus."""
     normalize_advantages: bool = True
-    """Normalise advantages per minibatch to zero mean and unit std."""
+    """Normalise advantages over each rollout to zero mean and unit std."""
 
     lr: float = 3e-4
     """Adam learning rate."""
@@ -187,9 +187,9 @@ def _default() -> TrainConfig:
             num_steps=32,
             gamma=0.98,
             gae_lambda=0.8,
-            lr=2e-3,
-            epochs=8,
-            minibatch_size=128,
+            lr=3e-3,
+            epochs=4,
+            minibatch_size=64,
             lr_schedule="linear",
             anneal_clip=True,
         ),

@@ -70,17 +70,47 @@ class ModelSpec:
         )
 
 
-def mlp(
-    in_dim: int, hidden: tuple[int, ...], out_dim: int, act: str, out_gain: float
-) -> nn.Sequential:
-    """MLP with orthogonal init: sqrt(2) on hidden layers, ``out_gain`` on the output layer
-    (0.01 for the policy so that it starts near uniform, 1 for the value)."""
-    layers: list[nn.Module] = []
-    dims = (in_dim, *hidden)
-    for d_in, d_out in zip(dims[:-1], dims[1:], strict=True):
-        layers += [_orthogonal(nn.Linear(d_in, d_out), math.sqrt(2)), ACTIVATIONS[act]()]
-    layers.append(_orthogonal(nn.Linear(dims[-1], out_dim), out_gain))
-    return nn.Sequential(*layers)
+class MLP(nn.Sequential):
+    """Linear layers with an activation between them, orthogonally initialised: sqrt(2) on
+    hidden layers, ``out_gain`` on the output layer (0.01 for the policy so that it starts near
+    uniform, 1 for the value).
+
+    The parameters live in an ``nn.Sequential`` (the usual state-dict names), but ``forward``
+    calls the functional ops directly: in a rollout loop with small batches, the per-module
+    call overhead is a large share of the network's cost.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: tuple[int, ...],
+        out_dim: int,
+        act: str,
+        out_gain: float,
+        final_activation: bool = False,
+    ):
+        layers: list[nn.Module] = []
+        dims = (in_dim, *hidden)
+        for d_in, d_out in zip(dims[:-1], dims[1:], strict=True):
+            layers += [_orthogonal(nn.Linear(d_in, d_out), math.sqrt(2)), ACTIVATIONS[act]()]
+        layers.append(_orthogonal(nn.Linear(dims[-1], out_dim), out_gain))
+        if final_activation:
+            layers.append(ACTIVATIONS[act]())
+        super().__init__(*layers)
+        self._act = _FUNCTIONAL[act]
+        self._final = final_activation
+        self._linears = [m for m in self if isinstance(m, nn.Linear)]
+
+    def forward(self, x: Tensor) -> Tensor:
+        last = len(self._linears) - 1
+        for i, layer in enumerate(self._linears):
+            x = nn.functional.linear(x, layer.weight, layer.bias)
+            if i < last or self._final:
+                x = self._act(x)
+        return x
+
+
+_FUNCTIONAL = {"tanh": torch.tanh, "relu": torch.relu, "elu": nn.functional.elu}
 
 
 def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -106,14 +136,20 @@ class ActorCritic(nn.Module):
         actor_in, critic_in = spec.in_dim(spec.actor_obs), spec.in_dim(spec.critic_obs)
         if spec.layout == "shared":
             width = spec.hidden_sizes[-1]
-            self.trunk = mlp(actor_in, spec.hidden_sizes[:-1], width, spec.activation, math.sqrt(2))
-            self.trunk.append(ACTIVATIONS[spec.activation]())
+            self.trunk = MLP(
+                actor_in,
+                spec.hidden_sizes[:-1],
+                width,
+                spec.activation,
+                math.sqrt(2),
+                final_activation=True,
+            )
             self.actor = _orthogonal(nn.Linear(width, act_dim), 0.01)
             self.critic = _orthogonal(nn.Linear(width, 1), 1.0)
         else:
             self.trunk = None
-            self.actor = mlp(actor_in, spec.hidden_sizes, act_dim, spec.activation, 0.01)
-            self.critic = mlp(critic_in, spec.hidden_sizes, 1, spec.activation, 1.0)
+            self.actor = MLP(actor_in, spec.hidden_sizes, act_dim, spec.activation, 0.01)
+            self.critic = MLP(critic_in, spec.hidden_sizes, 1, spec.activation, 1.0)
         if not self.discrete:
             self.log_std = nn.Parameter(torch.full((act_dim,), spec.init_log_std))
 

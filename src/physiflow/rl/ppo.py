@@ -55,6 +55,8 @@ class PPO:
         else:
             last_values = self.model.value(last_obs)
             self.storage.compute_gae(last_values, self.cfg.gamma, self.cfg.gae_lambda)
+            if self.cfg.normalize_advantages:
+                self.storage.normalize_advantages()
 
     # -- learning -----------------------------------------------------------------------------
     def _schedule(self) -> None:
@@ -82,9 +84,7 @@ class PPO:
                 if cfg.advantage == "mc":
                     advantages = mb.returns - values.detach()
                 else:
-                    advantages = mb.advantages
-                if cfg.normalize_advantages and advantages.numel() > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                    advantages = mb.advantages  # normalised over the rollout, if at all
 
                 ratio = importance_ratio(log_probs, mb.log_probs)
                 policy_obj = clipped_surrogate(ratio, advantages, clip_eps)

@@ -97,6 +97,11 @@ class RolloutStorage:
         )
         self.returns[:n] = self.advantages[:n] + values
 
+    def normalize_advantages(self) -> None:
+        """Zero mean, unit std over the whole rollout (once, not per minibatch)."""
+        adv = self.advantages[: self.size]
+        adv.sub_(adv.mean()).div_(adv.std() + 1e-8)
+
     def compute_mc_returns(self, gamma: float, normalize: bool = True) -> None:
         """The text's targets: Monte-Carlo returns with no bootstrap, normalised over the batch.
         Advantages are left to the update (the text recomputes them from the current critic)."""

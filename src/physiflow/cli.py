@@ -149,18 +149,20 @@ def _demo(argv: list[str]) -> int:
     from physiflow.utils.plot import plot_runs
 
     args = tyro.cli(DemoArgs, args=argv, prog="physiflow demo")
-    if (args.out / "config.json").exists():
-        raise UserError(f"{args.out} already holds a run; choose another --out")
-    cfg = dataclasses.replace(preset("default"), out=args.out, seed=args.seed)
-    summary = PPORunner(cfg, args.out).train()
-    model, _ = load_policy(args.out)
+    out, n = args.out, 1
+    while (out / "config.json").exists():  # never overwrite an earlier demo
+        n += 1
+        out = args.out.with_name(f"{args.out.name}-{n}")
+    cfg = dataclasses.replace(preset("default"), out=out, seed=args.seed)
+    summary = PPORunner(cfg, out).train()
+    model, _ = load_policy(out)
     result = evaluate_policy(model, cfg.env, args.episodes)
-    plot_runs([args.out], args.out / "learning_curve.png")
+    plot_runs([out], out / "learning_curve.png")
     result.update(
         train_wall_s=summary["wall_s"],
         train_steps=summary["final_step"],
-        plot=str(args.out / "learning_curve.png"),
-        run=str(args.out),
+        plot=str(out / "learning_curve.png"),
+        run=str(out),
     )
     print(json.dumps(result))
     return 0

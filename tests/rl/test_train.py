@@ -159,6 +159,21 @@ def test_every_preset_trains_briefly(tmp, name):
     assert ckpt.latest_checkpoint(out / "checkpoints") is not None
 
 
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--lr-schedule", "kl", "--target-kl", "0.02"],
+        ["--clip-value", "--entropy-coef", "0.01", "--lr-schedule", "constant"],
+        ["--env", "Pendulum-v1", "--layout", "shared", "--hidden-sizes", "32"],
+        ["--no-normalize-advantages", "--max-grad-norm", "None"],
+    ],
+)
+def test_algorithm_options_train(tmp, flags):
+    assert _train(tmp / "run", "--total-steps", "512", *flags) == 0
+    row = read_metrics(tmp / "run" / "metrics.jsonl")[-1]
+    assert row["step"] == 512 and row["loss/value"] == row["loss/value"]  # not NaN
+
+
 def test_continuous_control_trains_and_evaluates(tmp, capsys):
     out = tmp / "pendulum"
     assert _train(out, "--env", "Pendulum-v1", "--normalize-obs", "--scale-rewards") == 0

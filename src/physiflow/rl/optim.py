@@ -42,7 +42,11 @@ class Adam:
             p.grad = None
 
     def grads(self) -> list[Tensor]:
-        return [torch.zeros_like(p) if p.grad is None else p.grad for p in self.params]
+        """Every parameter's gradient, a zero one where backward left none."""
+        for p in self.params:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        return [p.grad for p in self.params]
 
     @torch.no_grad()
     def step(self) -> None:

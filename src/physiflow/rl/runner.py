@@ -151,15 +151,22 @@ class PPORunner:
                 if truncated.any():
                     final = self.model.normalize(self._to_torch(info["final_obs"]))
                     self.algo.bootstrap_truncated(t, final, truncated_t)
-                for i in np.flatnonzero(done):
-                    self.recent_returns.append(float(self.ep_return[i]))
-                    self.recent_lengths.append(int(self.ep_length[i]))
-                    self.episodes += 1
-                self.ep_return[done] = 0.0
-                self.ep_length[done] = 0
+                self._finish_episodes(done)
                 if p.rollout == "episode":
                     break
+        else:
+            if p.rollout == "episode":
+                # The text's loop caps an episode at num_steps; it still counts as one.
+                self._finish_episodes(np.ones(p.num_envs, dtype=bool))
         self.algo.compute_returns(self.model.normalize(self.obs))
+
+    def _finish_episodes(self, done: np.ndarray) -> None:
+        for i in np.flatnonzero(done):
+            self.recent_returns.append(float(self.ep_return[i]))
+            self.recent_lengths.append(int(self.ep_length[i]))
+            self.episodes += 1
+        self.ep_return[done] = 0.0
+        self.ep_length[done] = 0
 
     def _explained_variance(self) -> float:
         n = self.storage.size

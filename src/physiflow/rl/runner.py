@@ -103,6 +103,7 @@ class PPORunner:
         self.ep_length = np.zeros(p.num_envs, dtype=np.int64)
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.recent_lengths: deque[int] = deque(maxlen=100)
+        self.interval_returns: list[float] = []  # episodes finished since the last log row
         self.obs = self._to_torch(self.env.reset())
         if resume:
             self._load_latest()
@@ -164,6 +165,7 @@ class PPORunner:
         for i in np.flatnonzero(done):
             self.recent_returns.append(float(self.ep_return[i]))
             self.recent_lengths.append(int(self.ep_length[i]))
+            self.interval_returns.append(float(self.ep_return[i]))
             self.episodes += 1
         self.ep_return[done] = 0.0
         self.ep_length[done] = 0
@@ -206,13 +208,15 @@ class PPORunner:
                         "iteration": self.iteration,
                         "wall_s": round(self.wall_offset + now - start, 4),
                         "steps_per_s": round(sps, 1),
-                        "episode_return": _mean(self.recent_returns),
-                        "episode_length": _mean(self.recent_lengths),
+                        "episode_return": _mean(self.interval_returns),
+                        "episode_return_100": _mean(self.recent_returns),
+                        "episode_length_100": _mean(self.recent_lengths),
                         "episodes": self.episodes,
                         **stats,
                     }
                     logger.log(row)
-                    ret = row["episode_return"]
+                    self.interval_returns = []
+                    ret = row["episode_return_100"]
                     bar.set_postfix(ret="-" if ret is None else f"{ret:.1f}", sps=f"{sps:,.0f}")
                 bar.update(self.global_step - bar.n)
                 done = self.global_step >= cfg.total_steps
@@ -261,6 +265,7 @@ class PPORunner:
             "episodes": self.episodes,
             "recent_returns": list(self.recent_returns),
             "recent_lengths": list(self.recent_lengths),
+            "interval_returns": self.interval_returns,
             "env_state": self.env.state_dict() if hasattr(self.env, "state_dict") else None,
         }
         meta = {
@@ -316,6 +321,7 @@ class PPORunner:
         self.episodes = extra["episodes"]
         self.recent_returns.extend(extra["recent_returns"])
         self.recent_lengths.extend(extra["recent_lengths"])
+        self.interval_returns = list(extra["interval_returns"])
         truncate_metrics(self.out / "metrics.jsonl", self.global_step)
 
 

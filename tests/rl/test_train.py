@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from physiflow.cli import main
 from physiflow.rl.config import PRESETS
@@ -79,22 +80,12 @@ def test_resume_continues_exactly(tmp):
 
 def test_sigkill_midway_then_resume_reaches_the_same_step(tmp):
     run = tmp / "killed"
-    args = [
-        sys.executable,
-        "-m",
-        "physiflow",
-        "train",
-        "ppo",
-        "--preset",
-        "debug",
-        "--total-steps",
-        "40000",
-        "--save-interval",
-        "3",
-        "--out",
-        str(run),
-    ]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    flags = ["train", "ppo", "--preset", "debug", "--total-steps", "40000", "--save-interval", "3"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "physiflow", *flags, "--out", str(run)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
     while time.time() < deadline:
         found = ckpt.list_checkpoints(run / "checkpoints")
@@ -105,35 +96,33 @@ def test_sigkill_midway_then_resume_reaches_the_same_step(tmp):
     proc.wait()
     killed_at = int(ckpt.latest_checkpoint(run / "checkpoints").name)
     assert killed_at < 40000, "the run finished before it could be killed"
-    # Every checkpoint directory left behind is complete and loads.
-    for p in ckpt.list_checkpoints(run / "checkpoints"):
+    for p in ckpt.list_checkpoints(run / "checkpoints"):  # all complete and loadable
         ckpt.load_checkpoint(p)
-    leftovers = [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
-    for p in leftovers:  # a half-written temporary is never mistaken for a checkpoint
-        assert p not in ckpt.list_checkpoints(run / "checkpoints")
 
     assert main(["train", "ppo", "--resume", str(run)]) == 0
-    assert (
-        main(
-            [
-                "train",
-                "ppo",
-                "--preset",
-                "debug",
-                "--total-steps",
-                "40000",
-                "--save-interval",
-                "3",
-                "--out",
-                str(tmp / "straight"),
-            ]
-        )
-        == 0
-    )
+    assert main([*flags, "--out", str(tmp / "straight")]) == 0
     resumed = json.loads((run / "summary.json").read_text())
     straight = json.loads((tmp / "straight" / "summary.json").read_text())
     assert resumed["final_step"] == straight["final_step"] == 40064
     assert _rows(run) == _rows(tmp / "straight")
+
+
+def test_a_crash_while_writing_a_checkpoint_keeps_the_previous_one(tmp, monkeypatch):
+    root = tmp / "checkpoints"
+    state = {"w": torch.ones(3)}
+    kwargs = dict(config={}, trainer=state, trainer_extra={}, meta={})
+    ckpt.save_checkpoint(root, "100", model=state, **kwargs)
+
+    def crash(*args, **kw):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt, "_write_json", crash)
+    with pytest.raises(OSError):
+        ckpt.save_checkpoint(root, "200", model={"w": torch.zeros(3)}, **kwargs)
+    assert [p.name for p in ckpt.list_checkpoints(root)] == ["100"]
+    assert ckpt.latest_checkpoint(root).name == "100"
+    assert not (root / "200").exists()
+    assert torch.equal(ckpt.load_checkpoint(root / "100").model["w"], torch.ones(3))
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

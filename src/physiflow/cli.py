@@ -24,6 +24,7 @@ commands:
   train ppo   train PPO on an env (CartPole-v1, any Gymnasium id, physiflow envs)
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
+  bench env   env control steps/s against the bare physics rate
   demo        train PPO on CartPole-v1, evaluate it and plot its learning curve
 
 Run `physiflow <command> --help` for the options of each."""
@@ -57,6 +58,15 @@ class PlotArgs:
 
 
 @dataclass(frozen=True)
+class BenchEnvArgs:
+    """Env control steps per second, beside the bare physics rate of the same model."""
+
+    env: str = "g1-stand"
+    num_envs: int = 64
+    seconds: float = 3.0
+
+
+@dataclass(frozen=True)
 class DemoArgs:
     """The main job: train PPO on CartPole-v1, evaluate it, write a learning-curve PNG."""
 
@@ -71,7 +81,8 @@ def _train_ppo(argv: list[str]) -> int:
 
     # --preset and --resume choose the defaults that the other flags then override.
     pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default="default")
+    pre.add_argument("--preset", default="auto")
+    pre.add_argument("--env", default=None)
     pre.add_argument("--resume", type=Path, default=None)
     known, _ = pre.parse_known_args(argv)
     if known.resume is not None:
@@ -89,7 +100,7 @@ def _train_ppo(argv: list[str]) -> int:
             ) from None
         base = dataclasses.replace(base, resume=run, out=run)
     else:
-        base = preset(known.preset)
+        base = preset(known.preset, known.env)
     cfg = tyro.cli(
         TrainConfig,
         args=argv,
@@ -168,7 +179,25 @@ def _demo(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"eval": _eval, "plot": _plot, "demo": _demo}
+def _bench(argv: list[str]) -> int:
+    benches = {"env": _bench_env}
+    if not argv or argv[0] not in benches:
+        got = argv[0] if argv else "nothing"
+        raise UserError(f"`physiflow bench` needs one of {sorted(benches)}; got {got}")
+    return benches[argv[0]](argv[1:])
+
+
+def _bench_env(argv: list[str]) -> int:
+    from physiflow.envs.bench import bench_env
+
+    args = tyro.cli(BenchEnvArgs, args=argv, prog="physiflow bench env")
+    if args.num_envs < 1 or args.seconds <= 0:
+        raise UserError("--num-envs must be >= 1 and --seconds > 0")
+    print(json.dumps(bench_env(args.env, args.num_envs, args.seconds)))
+    return 0
+
+
+COMMANDS = {"eval": _eval, "plot": _plot, "demo": _demo, "bench": _bench}
 
 
 def main(argv: list[str] | None = None) -> int:

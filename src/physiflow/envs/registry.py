@@ -48,5 +48,12 @@ def _register_builtin() -> None:
 
     register("CartPole-v1", CartPole)
 
+    def g1_stand(num_envs: int = 1, seed: int = 0, **kwargs):
+        from physiflow.envs.g1.stand import G1Stand
+
+        return G1Stand(num_envs=num_envs, seed=seed, **kwargs)
+
+    register("g1-stand", g1_stand)
+
 
 _register_builtin()

@@ -130,8 +130,9 @@ class TrainConfig:
     """Run directory to write."""
     resume: Path | None = None
     """Continue the run in this directory from its latest checkpoint."""
-    preset: str = "default"
-    """Named settings to start from; explicit flags override them."""
+    preset: str = "auto"
+    """Named settings to start from; explicit flags override them. ``auto``: the preset named
+    after the env if there is one, else ``default``."""
     device: str = "auto"
     """``auto`` (cuda if available), ``cpu`` or ``cuda[:i]``."""
     torch_threads: int = 1
@@ -237,10 +238,44 @@ def _debug() -> TrainConfig:
     )
 
 
-PRESETS = {"default": _default, "seed": _seed, "debug": _debug}
+def _g1_stand() -> TrainConfig:
+    # rsl_rl-style settings for legged robots, sized for a 2-core CPU: 64 envs x 32 steps,
+    # an asymmetric critic that also reads the privileged state.
+    return TrainConfig(
+        env="g1-stand",
+        total_steps=20_000_000,
+        save_interval=20,
+        log_interval=1,
+        ppo=PPOConfig(
+            num_envs=64,
+            num_steps=32,
+            gamma=0.99,
+            gae_lambda=0.95,
+            lr=1e-3,
+            lr_schedule="kl",
+            desired_kl=0.01,
+            epochs=5,
+            minibatch_size=512,
+            entropy_coef=0.005,
+            clip_value=True,
+            max_grad_norm=1.0,
+            hidden_sizes=(256, 128, 128),
+            activation="elu",
+            init_log_std=-0.7,
+            normalize_obs=True,
+            critic_obs=("policy", "privileged"),
+        ),
+    )
 
 
-def preset(name: str) -> TrainConfig:
+PRESETS = {"default": _default, "seed": _seed, "debug": _debug, "g1-stand": _g1_stand}
+
+
+def preset(name: str, env: str | None = None) -> TrainConfig:
+    """The named preset; ``auto`` picks the preset named after ``env``, else ``default``."""
+    if name == "auto":
+        name = env if env in PRESETS else "default"
     if name not in PRESETS:
         raise UserError(f"unknown preset {name!r}; expected one of {', '.join(sorted(PRESETS))}")
-    return PRESETS[name]()
+    cfg = PRESETS[name]()
+    return cfg if env is None else dataclasses.replace(cfg, env=env)

@@ -104,6 +104,9 @@ class PPORunner:
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.recent_lengths: deque[int] = deque(maxlen=100)
         self.interval_returns: list[float] = []  # episodes finished since the last log row
+        self.term_sums: dict[str, float] = {}  # named reward terms, summed since the last log
+        self.term_count = 0
+        self.success_sum = self.success_count = 0
         self.obs = self._to_torch(self.env.reset())
         if resume:
             self._load_latest()
@@ -129,6 +132,9 @@ class PPORunner:
             action, log_prob, value = self.algo.act(obs_n)
             next_obs, reward, terminated, truncated, info = self.env.step(action.cpu().numpy())
             done = terminated | truncated
+            for name, term in info.get("reward_terms", {}).items():
+                self.term_sums[name] = self.term_sums.get(name, 0.0) + float(term.sum())
+            self.term_count += len(reward)
             self.ep_return += reward
             self.ep_length += 1
             reward_t = torch.from_numpy(reward).to(self.device)
@@ -152,6 +158,9 @@ class PPORunner:
                 if truncated.any():
                     final = self.model.normalize(self._to_torch(info["final_obs"]))
                     self.algo.bootstrap_truncated(t, final, truncated_t)
+                if "success" in info:
+                    self.success_sum += int(np.asarray(info["success"])[done].sum())
+                    self.success_count += int(done.sum())
                 self._finish_episodes(done)
                 if p.rollout == "episode":
                     break
@@ -213,9 +222,17 @@ class PPORunner:
                         "episode_length_100": _mean(self.recent_lengths),
                         "episodes": self.episodes,
                         **stats,
+                        **{
+                            f"reward/{k}": v / max(self.term_count, 1)
+                            for k, v in self.term_sums.items()
+                        },
                     }
+                    if self.success_count:
+                        row["success_rate"] = self.success_sum / self.success_count
                     logger.log(row)
                     self.interval_returns = []
+                    self.term_sums, self.term_count = {}, 0
+                    self.success_sum = self.success_count = 0
                     ret = row["episode_return_100"]
                     bar.set_postfix(ret="-" if ret is None else f"{ret:.1f}", sps=f"{sps:,.0f}")
                 bar.update(self.global_step - bar.n)

@@ -22,8 +22,13 @@ def plot_runs(runs: list[Path], output: Path, metric: str = "episode_return") ->
         rows = [r for r in read_metrics(path) if r.get(metric) is not None]
         if not rows:
             raise UserError(f"{path} has no rows with {metric!r}")
-        ax.plot([r["step"] for r in rows], [r[metric] for r in rows], label=Path(run).name,
-                lw=1.2, alpha=0.9)
+        ax.plot(
+            [r["step"] for r in rows],
+            [r[metric] for r in rows],
+            label=Path(run).name,
+            lw=1.2,
+            alpha=0.9,
+        )
     ax.set_xlabel("environment steps")
     ax.set_ylabel(metric.replace("_", " "))
     ax.grid(alpha=0.3)

@@ -1,0 +1,49 @@
+"""``physiflow bench env``: env control steps per second against the bare physics rate."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from physiflow.envs.registry import make
+
+
+def _zero_action(env) -> np.ndarray:
+    space = env.spec.action_space
+    if space.kind == "discrete":
+        return np.zeros(env.num_envs, dtype=np.int64)
+    return np.zeros((env.num_envs, *space.shape), dtype=np.float32)
+
+
+def bench_env(name: str, num_envs: int, seconds: float = 3.0, seed: int = 0) -> dict:
+    """Steps with zero actions (auto-reset included) for ``seconds``; where the env has a MuJoCo
+    model, also times a bare single-thread ``mj_step`` loop on the same model and substeps."""
+    env = make(name, num_envs=num_envs, seed=seed)
+    env.reset()
+    action = _zero_action(env)
+    for _ in range(5):
+        env.step(action)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.step(action)
+        steps += num_envs
+    rate = steps / (time.perf_counter() - start)
+    result = {"env": name, "num_envs": num_envs, "control_steps_per_s": round(rate, 1)}
+    sim = getattr(env, "sim", None)
+    if sim is not None:
+        from physiflow.envs.g1.sim import raw_step_rate
+
+        robot = env.robot
+        raw = raw_step_rate(
+            robot.model, num_envs, sim.substeps, robot.default_joints, robot.default_qpos, seconds
+        )
+        result.update(
+            raw_control_steps_per_s=round(raw, 1),
+            ratio=round(rate / raw, 3),
+            substeps=sim.substeps,
+            physics_steps_per_s=round(rate * sim.substeps, 1),
+            threads=sim.nthread,
+        )
+    env.close()
+    return result

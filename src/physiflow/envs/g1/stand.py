@@ -1,0 +1,301 @@
+"""``g1-stand``: stay upright at nominal height while random pushes hit the torso.
+
+Layout in the manner of MuJoCo Playground's G1 tasks: a config with reward scales, noise and
+push settings; indices resolved once; ``reset``, ``step``, the observation builder returning
+``policy`` and ``privileged``; rewards as a dict of small named terms, each logged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from physiflow.envs.base import ActionSpace, EnvSpec, Obs
+from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
+from physiflow.envs.g1.robot import G1Model, PDGains
+from physiflow.envs.g1.sim import BatchedSim
+from physiflow.errors import UserError
+
+
+@dataclass(frozen=True)
+class PushConfig:
+    enabled: bool = True
+    interval_s: tuple[float, float] = (3.0, 6.0)
+    """Seconds between pushes, drawn uniformly."""
+    force_n: tuple[float, float] = (30.0, 100.0)
+    """Horizontal force on the torso, newtons, drawn uniformly (100 N for 0.2 s changes the
+    35 kg robot's momentum by 20 N s, about 0.6 m/s)."""
+    duration_s: float = 0.2
+
+
+@dataclass(frozen=True)
+class Randomization:
+    """Domain randomisation; each part can be switched off."""
+
+    enabled: bool = True
+    friction: tuple[float, float] = (0.5, 1.25)
+    mass_scale: tuple[float, float] = (0.9, 1.1)
+    motor_strength: tuple[float, float] = (0.9, 1.1)
+    """Scales the PD stiffness the policy's targets act through."""
+    obs_noise: float = 0.01
+    """Std of Gaussian noise on the policy observation (after scaling)."""
+    action_delay_steps: tuple[int, int] = (0, 1)
+    """Control steps by which an action is delayed, drawn per episode."""
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    upright: float = 1.0
+    height: float = 1.0
+    pose: float = -0.1
+    lin_vel: float = -0.5
+    ang_vel: float = -0.05
+    action_rate: float = -0.01
+    joint_vel: float = -1e-4
+    alive: float = 0.5
+    fall: float = -10.0
+
+
+@dataclass(frozen=True)
+class StandConfig:
+    sim_dt: float = 0.002
+    """Physics (and PD) step: 500 Hz for training; 0.001 is the text's 1 kHz."""
+    ctrl_dt: float = 0.02
+    """Policy step, 50 Hz."""
+    episode_s: float = 20.0
+    action_scale: float = 0.25
+    """Radians of PD target offset from the default pose per unit of action."""
+    nominal_height: float = 0.78
+    fall_height: float = 0.5
+    fall_tilt: float = 0.7
+    """Terminated when the body z-axis' cosine with vertical drops below this."""
+    init_noise: float = 0.05
+    rewards: RewardScales = field(default_factory=RewardScales)
+    push: PushConfig = field(default_factory=PushConfig)
+    randomization: Randomization = field(default_factory=Randomization)
+    actuated: str = "all"
+    """``all`` 29 joints; ``lower`` legs + waist (15, the rest held at the default pose)."""
+
+    def __post_init__(self) -> None:
+        ratio = self.ctrl_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6 or ratio < 1:
+            raise UserError(f"ctrl_dt {self.ctrl_dt} must be a multiple of sim_dt {self.sim_dt}")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.episode_s / self.ctrl_dt))
+
+
+class G1Stand:
+    """Batched ``g1-stand``; see the module docstring."""
+
+    name = "g1-stand"
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int = 0,
+        config: StandConfig | None = None,
+        nthread: int | None = None,
+    ):
+        self.cfg = cfg = config or StandConfig()
+        self.num_envs = n = num_envs
+        self.robot = G1Model.build(cfg.sim_dt, PDGains())
+        m = self.robot.model
+        self.sim = BatchedSim(
+            m, n, cfg.substeps, nthread=nthread, per_env_models=cfg.randomization.enabled
+        )
+        self.rng = np.random.default_rng(seed)
+        self.act_idx = (
+            np.arange(m.nu)
+            if cfg.actuated == "all"
+            else np.concatenate(
+                [self.robot.group_indices("legs"), self.robot.group_indices("waist")]
+            )
+        )
+        na = len(self.act_idx)
+        self._base_kp = m.actuator_gainprm[:, 0].copy()
+        self._base_friction = m.geom_friction[:, 0].copy()
+        self._base_mass = m.body_mass.copy()
+        self.spec = EnvSpec(
+            name=self.name,
+            obs_shapes={"policy": (self._policy_dim(na),), "privileged": (self._privileged_dim(),)},
+            action_space=ActionSpace(
+                "continuous", shape=(na,), low=(-np.inf,) * na, high=(np.inf,) * na
+            ),
+            max_episode_steps=cfg.max_steps,
+            control_dt=cfg.ctrl_dt,
+            has_success=True,
+        )
+        self.elapsed = np.zeros(n, dtype=np.int64)
+        self.last_action = np.zeros((n, na))
+        self.prev_action = np.zeros((n, na))
+        self.delay = np.zeros(n, dtype=np.int64)
+        self.push_timer = np.zeros(n)
+        self.push_left = np.zeros(n)
+        self.push_force = np.zeros((n, 3))
+        self.friction = np.ones(n)
+        self.mass_scale = np.ones(n)
+        self.strength = np.ones(n)
+        self.xfrc = np.zeros((n, m.nbody, 6))
+        self._reward_sums: dict[str, np.ndarray] = {}
+
+    # -- layout -------------------------------------------------------------------------------
+    @staticmethod
+    def _policy_dim(na: int) -> int:
+        return 3 + 3 + 29 + 29 + na  # gravity, gyro, joint pos, joint vel, last action
+
+    @staticmethod
+    def _privileged_dim() -> int:
+        return 3 + 1 + 2 + 3 + 3  # lin vel, height, foot contacts, push force, physics params
+
+    # -- reset --------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> Obs:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._reset(np.arange(self.num_envs))
+        return self._obs()
+
+    def _reset(self, idx: np.ndarray) -> None:
+        cfg, r = self.cfg, self.robot
+        k = len(idx)
+        qpos = np.tile(r.default_qpos, (k, 1))
+        qpos[:, 7:] += self.rng.uniform(-cfg.init_noise, cfg.init_noise, size=(k, r.model.nq - 7))
+        qvel = self.rng.normal(0.0, cfg.init_noise, size=(k, r.model.nv))
+        self.sim.set_state(idx, qpos, qvel)
+        self.elapsed[idx] = 0
+        self.last_action[idx] = 0.0
+        self.prev_action[idx] = 0.0
+        self.push_timer[idx] = self._draw_interval(k)
+        self.push_left[idx] = 0.0
+        self.push_force[idx] = 0.0
+        dr = cfg.randomization
+        if dr.enabled:
+            self.friction[idx] = self.rng.uniform(*dr.friction, size=k)
+            self.mass_scale[idx] = self.rng.uniform(*dr.mass_scale, size=k)
+            self.strength[idx] = self.rng.uniform(*dr.motor_strength, size=k)
+            for i, f, ms in zip(idx, self.friction[idx], self.mass_scale[idx], strict=True):
+                model = self.sim.models[i]
+                model.geom_friction[:, 0] = self._base_friction * f
+                model.body_mass[:] = self._base_mass * ms
+            lo, hi = dr.action_delay_steps
+            self.delay[idx] = self.rng.integers(lo, hi + 1, size=k)
+
+    def _draw_interval(self, k: int) -> np.ndarray:
+        return self.rng.uniform(*self.cfg.push.interval_s, size=k)
+
+    # -- step ---------------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict]:
+        cfg, r = self.cfg, self.robot
+        action = np.clip(np.asarray(action, dtype=np.float64), -10.0, 10.0)
+        # An action delayed by one control step acts with the previous action.
+        applied = np.where(self.delay[:, None] > 0, self.last_action, action)
+        targets = np.tile(r.default_joints, (self.num_envs, 1))
+        targets[:, self.act_idx] += cfg.action_scale * applied
+        targets = np.clip(targets, r.joint_low, r.joint_high)
+        # Motor strength scales stiffness; expressed through the target so one model serves all.
+        q = self.sim.qpos[:, r.qpos_adr]
+        targets = q + self.strength[:, None] * (targets - q)
+        self._apply_pushes()
+        self.sim.step(targets, self.xfrc)
+        self.prev_action, self.last_action = self.last_action, action
+        self.elapsed += 1
+
+        terms, fell = self._rewards()
+        reward = sum(terms.values())
+        terminated = fell
+        truncated = (self.elapsed >= cfg.max_steps) & ~terminated
+        done = terminated | truncated
+        info: dict[str, Any] = {"reward_terms": terms}
+        obs = self._obs()
+        if done.any():
+            info["final_obs"] = {g: x.copy() for g, x in obs.items()}
+            info["success"] = truncated.copy()
+            idx = np.flatnonzero(done)
+            self._reset(idx)
+            fresh = self._obs()
+            for g in obs:
+                obs[g][idx] = fresh[g][idx]
+        return obs, reward.astype(np.float32), terminated, truncated, info
+
+    def _apply_pushes(self) -> None:
+        cfg = self.cfg.push
+        self.xfrc[:] = 0.0
+        if not cfg.enabled:
+            return
+        dt = self.cfg.ctrl_dt
+        self.push_timer -= dt
+        start = self.push_timer <= 0.0
+        if start.any():
+            k = int(start.sum())
+            angle = self.rng.uniform(0.0, 2 * np.pi, size=k)
+            mag = self.rng.uniform(*cfg.force_n, size=k)
+            self.push_force[start] = np.stack(
+                [mag * np.cos(angle), mag * np.sin(angle), np.zeros(k)], axis=1
+            )
+            self.push_left[start] = cfg.duration_s
+            self.push_timer[start] = self._draw_interval(k)
+        active = self.push_left > 0.0
+        self.push_left[active] -= dt
+        self.push_force[~active] = 0.0
+        self.xfrc[:, self.robot.torso_body, :3] = self.push_force
+
+    # -- observation and reward ---------------------------------------------------------------
+    def _obs(self) -> Obs:
+        r, n = self.robot, self.num_envs
+        qpos, qvel = self.sim.qpos, self.sim.qvel
+        quat = qpos[:, 3:7]
+        gravity = gravity_in_body(quat)
+        gyro = qvel[:, 3:6]  # free-joint angular velocity is in the body frame
+        joint_pos = qpos[:, r.qpos_adr] - r.default_joints
+        joint_vel = qvel[:, r.qvel_adr] * 0.05
+        policy = np.concatenate([gravity, gyro * 0.25, joint_pos, joint_vel, self.last_action], 1)
+        noise = self.cfg.randomization.obs_noise if self.cfg.randomization.enabled else 0.0
+        if noise > 0:
+            policy = policy + self.rng.normal(0.0, noise, size=policy.shape)
+        lin_vel = rotate_inverse(quat, qvel[:, :3])
+        sd = self.sim.sensordata
+        contacts = np.stack(
+            [
+                sd[:, r.sensor_adr["left_foot_floor_found"]][:, 0],
+                sd[:, r.sensor_adr["right_foot_floor_found"]][:, 0],
+            ],
+            axis=1,
+        )
+        contacts = (contacts > 0).astype(np.float64)
+        params = np.stack([self.friction, self.mass_scale, self.strength], axis=1)
+        privileged = np.concatenate(
+            [lin_vel, qpos[:, 2:3], contacts, self.push_force / 100.0, params], 1
+        )
+        assert privileged.shape == (n, self._privileged_dim())
+        return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}
+
+    def _rewards(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        cfg, r, s = self.cfg, self.robot, self.cfg.rewards
+        qpos, qvel = self.sim.qpos, self.sim.qvel
+        quat = qpos[:, 3:7]
+        gravity = gravity_in_body(quat)
+        height = qpos[:, 2]
+        fell = (height < cfg.fall_height) | (-gravity[:, 2] < cfg.fall_tilt)
+        lin_vel = qvel[:, :3]
+        terms = {
+            "upright": s.upright * np.exp(-np.sum(gravity[:, :2] ** 2, 1) / 0.05),
+            "height": s.height * np.exp(-((height - cfg.nominal_height) ** 2) / 0.005),
+            "pose": s.pose * np.sum((qpos[:, r.qpos_adr] - r.default_joints) ** 2, 1),
+            "lin_vel": s.lin_vel * np.sum(lin_vel[:, :2] ** 2, 1),
+            "ang_vel": s.ang_vel * np.sum(qvel[:, 3:6] ** 2, 1),
+            "action_rate": s.action_rate * np.sum((self.last_action - self.prev_action) ** 2, 1),
+            "joint_vel": s.joint_vel * np.sum(qvel[:, r.qvel_adr] ** 2, 1),
+            "alive": s.alive * np.ones(self.num_envs),
+            "fall": s.fall * fell,
+        }
+        return terms, fell
+
+    def close(self) -> None:
+        self.sim.close()

@@ -1,0 +1,114 @@
+"""The G1 model, batched physics and the g1-stand task."""
+
+import numpy as np
+import pytest
+
+from physiflow.envs import make
+from physiflow.envs.bench import bench_env
+from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
+from physiflow.envs.g1.robot import JOINT_GROUPS, G1Model
+from physiflow.envs.g1.stand import G1Stand, PushConfig, Randomization, StandConfig
+from physiflow.errors import UserError
+
+CALM = StandConfig(
+    push=PushConfig(enabled=False), randomization=Randomization(enabled=False), init_noise=0.0
+)
+
+
+def test_quaternion_helpers_by_hand():
+    identity = np.array([[1.0, 0, 0, 0]])
+    np.testing.assert_allclose(gravity_in_body(identity), [[0, 0, -1]])
+    # Pitched forward by 90 degrees about y: world -z appears along body -x... check with v = x.
+    half = np.sqrt(0.5)
+    pitch = np.array([[half, 0, half, 0]])
+    np.testing.assert_allclose(
+        rotate_inverse(pitch, np.array([[1.0, 0, 0]])), [[0, 0, 1]], atol=1e-12
+    )
+    np.testing.assert_allclose(gravity_in_body(pitch), [[1, 0, 0]], atol=1e-12)
+
+
+def test_robot_model_and_joint_groups():
+    g = G1Model.build(0.002)
+    assert g.model.nu == 29 and g.model.opt.timestep == 0.002
+    assert sum(len(v) for v in JOINT_GROUPS.values()) == 29
+    assert len(g.group_indices("legs")) + len(g.group_indices("waist")) == 15
+    kp = g.model.actuator_gainprm[:, 0]
+    assert kp[g.joint_names.index("left_knee_joint")] == 150.0
+    assert (g.joint_low < g.default_joints).all() and (g.default_joints < g.joint_high).all()
+
+
+def test_one_khz_physics_is_selectable():
+    env = G1Stand(num_envs=1, config=StandConfig(sim_dt=0.001))
+    assert env.sim.substeps == 20 and env.robot.model.opt.timestep == 0.001
+    with pytest.raises(UserError, match="multiple of sim_dt"):
+        StandConfig(sim_dt=0.003)
+
+
+def test_observation_groups_and_reward_terms():
+    env = G1Stand(num_envs=3, seed=0)
+    obs = env.reset()
+    assert obs["policy"].shape == (3, 93) and obs["privileged"].shape == (3, 12)
+    _, reward, _, _, info = env.step(np.zeros((3, 29)))
+    terms = info["reward_terms"]
+    assert {"upright", "height", "pose", "alive", "fall"} <= set(terms)
+    np.testing.assert_allclose(sum(terms.values()), reward, rtol=1e-5)
+
+
+def test_pd_only_falls_and_terminates_without_success():
+    env = G1Stand(num_envs=2, seed=0, config=CALM)
+    env.reset()
+    for _ in range(300):
+        obs, _, term, trunc, info = env.step(np.zeros((2, 29)))
+        if term.any():
+            break
+    assert term.all() and not trunc.any()  # the home pose is not passively stable
+    assert not info["success"].any()
+    assert "final_obs" in info
+
+
+def test_time_limit_truncates_with_success():
+    cfg = StandConfig(
+        episode_s=0.2, push=PushConfig(enabled=False), randomization=Randomization(enabled=False)
+    )
+    env = G1Stand(num_envs=2, seed=0, config=cfg)
+    env.reset()
+    for _ in range(cfg.max_steps):
+        _, _, term, trunc, info = env.step(np.zeros((2, 29)))
+    assert trunc.all() and not term.any() and info["success"].all()
+    assert (env.elapsed == 0).all()
+
+
+def test_pushes_hit_the_torso():
+    cfg = StandConfig(push=PushConfig(interval_s=(0.02, 0.02), force_n=(80.0, 80.0)))
+    env = G1Stand(num_envs=2, seed=0, config=cfg)
+    env.reset()
+    env.step(np.zeros((2, 29)))
+    force = env.xfrc[:, env.robot.torso_body, :3]
+    np.testing.assert_allclose(np.linalg.norm(force, axis=1), 80.0)
+    assert np.abs(env.xfrc).sum() == pytest.approx(np.abs(force).sum())
+
+
+def test_randomisation_gives_each_env_its_own_physics():
+    env = G1Stand(num_envs=3, seed=0)
+    env.reset()
+    masses = [m.body_mass[1] for m in env.sim.models]
+    assert len(set(masses)) == 3
+    calm = G1Stand(num_envs=2, seed=0, config=CALM)
+    assert calm.sim.models[0] is calm.sim.models[1]
+
+
+def test_same_seed_same_trajectory():
+    a, b = make("g1-stand", num_envs=2, seed=5), make("g1-stand", num_envs=2, seed=5)
+    a.reset(), b.reset()
+    action = np.full((2, 29), 0.1)
+    for _ in range(20):
+        oa, ob = a.step(action)[0], b.step(action)[0]
+    np.testing.assert_array_equal(oa["policy"], ob["policy"])
+
+
+def test_bench_env_reports_both_rates():
+    result = bench_env("g1-stand", num_envs=4, seconds=0.2)
+    assert result["control_steps_per_s"] > 0 and result["raw_control_steps_per_s"] > 0
+    assert result["ratio"] == pytest.approx(
+        result["control_steps_per_s"] / result["raw_control_steps_per_s"], rel=1e-2
+    )

@@ -12,7 +12,7 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -34,9 +34,12 @@ Run `physiflow <command> --help` for the options of each."""
 class EvalArgs:
     """Evaluate a trained policy; prints one JSON object on stdout."""
 
-    path: tyro.conf.Positional[Path]
+    path: tyro.conf.Positional[Path | None] = None
     """A run directory (its latest checkpoint) or a checkpoint directory."""
     episodes: int = 20
+    baseline: Literal["pd"] | None = None
+    """Evaluate a baseline instead of a policy: ``pd`` sends action 0, so the PD loop holds
+    the default pose (needs --env)."""
     env: str | None = None
     """Env to evaluate on; defaults to the env the policy was trained on."""
     seed: int = 10_000
@@ -130,6 +133,21 @@ def _eval(argv: list[str]) -> int:
     from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
 
     args = tyro.cli(EvalArgs, args=argv, prog="physiflow eval")
+    if args.baseline is not None:
+        from physiflow.envs import make
+        from physiflow.rl.evaluate import evaluate, zero_action
+
+        if args.env is None or args.path is not None:
+            raise UserError("--baseline needs --env NAME and no policy directory")
+        probe = make(args.env, num_envs=1)
+        spec = probe.spec
+        probe.close()
+        result = evaluate(zero_action(spec), args.env, args.episodes, seed=args.seed)
+        result["baseline"] = args.baseline
+        print(json.dumps(result))
+        return 0
+    if args.path is None:
+        raise UserError("eval needs a run or checkpoint directory (or --baseline pd --env NAME)")
     model, c = load_policy(args.path, device=args.device)
     env = args.env or c.meta.get("env") or c.config.get("env")
     result = evaluate_policy(

@@ -38,7 +38,8 @@ def test_robot_model_and_joint_groups():
 
 
 def test_one_khz_physics_is_selectable():
-    env = G1Stand(num_envs=1, config=StandConfig(sim_dt=0.001))
+    env = G1Stand(num_envs=1, config=StandConfig(sim_dt=0.001, actuated="all"))
+    assert env.spec.action_space.shape == (29,)
     assert env.sim.substeps == 20 and env.robot.model.opt.timestep == 0.001
     with pytest.raises(UserError, match="multiple of sim_dt"):
         StandConfig(sim_dt=0.003)
@@ -47,8 +48,9 @@ def test_one_khz_physics_is_selectable():
 def test_observation_groups_and_reward_terms():
     env = G1Stand(num_envs=3, seed=0)
     obs = env.reset()
-    assert obs["policy"].shape == (3, 93) and obs["privileged"].shape == (3, 12)
-    _, reward, _, _, info = env.step(np.zeros((3, 29)))
+    assert env.spec.action_space.shape == (15,)  # legs + waist
+    assert obs["policy"].shape == (3, 3 + 3 + 29 + 29 + 15) and obs["privileged"].shape == (3, 12)
+    _, reward, _, _, info = env.step(np.zeros((3, 15)))
     terms = info["reward_terms"]
     assert {"upright", "height", "pose", "alive", "fall"} <= set(terms)
     np.testing.assert_allclose(sum(terms.values()), reward, rtol=1e-5)
@@ -58,7 +60,7 @@ def test_pd_only_falls_and_terminates_without_success():
     env = G1Stand(num_envs=2, seed=0, config=CALM)
     env.reset()
     for _ in range(300):
-        obs, _, term, trunc, info = env.step(np.zeros((2, 29)))
+        obs, _, term, trunc, info = env.step(np.zeros((2, 15)))
         if term.any():
             break
     assert term.all() and not trunc.any()  # the home pose is not passively stable
@@ -73,7 +75,7 @@ def test_time_limit_truncates_with_success():
     env = G1Stand(num_envs=2, seed=0, config=cfg)
     env.reset()
     for _ in range(cfg.max_steps):
-        _, _, term, trunc, info = env.step(np.zeros((2, 29)))
+        _, _, term, trunc, info = env.step(np.zeros((2, 15)))
     assert trunc.all() and not term.any() and info["success"].all()
     assert (env.elapsed == 0).all()
 
@@ -82,7 +84,7 @@ def test_pushes_hit_the_torso():
     cfg = StandConfig(push=PushConfig(interval_s=(0.02, 0.02), force_n=(80.0, 80.0)))
     env = G1Stand(num_envs=2, seed=0, config=cfg)
     env.reset()
-    env.step(np.zeros((2, 29)))
+    env.step(np.zeros((2, 15)))
     force = env.xfrc[:, env.robot.torso_body, :3]
     np.testing.assert_allclose(np.linalg.norm(force, axis=1), 80.0)
     assert np.abs(env.xfrc).sum() == pytest.approx(np.abs(force).sum())
@@ -100,7 +102,7 @@ def test_randomisation_gives_each_env_its_own_physics():
 def test_same_seed_same_trajectory():
     a, b = make("g1-stand", num_envs=2, seed=5), make("g1-stand", num_envs=2, seed=5)
     a.reset(), b.reset()
-    action = np.full((2, 29), 0.1)
+    action = np.full((2, 15), 0.1)
     for _ in range(20):
         oa, ob = a.step(action)[0], b.step(action)[0]
     np.testing.assert_array_equal(oa["policy"], ob["policy"])

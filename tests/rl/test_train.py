@@ -194,3 +194,36 @@ def test_seed_preset_is_the_texts_algorithm():
     )
     assert (p.layout, p.hidden_sizes, p.advantage, p.rollout) == ("shared", (128,), "mc", "episode")
     assert p.minibatch_size is None and p.num_steps == 300
+
+
+def test_two_ranks_with_torchrun_keep_identical_weights(tmp):
+    out = tmp / "ddp"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29517",
+            "-m",
+            "physiflow",
+            "train",
+            "ppo",
+            "--preset",
+            "debug",
+            "--normalize-obs",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert sorted(s["rank"] for s in summaries) == [0, 1]
+    assert summaries[0]["param_checksum"] == summaries[1]["param_checksum"]
+    assert summaries[0]["final_step"] == 2048  # steps of both ranks together
+    assert ckpt.latest_checkpoint(out / "checkpoints").name == "2048"

@@ -51,14 +51,42 @@ def evaluate_policy(
     deterministic: bool = True,
     max_parallel: int = 128,
 ) -> dict:
-    """Run ``episodes`` full episodes (batched) and report the return statistics.
+    """Run ``episodes`` full episodes of a trained policy (batched); see ``evaluate``."""
+    device = next(model.parameters()).device
 
-    Each env in the batch contributes its first complete episode, so the result does not
-    favour short episodes.
-    """
+    def act(obs: dict[str, np.ndarray]) -> np.ndarray:
+        obs_t = {g: torch.from_numpy(x).to(device) for g, x in obs.items()}
+        if deterministic:
+            return model.policy(obs_t).cpu().numpy()
+        return model.act(model.normalize(obs_t))[0].cpu().numpy()
+
+    def check(env_spec) -> None:
+        _check_spec(model.spec, env_spec, env_name)
+
+    return evaluate(act, env_name, episodes, seed, max_parallel, check)
+
+
+def zero_action(env_spec):
+    """The PD-only baseline: action 0 everywhere, i.e. hold the default pose (or push left)."""
+    space = env_spec.action_space
+
+    def act(obs: dict[str, np.ndarray]) -> np.ndarray:
+        n = next(iter(obs.values())).shape[0]
+        if space.kind == "discrete":
+            return np.zeros(n, dtype=np.int64)
+        return np.zeros((n, *space.shape), dtype=np.float32)
+
+    return act
+
+
+def evaluate(
+    act, env_name: str, episodes: int, seed: int = 10_000, max_parallel: int = 128, check=None
+) -> dict:
+    """Mean and std of the return over ``episodes`` complete episodes, and ``success_rate``
+    where the env defines success. Each env in a batch contributes its first episode only,
+    so the result does not favour short episodes."""
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
-    device = next(model.parameters()).device
     returns: list[float] = []
     lengths: list[int] = []
     successes: list[float] = []
@@ -66,18 +94,14 @@ def evaluate_policy(
     while len(returns) < episodes:
         n = min(episodes - len(returns), max_parallel)
         env = make(env_name, num_envs=n, seed=batch_seed)
-        _check_spec(model.spec, env.spec, env_name)
+        if check is not None:
+            check(env.spec)
         obs = env.reset()
         ep_ret = np.zeros(n)
         ep_len = np.zeros(n, dtype=np.int64)
         finished = np.zeros(n, dtype=bool)
         while not finished.all():
-            obs_t = {g: torch.from_numpy(obs[g]).to(device) for g in obs}
-            if deterministic:
-                action = model.policy(obs_t)
-            else:
-                action, _, _ = model.act(model.normalize(obs_t))
-            obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
+            obs, reward, terminated, truncated, info = env.step(act(obs))
             live = ~finished
             ep_ret[live] += reward[live]
             ep_len[live] += 1

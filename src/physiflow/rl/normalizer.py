@@ -25,6 +25,7 @@ class RunningNorm(nn.Module):
         self._sum: Tensor | None = None
         self._sumsq: Tensor | None = None
         self._n = 0
+        self.world = 1  # with several ranks, commit() pools every rank's batch
 
     def forward(self, x: Tensor) -> Tensor:
         if self.count == 0:
@@ -42,6 +43,8 @@ class RunningNorm(nn.Module):
 
     @torch.no_grad()
     def commit(self) -> None:
+        if self.world > 1:
+            self._all_reduce()
         if self._n == 0:
             return
         n = float(self._n)
@@ -56,6 +59,23 @@ class RunningNorm(nn.Module):
         self.count.fill_(total)
         self._sum = self._sumsq = None
         self._n = 0
+
+    def _all_reduce(self) -> None:
+        import torch.distributed as dist
+
+        zeros = torch.zeros_like(self.mean)
+        packed = torch.cat(
+            [
+                (self._sum if self._sum is not None else zeros).reshape(-1),
+                (self._sumsq if self._sumsq is not None else zeros).reshape(-1),
+                torch.tensor([float(self._n)], dtype=torch.float64, device=self.mean.device),
+            ]
+        )
+        dist.all_reduce(packed)
+        k = self.mean.numel()
+        self._sum = packed[:k].reshape(self.mean.shape)
+        self._sumsq = packed[k : 2 * k].reshape(self.mean.shape)
+        self._n = int(packed[-1].item())
 
 
 class RewardScaler:

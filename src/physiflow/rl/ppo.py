@@ -33,7 +33,7 @@ class PPO:
         self.lr = cfg.lr
         self.clip_eps = cfg.clip_eps
         self.updates_done = 0
-        self._ddp_world = 1
+        self.world = 1  # ranks whose gradients are averaged (torchrun)
 
     # -- sampling -----------------------------------------------------------------------------
     @torch.no_grad()
@@ -111,8 +111,14 @@ class PPO:
                     epoch_kl = epoch_kl + kl
                     epoch_n += 1
             epochs_run += 1
-            # One sync per epoch, not per minibatch.
-            mean_kl = float(epoch_kl) / max(epoch_n, 1)
+            # One sync per epoch, not per minibatch; all ranks take the same decision.
+            epoch_kl = epoch_kl / max(epoch_n, 1)
+            if self.world > 1:
+                import torch.distributed as dist
+
+                dist.all_reduce(epoch_kl)
+                epoch_kl = epoch_kl / self.world
+            mean_kl = float(epoch_kl)
             if cfg.lr_schedule == "kl":
                 self._adapt_lr(mean_kl)
             if cfg.target_kl is not None and mean_kl > cfg.target_kl:
@@ -139,14 +145,14 @@ class PPO:
         self.optimizer.lr = self.lr
 
     def _all_reduce_grads(self) -> None:
-        if self._ddp_world == 1:
+        if self.world == 1:
             return
         import torch.distributed as dist
 
         grads = self.optimizer.grads()
         flat = torch.cat([g.reshape(-1) for g in grads])
         dist.all_reduce(flat)
-        flat /= self._ddp_world
+        flat /= self.world
         offset = 0
         for g in grads:
             g.copy_(flat[offset : offset + g.numel()].view_as(g))

@@ -31,9 +31,11 @@ from physiflow.utils.logging import MetricsLogger, truncate_metrics
 from physiflow.utils.seeding import seed_everything
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str, rank: int = 0) -> torch.device:
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if not torch.cuda.is_available():
+            return torch.device("cpu")
+        return torch.device("cuda", rank % torch.cuda.device_count())
     try:
         device = torch.device(name)
     except RuntimeError:
@@ -65,9 +67,9 @@ class PPORunner:
         self.cfg, self.out = cfg, Path(out)
         p = cfg.ppo
         torch.set_num_threads(cfg.torch_threads)
-        self.device = resolve_device(cfg.device)
+        self.rank, self.world = init_distributed(cfg.device)
+        self.device = resolve_device(cfg.device, self.rank)
         self.generator = seed_everything(cfg.seed)
-        self.rank, self.world = _distributed_rank_world()
 
         self.env = make(cfg.env, num_envs=p.num_envs, seed=cfg.seed + 1000 * self.rank)
         spec = self.env.spec
@@ -78,6 +80,10 @@ class PPORunner:
                 f"{sorted(spec.obs_shapes)}"
             )
         self.model = build_model(cfg, spec).to(self.device)
+        if self.world > 1:
+            # Same weights everywhere; then each rank samples its own actions.
+            _broadcast_parameters(self.model)
+            torch.manual_seed(cfg.seed + 7919 * self.rank)
         groups = sorted(set(self.model.spec.actor_obs) | set(self.model.spec.critic_obs))
         self.groups = groups
         action_shape = () if spec.action_space.kind == "discrete" else spec.action_space.shape
@@ -92,7 +98,9 @@ class PPORunner:
         self.steps_per_iter = p.batch_size * self.world
         self.num_iterations = max(1, math.ceil(cfg.total_steps / self.steps_per_iter))
         self.algo = PPO(self.model, p, self.storage, self.num_iterations, self.generator)
-        self.algo._ddp_world = self.world
+        self.algo.world = self.world
+        for norm in self.model.obs_norm.values():
+            norm.world = self.world
         self.reward_scaler = RewardScaler(p.num_envs, p.gamma) if p.scale_rewards else None
 
         self.global_step = 0
@@ -254,6 +262,10 @@ class PPORunner:
             "episode_return": _mean(self.recent_returns),
             "episodes": self.episodes,
         }
+        if self.world > 1:
+            summary.update(
+                rank=self.rank, world=self.world, param_checksum=parameter_checksum(self.model)
+            )
         if self.is_main:
             (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
@@ -360,9 +372,30 @@ def _progress(cfg: TrainConfig, initial: int, enabled: bool):
     )
 
 
-def _distributed_rank_world() -> tuple[int, int]:
+def init_distributed(device: str) -> tuple[int, int]:
+    """(rank, world size). Under ``torchrun`` (WORLD_SIZE > 1) this joins the process group:
+    NCCL when the ranks have GPUs, gloo on CPU."""
+    import os
+
     import torch.distributed as dist
 
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        use_cuda = torch.cuda.is_available() and device != "cpu"
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
+
+
+def _broadcast_parameters(model: torch.nn.Module) -> None:
+    import torch.distributed as dist
+
+    for tensor in [*model.parameters(), *model.buffers()]:
+        dist.broadcast(tensor.data, src=0)
+
+
+def parameter_checksum(model: torch.nn.Module) -> float:
+    """A number that differs when any weight differs (for checking that ranks agree)."""
+    with torch.no_grad():
+        return float(sum((p.double() * (i + 1)).sum() for i, p in enumerate(model.parameters())))

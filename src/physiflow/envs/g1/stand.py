@@ -75,8 +75,10 @@ class StandConfig:
     rewards: RewardScales = field(default_factory=RewardScales)
     push: PushConfig = field(default_factory=PushConfig)
     randomization: Randomization = field(default_factory=Randomization)
-    actuated: str = "all"
-    """``all`` 29 joints; ``lower`` legs + waist (15, the rest held at the default pose)."""
+    actuated: str = "lower"
+    """``lower``: the policy moves legs + waist (15 DoF) and the arms hold the default pose;
+    ``all``: all 29 joints. Standing needs no arms, and half the action dimensions is half
+    the exploration."""
 
     def __post_init__(self) -> None:
         ratio = self.ctrl_dt / self.sim_dt

@@ -24,6 +24,7 @@ commands:
   train ppo   train PPO on an env (CartPole-v1, any Gymnasium id, physiflow envs)
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
+  export onnx DIR -o FILE.onnx   the actor and its normaliser as ONNX
   bench env   env control steps/s against the bare physics rate
   demo        train PPO on CartPole-v1, evaluate it and plot its learning curve
 
@@ -58,6 +59,15 @@ class PlotArgs:
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("curve.png")
     """PNG file to write."""
     metric: str = "episode_return"
+
+
+@dataclass(frozen=True)
+class ExportArgs:
+    """Write the actor (with its observation normaliser) as an ONNX graph: obs -> action."""
+
+    path: tyro.conf.Positional[Path]
+    """A run directory or a checkpoint directory."""
+    output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("policy.onnx")
 
 
 @dataclass(frozen=True)
@@ -197,6 +207,21 @@ def _demo(argv: list[str]) -> int:
     return 0
 
 
+def _export(argv: list[str]) -> int:
+    formats = {"onnx": None}
+    if not argv or argv[0] not in formats:
+        got = argv[0] if argv else "nothing"
+        raise UserError(f"`physiflow export` needs a format, one of {sorted(formats)}; got {got}")
+    from physiflow.rl.evaluate import load_policy
+    from physiflow.rl.export import export_onnx
+
+    args = tyro.cli(ExportArgs, args=argv[1:], prog="physiflow export onnx")
+    model, c = load_policy(args.path)
+    export_onnx(model, args.output)
+    print(json.dumps({"onnx": str(args.output), "checkpoint": str(c.path)}))
+    return 0
+
+
 def _bench(argv: list[str]) -> int:
     benches = {"env": _bench_env}
     if not argv or argv[0] not in benches:
@@ -215,7 +240,7 @@ def _bench_env(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"eval": _eval, "plot": _plot, "demo": _demo, "bench": _bench}
+COMMANDS = {"eval": _eval, "plot": _plot, "demo": _demo, "bench": _bench, "export": _export}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -227,3 +227,23 @@ def test_two_ranks_with_torchrun_keep_identical_weights(tmp):
     assert summaries[0]["param_checksum"] == summaries[1]["param_checksum"]
     assert summaries[0]["final_step"] == 2048  # steps of both ranks together
     assert ckpt.latest_checkpoint(out / "checkpoints").name == "2048"
+
+
+@pytest.mark.parametrize("env", ["Pendulum-v1", "CartPole-v1"])
+def test_onnx_export_matches_torch(tmp, env, capsys):
+    import numpy as np
+    import onnxruntime as ort
+
+    from physiflow.rl.evaluate import load_policy
+
+    assert _train(tmp / "run", "--env", env, "--normalize-obs", "--total-steps", "512") == 0
+    onnx_path = tmp / "policy.onnx"
+    assert main(["export", "onnx", str(tmp / "run"), "-o", str(onnx_path)]) == 0
+    model, _ = load_policy(tmp / "run")
+    obs = (
+        np.random.default_rng(0).normal(size=(7, model.spec.in_dim(("policy",)))).astype(np.float32)
+    )
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, {"obs": obs})
+    expected = model.policy({"policy": torch.from_numpy(obs)}).detach().numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)

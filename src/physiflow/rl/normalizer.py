@@ -28,10 +28,10 @@ class RunningNorm(nn.Module):
         self.world = 1  # with several ranks, commit() pools every rank's batch
 
     def forward(self, x: Tensor) -> Tensor:
-        if self.count == 0:
-            return x
         std = torch.sqrt(self.var + self.eps).to(x.dtype)
-        return torch.clamp((x - self.mean.to(x.dtype)) / std, -self.clip, self.clip)
+        normalized = torch.clamp((x - self.mean.to(x.dtype)) / std, -self.clip, self.clip)
+        # Identity until the first statistics arrive; branch-free so it exports to ONNX.
+        return torch.where(self.count > 0, normalized, x)
 
     @torch.no_grad()
     def observe(self, x: Tensor) -> None:

@@ -1,0 +1,46 @@
+"""Export a trained actor, observation normaliser included, to ONNX for deployment."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from physiflow.errors import UserError
+from physiflow.rl.models import ActorCritic
+
+
+class DeployedPolicy(nn.Module):
+    """Raw ``policy`` observation in, deterministic action out: the exact function that
+    ``physiflow eval`` runs (``ActorCritic.policy``), with nothing of the critic."""
+
+    def __init__(self, model: ActorCritic):
+        super().__init__()
+        if model.spec.actor_obs != ("policy",):
+            raise UserError(
+                f"export supports actors that read only 'policy', not {model.spec.actor_obs}"
+            )
+        self.model = model
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.model.policy({"policy": obs})
+
+
+def export_onnx(model: ActorCritic, path: Path, opset: int = 17) -> Path:
+    policy = DeployedPolicy(model.cpu().eval())
+    dim = model.spec.in_dim(("policy",))
+    example = torch.zeros(1, dim)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        policy,
+        (example,),
+        str(path),
+        input_names=["obs"],
+        output_names=["action"],
+        dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}},
+        opset_version=opset,
+        dynamo=False,
+    )
+    return path

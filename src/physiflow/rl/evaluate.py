@@ -148,14 +148,17 @@ def record_video(model: ActorCritic, env_name: str, path: Path, seed: int = 10_0
         raise UserError(f"env {env_name} cannot render; --video needs an env with render()")
     device = next(model.parameters()).device
     obs = env.reset()
+    control_fps = 1.0 / env.spec.control_dt if env.spec.control_dt > 0 else 50.0
+    skip = max(1, round(control_fps / 25.0))  # software rendering is slow: at most ~25 fps
     frames = [env.render()]
-    fps = int(round(1.0 / env.spec.control_dt)) if env.spec.control_dt > 0 else 50
-    for _ in range(env.spec.max_episode_steps):
+    for t in range(env.spec.max_episode_steps):
         action = model.policy({g: torch.from_numpy(x).to(device) for g, x in obs.items()})
         obs, _, terminated, truncated, _ = env.step(action.cpu().numpy())
         if terminated[0] or truncated[0]:
             break
-        frames.append(env.render())
+        if (t + 1) % skip == 0:
+            frames.append(env.render())
+    fps = control_fps / skip
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     imageio.mimwrite(str(path), frames, fps=fps, macro_block_size=1)
     env.close()

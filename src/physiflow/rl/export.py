@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import torch
@@ -33,6 +34,15 @@ def export_onnx(model: ActorCritic, path: Path, opset: int = 17) -> Path:
     example = torch.zeros(1, dim)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        # The TorchScript exporter is deprecated in favour of one that needs onnxscript; for a
+        # plain MLP the two give the same graph.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        _export(policy, example, path, opset)
+    return path
+
+
+def _export(policy: nn.Module, example: Tensor, path: Path, opset: int) -> None:
     torch.onnx.export(
         policy,
         (example,),
@@ -43,4 +53,3 @@ def export_onnx(model: ActorCritic, path: Path, opset: int = 17) -> Path:
         opset_version=opset,
         dynamo=False,
     )
-    return path

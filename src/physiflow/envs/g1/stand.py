@@ -299,5 +299,30 @@ class G1Stand:
         }
         return terms, fell
 
+    def render(self, index: int = 0, width: int = 320, height: int = 240) -> np.ndarray:
+        """An RGB frame of env ``index`` from a camera that follows the pelvis (offscreen; set
+        MUJOCO_GL=egl on a machine without a display)."""
+        import mujoco
+
+        if getattr(self, "_renderer", None) is None:
+            self._render_data = mujoco.MjData(self.robot.model)
+            self._renderer = mujoco.Renderer(self.robot.model, height, width)
+            self._camera = mujoco.MjvCamera()
+            self._camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+            self._camera.trackbodyid = self.robot.pelvis_body
+            self._camera.distance, self._camera.elevation, self._camera.azimuth = 2.5, -15, 135
+        d = self._render_data
+        d.qpos[:] = self.sim.qpos[index]
+        d.qvel[:] = self.sim.qvel[index]
+        mujoco.mj_forward(self.robot.model, d)
+        self._renderer.update_scene(d, self._camera)
+        # Shadows and reflections cost most of a software-rendered frame.
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        return self._renderer.render()
+
     def close(self) -> None:
         self.sim.close()
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -114,3 +114,28 @@ def test_bench_env_reports_both_rates():
     assert result["ratio"] == pytest.approx(
         result["control_steps_per_s"] / result["raw_control_steps_per_s"], rel=1e-2
     )
+
+
+def test_balance_arms_follow_references_the_policy_can_see():
+    from physiflow.envs.g1.balance import G1Balance
+
+    env = G1Balance(num_envs=4, seed=1)
+    obs = env.reset()
+    assert env.spec.action_space.shape == (15,)
+    assert obs["policy"].shape == (4, 3 + 3 + 29 + 29 + 15 + 28)
+    np.testing.assert_allclose(env.arm_reference(np.zeros(4)), np.tile(env.arm_default, (4, 1)))
+    later = env.arm_reference(np.full(4, 3.0))
+    assert (np.abs(later - env.arm_default).max(1) > 0.05).all()  # the arms really move
+    assert (later >= env.arm_low).all() and (later <= env.arm_high).all()
+    for _ in range(25):
+        _, _, _, _, info = env.step(np.zeros((4, 15)))
+    err = info["metrics"]["arm_tracking_error_rad"]
+    assert err.shape == (4,) and (err < 0.2).all()
+
+
+def test_eval_reports_task_metrics():
+    from physiflow.rl.evaluate import evaluate, zero_action
+
+    env = make("g1-balance", num_envs=1)
+    result = evaluate(zero_action(env.spec), "g1-balance", episodes=2)
+    assert {"success_rate", "arm_tracking_error_rad", "mean_return"} <= set(result)

@@ -53,7 +53,13 @@ def _register_builtin() -> None:
 
         return G1Stand(num_envs=num_envs, seed=seed, **kwargs)
 
+    def g1_balance(num_envs: int = 1, seed: int = 0, **kwargs):
+        from physiflow.envs.g1.balance import G1Balance
+
+        return G1Balance(num_envs=num_envs, seed=seed, **kwargs)
+
     register("g1-stand", g1_stand)
+    register("g1-balance", g1_balance)
 
 
 _register_builtin()

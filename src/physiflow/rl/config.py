@@ -268,7 +268,18 @@ def _g1_stand() -> TrainConfig:
     )
 
 
-PRESETS = {"default": _default, "seed": _seed, "debug": _debug, "g1-stand": _g1_stand}
+def _g1_balance() -> TrainConfig:
+    # The same controller recipe; the arms' reference motions are part of its observation.
+    return dataclasses.replace(_g1_stand(), env="g1-balance")
+
+
+PRESETS = {
+    "default": _default,
+    "seed": _seed,
+    "debug": _debug,
+    "g1-stand": _g1_stand,
+    "g1-balance": _g1_balance,
+}
 
 
 def preset(name: str, env: str | None = None) -> TrainConfig:

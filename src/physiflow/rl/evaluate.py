@@ -90,6 +90,8 @@ def evaluate(
     returns: list[float] = []
     lengths: list[int] = []
     successes: list[float] = []
+    metric_sums: dict[str, float] = {}
+    metric_count = 0
     batch_seed = seed
     while len(returns) < episodes:
         n = min(episodes - len(returns), max_parallel)
@@ -103,6 +105,9 @@ def evaluate(
         while not finished.all():
             obs, reward, terminated, truncated, info = env.step(act(obs))
             live = ~finished
+            for key, value in info.get("metrics", {}).items():
+                metric_sums[key] = metric_sums.get(key, 0.0) + float(np.asarray(value)[live].sum())
+            metric_count += int(live.sum())
             ep_ret[live] += reward[live]
             ep_len[live] += 1
             done = (terminated | truncated) & live
@@ -121,6 +126,8 @@ def evaluate(
     }
     if env.spec.has_success:
         result["success_rate"] = float(np.mean(successes)) if successes else 0.0
+    for key, total in metric_sums.items():  # per-step task metrics, averaged over all steps
+        result[key] = total / max(metric_count, 1)
     return result
 
 

@@ -149,9 +149,26 @@ class G1Stand:
         self._reward_sums: dict[str, np.ndarray] = {}
 
     # -- layout -------------------------------------------------------------------------------
-    @staticmethod
-    def _policy_dim(na: int) -> int:
-        return 3 + 3 + 29 + 29 + na  # gravity, gyro, joint pos, joint vel, last action
+    def _policy_dim(self, na: int) -> int:
+        # gravity, gyro, joint pos, joint vel, last action, and whatever a task adds
+        return 3 + 3 + 29 + 29 + na + self._task_obs_dim()
+
+    # -- hooks for tasks built on this one ----------------------------------------------------
+    def _task_obs_dim(self) -> int:
+        return 0
+
+    def _task_obs(self) -> np.ndarray:
+        return np.zeros((self.num_envs, 0))
+
+    def _passive_targets(self) -> np.ndarray:
+        """PD targets of the joints the policy does not move: the default pose here."""
+        return np.tile(self.robot.default_joints, (self.num_envs, 1))
+
+    def _task_reset(self, idx: np.ndarray) -> None:
+        pass
+
+    def _task_metrics(self) -> dict[str, np.ndarray]:
+        return {}
 
     @staticmethod
     def _privileged_dim() -> int:
@@ -177,6 +194,7 @@ class G1Stand:
         self.push_timer[idx] = self._draw_interval(k)
         self.push_left[idx] = 0.0
         self.push_force[idx] = 0.0
+        self._task_reset(idx)
         dr = cfg.randomization
         if dr.enabled:
             self.friction[idx] = self.rng.uniform(*dr.friction, size=k)
@@ -198,7 +216,7 @@ class G1Stand:
         action = np.clip(np.asarray(action, dtype=np.float64), -10.0, 10.0)
         # An action delayed by one control step acts with the previous action.
         applied = np.where(self.delay[:, None] > 0, self.last_action, action)
-        targets = np.tile(r.default_joints, (self.num_envs, 1))
+        targets = self._passive_targets()
         targets[:, self.act_idx] += cfg.action_scale * applied
         targets = np.clip(targets, r.joint_low, r.joint_high)
         # Motor strength scales stiffness; expressed through the target so one model serves all.
@@ -214,7 +232,7 @@ class G1Stand:
         terminated = fell
         truncated = (self.elapsed >= cfg.max_steps) & ~terminated
         done = terminated | truncated
-        info: dict[str, Any] = {"reward_terms": terms}
+        info: dict[str, Any] = {"reward_terms": terms, "metrics": self._task_metrics()}
         obs = self._obs()
         if done.any():
             info["final_obs"] = {g: x.copy() for g, x in obs.items()}
@@ -257,7 +275,9 @@ class G1Stand:
         gyro = qvel[:, 3:6]  # free-joint angular velocity is in the body frame
         joint_pos = qpos[:, r.qpos_adr] - r.default_joints
         joint_vel = qvel[:, r.qvel_adr] * 0.05
-        policy = np.concatenate([gravity, gyro * 0.25, joint_pos, joint_vel, self.last_action], 1)
+        policy = np.concatenate(
+            [gravity, gyro * 0.25, joint_pos, joint_vel, self.last_action, self._task_obs()], 1
+        )
         noise = self.cfg.randomization.obs_noise if self.cfg.randomization.enabled else 0.0
         if noise > 0:
             policy = policy + self.rng.normal(0.0, noise, size=policy.shape)

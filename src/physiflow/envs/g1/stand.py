@@ -125,6 +125,7 @@ class G1Stand:
         self._base_kp = m.actuator_gainprm[:, 0].copy()
         self._base_friction = m.geom_friction[:, 0].copy()
         self._base_mass = m.body_mass.copy()
+        self._weight = float(m.body_mass.sum() * 9.81)
         self.spec = EnvSpec(
             name=self.name,
             obs_shapes={"policy": (self._policy_dim(na),), "privileged": (self._privileged_dim(),)},
@@ -172,7 +173,7 @@ class G1Stand:
 
     @staticmethod
     def _privileged_dim() -> int:
-        return 3 + 1 + 2 + 3 + 3  # lin vel, height, foot contacts, push force, physics params
+        return 3 + 1 + 2 + 3 + 3  # lin vel, height, foot forces, push force, physics params
 
     # -- reset --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> Obs:
@@ -283,17 +284,14 @@ class G1Stand:
             policy = policy + self.rng.normal(0.0, noise, size=policy.shape)
         lin_vel = rotate_inverse(quat, qvel[:, :3])
         sd = self.sim.sensordata
-        contacts = np.stack(
-            [
-                sd[:, r.sensor_adr["left_foot_floor_found"]][:, 0],
-                sd[:, r.sensor_adr["right_foot_floor_found"]][:, 0],
-            ],
-            axis=1,
-        )
-        contacts = (contacts > 0).astype(np.float64)
+        # Contact force on each foot, in units of body weight.
+        forces = np.stack(
+            [np.linalg.norm(sd[:, r.sensor_adr[f"{side}_foot_force"]], axis=1)
+             for side in ("left", "right")], axis=1
+        ) / self._weight
         params = np.stack([self.friction, self.mass_scale, self.strength], axis=1)
         privileged = np.concatenate(
-            [lin_vel, qpos[:, 2:3], contacts, self.push_force / 100.0, params], 1
+            [lin_vel, qpos[:, 2:3], forces, self.push_force / 100.0, params], 1
         )
         assert privileged.shape == (n, self._privileged_dim())
         return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}

@@ -139,3 +139,21 @@ def test_eval_reports_task_metrics():
     env = make("g1-balance", num_envs=1)
     result = evaluate(zero_action(env.spec), "g1-balance", episodes=2)
     assert {"success_rate", "arm_tracking_error_rad", "mean_return"} <= set(result)
+
+
+def test_walk_command_clock_and_tracking_terms():
+    from physiflow.envs.g1.walk import G1Walk, WalkConfig
+
+    env = G1Walk(num_envs=3, seed=2, config=WalkConfig(resample_s=0.1))
+    obs = env.reset()
+    assert obs["policy"].shape == (3, 3 + 3 + 29 + 29 + 15 + 7)
+    np.testing.assert_allclose(obs["policy"][:, -7:-4], env.command, atol=0.06)  # + obs noise
+    assert env.foot_rest_z == pytest.approx(env.sim.sensordata[0, env.foot_adr[0]][2], abs=0.02)
+    first = env.command.copy()
+    for _ in range(6):
+        _, reward, _, _, info = env.step(np.zeros((3, 15)))
+    assert not np.allclose(first, env.command)  # redrawn every resample_s
+    assert {"tracking_lin_vel", "feet_phase", "tracking_ang_vel"} <= set(info["reward_terms"])
+    assert "lin_vel" not in info["reward_terms"]  # moving is the point here
+    phase = env._phase()
+    np.testing.assert_allclose((phase[:, 1] - phase[:, 0]) % 1.0, 0.5)

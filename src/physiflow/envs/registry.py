@@ -58,8 +58,14 @@ def _register_builtin() -> None:
 
         return G1Balance(num_envs=num_envs, seed=seed, **kwargs)
 
+    def g1_walk(num_envs: int = 1, seed: int = 0, **kwargs):
+        from physiflow.envs.g1.walk import G1Walk
+
+        return G1Walk(num_envs=num_envs, seed=seed, **kwargs)
+
     register("g1-stand", g1_stand)
     register("g1-balance", g1_balance)
+    register("g1-walk", g1_walk)
 
 
 _register_builtin()

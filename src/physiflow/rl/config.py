@@ -279,6 +279,7 @@ PRESETS = {
     "debug": _debug,
     "g1-stand": _g1_stand,
     "g1-balance": _g1_balance,
+    "g1-walk": lambda: dataclasses.replace(_g1_stand(), env="g1-walk", total_steps=100_000_000),
 }
 
 

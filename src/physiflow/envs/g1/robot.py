@@ -102,6 +102,13 @@ def g1_spec(sim_dt: float = 0.002, gains: PDGains | None = None) -> mujoco.MjSpe
     spec.option.timestep = sim_dt
     # Implicit integration of the actuator damping keeps stiff PD stable at 500-1000 Hz.
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    for side in ("left", "right"):  # foot positions, for gait rewards
+        spec.add_sensor(
+            name=f"{side}_foot_pos",
+            type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+            objtype=mujoco.mjtObj.mjOBJ_SITE,
+            objname=f"{side}_foot",
+        )
     gains = gains or PDGains()
     for act in spec.actuators:
         kp, kd = gains.for_joint(act.name)

@@ -285,10 +285,16 @@ class G1Stand:
         lin_vel = rotate_inverse(quat, qvel[:, :3])
         sd = self.sim.sensordata
         # Contact force on each foot, in units of body weight.
-        forces = np.stack(
-            [np.linalg.norm(sd[:, r.sensor_adr[f"{side}_foot_force"]], axis=1)
-             for side in ("left", "right")], axis=1
-        ) / self._weight
+        forces = (
+            np.stack(
+                [
+                    np.linalg.norm(sd[:, r.sensor_adr[f"{side}_foot_force"]], axis=1)
+                    for side in ("left", "right")
+                ],
+                axis=1,
+            )
+            / self._weight
+        )
         params = np.stack([self.friction, self.mass_scale, self.strength], axis=1)
         privileged = np.concatenate(
             [lin_vel, qpos[:, 2:3], forces, self.push_force / 100.0, params], 1

@@ -1,0 +1,144 @@
+"""``g1-walk``: track a velocity command (forward, lateral, yaw) with a periodic gait.
+
+In the manner of MuJoCo Playground's G1 joystick task: commands are drawn per episode and
+redrawn every ``resample_s``; a gait clock gives each foot a phase (half a cycle apart) and a
+reference swing height, and the ``feet_phase`` term rewards feet that follow it. The
+policy sees the command and the clock. Tracking terms replace ``g1-stand``'s penalty on
+moving; pushes are weaker by default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
+from physiflow.envs.g1.stand import G1Stand, PushConfig, StandConfig
+
+
+@dataclass(frozen=True)
+class WalkRewards:
+    tracking_lin_vel: float = 1.5
+    tracking_ang_vel: float = 0.75
+    feet_phase: float = 1.0
+    upright: float = 0.5
+    height: float = 0.5
+    lin_vel_z: float = -0.5
+    ang_vel_xy: float = -0.05
+    pose: float = -0.05
+    action_rate: float = -0.01
+    alive: float = 0.25
+    fall: float = -10.0
+
+
+@dataclass(frozen=True)
+class WalkConfig(StandConfig):
+    command_vx: tuple[float, float] = (-0.5, 1.0)
+    command_vy: tuple[float, float] = (-0.3, 0.3)
+    command_yaw: tuple[float, float] = (-0.8, 0.8)
+    zero_command_prob: float = 0.1
+    resample_s: float = 5.0
+    gait_hz: float = 1.5
+    swing_height: float = 0.08
+    walk_rewards: WalkRewards = field(default_factory=WalkRewards)
+    push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(20.0, 60.0)))
+
+
+class G1Walk(G1Stand):
+    name = "g1-walk"
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int = 0,
+        config: WalkConfig | None = None,
+        nthread: int | None = None,
+    ):
+        self.command = np.zeros((num_envs, 3))
+        super().__init__(num_envs, seed, config or WalkConfig(), nthread)
+        r = self.robot
+        self.foot_adr = [r.sensor_adr["left_foot_pos"], r.sensor_adr["right_foot_pos"]]
+        self.foot_rest_z = self._foot_rest_height()
+
+    def _foot_rest_height(self) -> float:
+        import mujoco
+
+        d = mujoco.MjData(self.robot.model)
+        d.qpos[:] = self.robot.default_qpos
+        mujoco.mj_forward(self.robot.model, d)
+        return float(d.site("left_foot").xpos[2])
+
+    def _task_obs_dim(self) -> int:
+        return 3 + 4  # command, sin/cos of each foot's phase
+
+    def _draw_commands(self, idx: np.ndarray) -> None:
+        cfg, k = self.cfg, len(idx)
+        cmd = np.stack(
+            [
+                self.rng.uniform(*cfg.command_vx, size=k),
+                self.rng.uniform(*cfg.command_vy, size=k),
+                self.rng.uniform(*cfg.command_yaw, size=k),
+            ],
+            axis=1,
+        )
+        cmd[self.rng.random(k) < cfg.zero_command_prob] = 0.0
+        self.command[idx] = cmd
+
+    def _task_reset(self, idx: np.ndarray) -> None:
+        self._draw_commands(idx)
+
+    def _phase(self) -> np.ndarray:
+        t = self.elapsed * self.cfg.ctrl_dt
+        base = (t * self.cfg.gait_hz) % 1.0
+        return np.stack([base, (base + 0.5) % 1.0], axis=1)  # [N, 2] in [0, 1)
+
+    def _task_obs(self) -> np.ndarray:
+        angle = 2 * np.pi * self._phase()
+        return np.concatenate([self.command, np.sin(angle), np.cos(angle)], axis=1)
+
+    def step(self, action):
+        resample = (self.elapsed > 0) & (
+            self.elapsed % int(round(self.cfg.resample_s / self.cfg.ctrl_dt)) == 0
+        )
+        if resample.any():
+            self._draw_commands(np.flatnonzero(resample))
+        return super().step(action)
+
+    def _rewards(self):
+        cfg, r, s = self.cfg, self.robot, self.cfg.walk_rewards
+        qpos, qvel = self.sim.qpos, self.sim.qvel
+        quat = qpos[:, 3:7]
+        gravity = gravity_in_body(quat)
+        height = qpos[:, 2]
+        fell = (height < cfg.fall_height) | (-gravity[:, 2] < cfg.fall_tilt)
+        local_vel = rotate_inverse(quat, qvel[:, :3])
+        yaw_rate = qvel[:, 5]
+        lin_err = np.sum((self.command[:, :2] - local_vel[:, :2]) ** 2, 1)
+        yaw_err = (self.command[:, 2] - yaw_rate) ** 2
+        sd = self.sim.sensordata
+        foot_z = np.stack([sd[:, a][:, 2] for a in self.foot_adr], axis=1) - self.foot_rest_z
+        moving = np.linalg.norm(self.command, axis=1) > 0.05
+        ref_z = cfg.swing_height * np.maximum(np.sin(2 * np.pi * self._phase()), 0.0)
+        ref_z = ref_z * moving[:, None]  # standing still: both feet down
+        terms = {
+            "tracking_lin_vel": s.tracking_lin_vel * np.exp(-lin_err / 0.25),
+            "tracking_ang_vel": s.tracking_ang_vel * np.exp(-yaw_err / 0.25),
+            "feet_phase": s.feet_phase * np.exp(-np.sum((foot_z - ref_z) ** 2, 1) / 0.01),
+            "upright": s.upright * np.exp(-np.sum(gravity[:, :2] ** 2, 1) / 0.05),
+            "height": s.height * np.exp(-((height - cfg.nominal_height) ** 2) / 0.005),
+            "lin_vel_z": s.lin_vel_z * local_vel[:, 2] ** 2,
+            "ang_vel_xy": s.ang_vel_xy * np.sum(qvel[:, 3:5] ** 2, 1),
+            "pose": s.pose * np.sum((qpos[:, r.qpos_adr] - r.default_joints) ** 2, 1),
+            "action_rate": s.action_rate * np.sum((self.last_action - self.prev_action) ** 2, 1),
+            "alive": s.alive * np.ones(self.num_envs),
+            "fall": s.fall * fell,
+        }
+        return terms, fell
+
+    def _task_metrics(self) -> dict[str, np.ndarray]:
+        local_vel = rotate_inverse(self.sim.qpos[:, 3:7], self.sim.qvel[:, :3])
+        return {
+            "lin_vel_error": np.linalg.norm(self.command[:, :2] - local_vel[:, :2], axis=1),
+            "yaw_rate_error": np.abs(self.command[:, 2] - self.sim.qvel[:, 5]),
+        }

@@ -148,10 +148,12 @@ def test_walk_command_clock_and_tracking_terms():
     obs = env.reset()
     assert obs["policy"].shape == (3, 3 + 3 + 29 + 29 + 15 + 7)
     np.testing.assert_allclose(obs["policy"][:, -7:-4], env.command, atol=0.06)  # + obs noise
-    assert env.foot_rest_z == pytest.approx(env.sim.sensordata[0, env.foot_adr[0]][2], abs=0.02)
     first = env.command.copy()
     for _ in range(6):
         _, reward, _, _, info = env.step(np.zeros((3, 15)))
+    # Feet still on the floor after 0.12 s: their height is the rest height.
+    feet_z = env.sim.sensordata[:, env.foot_adr[0]][:, 2]
+    np.testing.assert_allclose(feet_z, env.foot_rest_z, atol=0.01)
     assert not np.allclose(first, env.command)  # redrawn every resample_s
     assert {"tracking_lin_vel", "feet_phase", "tracking_ang_vel"} <= set(info["reward_terms"])
     assert "lin_vel" not in info["reward_terms"]  # moving is the point here

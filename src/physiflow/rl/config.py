@@ -273,8 +273,37 @@ def _g1_balance() -> TrainConfig:
     return dataclasses.replace(_g1_stand(), env="g1-balance")
 
 
+def _humanoid_v5() -> TrainConfig:
+    # CleanRL's ppo_continuous_action settings (2048 steps per update, 10 epochs, 32
+    # minibatches, lr 3e-4 annealed, observation normalisation, return-based reward scaling),
+    # spread over 8 envs.
+    return TrainConfig(
+        env="Humanoid-v5",
+        total_steps=1_000_000,
+        save_interval=50,
+        ppo=PPOConfig(
+            num_envs=8,
+            num_steps=256,
+            gamma=0.99,
+            gae_lambda=0.95,
+            lr=3e-4,
+            lr_schedule="linear",
+            epochs=10,
+            minibatch_size=64,
+            clip_eps=0.2,
+            entropy_coef=0.0,
+            max_grad_norm=0.5,
+            hidden_sizes=(64, 64),
+            activation="tanh",
+            normalize_obs=True,
+            scale_rewards=True,
+        ),
+    )
+
+
 PRESETS = {
     "default": _default,
+    "Humanoid-v5": _humanoid_v5,
     "seed": _seed,
     "debug": _debug,
     "g1-stand": _g1_stand,

@@ -159,3 +159,11 @@ def test_walk_command_clock_and_tracking_terms():
     assert "lin_vel" not in info["reward_terms"]  # moving is the point here
     phase = env._phase()
     np.testing.assert_allclose((phase[:, 1] - phase[:, 0]) % 1.0, 0.5)
+
+
+def test_reward_terms_and_scales_must_agree():
+    from physiflow.envs.g1.rewards import scaled
+    from physiflow.envs.g1.stand import RewardScales
+
+    with pytest.raises(KeyError, match="disagree"):
+        scaled(RewardScales(), {"upright": np.ones(2)})

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from physiflow.envs.base import ActionSpace, EnvSpec, Obs
+from physiflow.envs.g1 import rewards as rw
 from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
 from physiflow.envs.g1.robot import G1Model, PDGains
 from physiflow.envs.g1.sim import BatchedSim
@@ -302,26 +303,29 @@ class G1Stand:
         assert privileged.shape == (n, self._privileged_dim())
         return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}
 
-    def _rewards(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        cfg, r, s = self.cfg, self.robot, self.cfg.rewards
-        qpos, qvel = self.sim.qpos, self.sim.qvel
-        quat = qpos[:, 3:7]
-        gravity = gravity_in_body(quat)
-        height = qpos[:, 2]
-        fell = (height < cfg.fall_height) | (-gravity[:, 2] < cfg.fall_tilt)
-        lin_vel = qvel[:, :3]
-        terms = {
-            "upright": s.upright * np.exp(-np.sum(gravity[:, :2] ** 2, 1) / 0.05),
-            "height": s.height * np.exp(-((height - cfg.nominal_height) ** 2) / 0.005),
-            "pose": s.pose * np.sum((qpos[:, r.qpos_adr] - r.default_joints) ** 2, 1),
-            "lin_vel": s.lin_vel * np.sum(lin_vel[:, :2] ** 2, 1),
-            "ang_vel": s.ang_vel * np.sum(qvel[:, 3:6] ** 2, 1),
-            "action_rate": s.action_rate * np.sum((self.last_action - self.prev_action) ** 2, 1),
-            "joint_vel": s.joint_vel * np.sum(qvel[:, r.qvel_adr] ** 2, 1),
-            "alive": s.alive * np.ones(self.num_envs),
-            "fall": s.fall * fell,
+    def _common_terms(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Unscaled terms every G1 task uses, and which envs have fallen."""
+        cfg, r = self.cfg, self.robot
+        qpos = self.sim.qpos
+        gravity = gravity_in_body(qpos[:, 3:7])
+        fell = rw.fallen(qpos[:, 2], gravity, cfg.fall_height, cfg.fall_tilt)
+        values = {
+            "upright": rw.upright(gravity),
+            "height": rw.height(qpos[:, 2], cfg.nominal_height),
+            "pose": rw.squared_norm(qpos[:, r.qpos_adr] - r.default_joints),
+            "action_rate": rw.squared_norm(self.last_action - self.prev_action),
+            "alive": np.ones(self.num_envs),
+            "fall": fell.astype(np.float64),
         }
-        return terms, fell
+        return values, fell
+
+    def _rewards(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        values, fell = self._common_terms()
+        qvel = self.sim.qvel
+        values["lin_vel"] = rw.squared_norm(qvel[:, :2])
+        values["ang_vel"] = rw.squared_norm(qvel[:, 3:6])
+        values["joint_vel"] = rw.squared_norm(qvel[:, self.robot.qvel_adr])
+        return rw.scaled(self.cfg.rewards, values), fell
 
     def render(self, index: int = 0, width: int = 320, height: int = 240) -> np.ndarray:
         """An RGB frame of env ``index`` from a camera that follows the pelvis (offscreen; set

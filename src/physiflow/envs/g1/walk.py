@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
+from physiflow.envs.g1 import rewards as rw
+from physiflow.envs.g1.math import rotate_inverse
 from physiflow.envs.g1.stand import G1Stand, PushConfig, StandConfig
 
 
@@ -106,35 +107,23 @@ class G1Walk(G1Stand):
         return super().step(action)
 
     def _rewards(self):
-        cfg, r, s = self.cfg, self.robot, self.cfg.walk_rewards
+        cfg = self.cfg
+        values, fell = self._common_terms()
         qpos, qvel = self.sim.qpos, self.sim.qvel
-        quat = qpos[:, 3:7]
-        gravity = gravity_in_body(quat)
-        height = qpos[:, 2]
-        fell = (height < cfg.fall_height) | (-gravity[:, 2] < cfg.fall_tilt)
-        local_vel = rotate_inverse(quat, qvel[:, :3])
-        yaw_rate = qvel[:, 5]
-        lin_err = np.sum((self.command[:, :2] - local_vel[:, :2]) ** 2, 1)
-        yaw_err = (self.command[:, 2] - yaw_rate) ** 2
+        local_vel = rotate_inverse(qpos[:, 3:7], qvel[:, :3])
         sd = self.sim.sensordata
         foot_z = np.stack([sd[:, a][:, 2] for a in self.foot_adr], axis=1) - self.foot_rest_z
         moving = np.linalg.norm(self.command, axis=1) > 0.05
         ref_z = cfg.swing_height * np.maximum(np.sin(2 * np.pi * self._phase()), 0.0)
         ref_z = ref_z * moving[:, None]  # standing still: both feet down
-        terms = {
-            "tracking_lin_vel": s.tracking_lin_vel * np.exp(-lin_err / 0.25),
-            "tracking_ang_vel": s.tracking_ang_vel * np.exp(-yaw_err / 0.25),
-            "feet_phase": s.feet_phase * np.exp(-np.sum((foot_z - ref_z) ** 2, 1) / 0.01),
-            "upright": s.upright * np.exp(-np.sum(gravity[:, :2] ** 2, 1) / 0.05),
-            "height": s.height * np.exp(-((height - cfg.nominal_height) ** 2) / 0.005),
-            "lin_vel_z": s.lin_vel_z * local_vel[:, 2] ** 2,
-            "ang_vel_xy": s.ang_vel_xy * np.sum(qvel[:, 3:5] ** 2, 1),
-            "pose": s.pose * np.sum((qpos[:, r.qpos_adr] - r.default_joints) ** 2, 1),
-            "action_rate": s.action_rate * np.sum((self.last_action - self.prev_action) ** 2, 1),
-            "alive": s.alive * np.ones(self.num_envs),
-            "fall": s.fall * fell,
-        }
-        return terms, fell
+        values.update(
+            tracking_lin_vel=rw.tracking(rw.squared_norm(self.command[:, :2] - local_vel[:, :2])),
+            tracking_ang_vel=rw.tracking((self.command[:, 2] - qvel[:, 5]) ** 2),
+            feet_phase=rw.tracking(rw.squared_norm(foot_z - ref_z), sigma=0.01),
+            lin_vel_z=local_vel[:, 2] ** 2,
+            ang_vel_xy=rw.squared_norm(qvel[:, 3:5]),
+        )
+        return rw.scaled(cfg.walk_rewards, values), fell
 
     def _task_metrics(self) -> dict[str, np.ndarray]:
         local_vel = rotate_inverse(self.sim.qpos[:, 3:7], self.sim.qvel[:, :3])

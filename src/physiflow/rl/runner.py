@@ -336,7 +336,9 @@ class PPORunner:
                 self.reward_scaler.load_state_dict(
                     {k.split(".", 1)[1]: v for k, v in t.items() if k.startswith("reward_scaler.")}
                 )
-            if extra.get("env_state") is not None and hasattr(self.env, "load_state_dict"):
+            # The saved env state is rank 0's; other ranks keep their own fresh episodes.
+            same_env = self.rank == 0 and hasattr(self.env, "load_state_dict")
+            if extra.get("env_state") is not None and same_env:
                 self.env.load_state_dict(extra["env_state"])
                 self.obs = {g: t[f"obs.{g}"].to(self.device) for g in self.groups}
                 self.ep_return = t["ep_return"].numpy().copy()

@@ -1,0 +1,1 @@
+"""Imitation learning: datasets, recording, behaviour cloning, distillation."""

@@ -22,6 +22,8 @@ USAGE = """usage: physiflow <command> [options]
 
 commands:
   train ppo   train PPO on an env (CartPole-v1, any Gymnasium id, physiflow envs)
+  train bc    behaviour cloning from a dataset
+  record      roll out an expert policy into a LeRobot-layout dataset
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
   export onnx DIR -o FILE.onnx   the actor and its normaliser as ONNX
@@ -59,6 +61,23 @@ class PlotArgs:
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("curve.png")
     """PNG file to write."""
     metric: str = "episode_return"
+
+
+@dataclass(frozen=True)
+class RecordArgs:
+    """Roll out an expert and record its episodes as a LeRobot-layout dataset."""
+
+    env: str = "g1-stand"
+    episodes: int = 50
+    out: Path | None = None
+    policy: Path | None = None
+    """A PPO run or checkpoint directory to use as the expert (deterministic actions)."""
+    scripted: str | None = None
+    """A scripted expert that the task provides (by task name)."""
+    seed: int = 0
+    num_envs: int = 16
+    task: str | None = None
+    """The language instruction stored with every frame (defaults to the task's)."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +158,45 @@ def _train_ppo(argv: list[str]) -> int:
     return 0
 
 
+def _record(argv: list[str]) -> int:
+    from physiflow.il.record import record
+    from physiflow.rl.evaluate import load_policy, policy_actor
+
+    args = tyro.cli(RecordArgs, args=argv, prog="physiflow record")
+    if args.out is None:
+        raise UserError("--out is required: the dataset directory to write")
+    if (args.policy is None) == (args.scripted is None):
+        raise UserError("record needs exactly one expert: --policy DIR or --scripted NAME")
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.scripted is not None:
+        raise UserError(f"no scripted expert named {args.scripted!r} (none are registered yet)")
+    model, _ = load_policy(args.policy)
+    try:
+        result = record(
+            policy_actor(model),
+            args.env,
+            args.episodes,
+            args.out,
+            seed=args.seed,
+            num_envs=args.num_envs,
+            task=args.task,
+        )
+    except KeyboardInterrupt:
+        print(json.dumps({"dataset": str(args.out), "interrupted": True}))
+        return 130
+    print(json.dumps(result))
+    return 0
+
+
+def _train_bc(argv: list[str]) -> int:
+    from physiflow.il.train_bc import BCConfig, train_bc
+
+    cfg = tyro.cli(BCConfig, args=argv, prog="physiflow train bc")
+    print(json.dumps(train_bc(cfg)))
+    return 0
+
+
 def _eval(argv: list[str]) -> int:
     from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
 
@@ -158,8 +216,21 @@ def _eval(argv: list[str]) -> int:
         return 0
     if args.path is None:
         raise UserError("eval needs a run or checkpoint directory (or --baseline pd --env NAME)")
+    from physiflow.rl.evaluate import evaluate, resolve_checkpoint
+    from physiflow.utils.checkpoint import load_checkpoint
+
+    probe = load_checkpoint(resolve_checkpoint(args.path))
+    env = args.env or probe.meta.get("env") or probe.config.get("env")
+    if probe.meta.get("kind") == "bc":
+        from physiflow.il.train_bc import bc_actor, load_bc
+
+        c = probe
+        bc = load_bc(c)
+        result = evaluate(bc_actor(bc, 1), env, args.episodes, seed=args.seed)
+        result.update(checkpoint=str(c.path), step=c.meta.get("step"))
+        print(json.dumps(result))
+        return 0
     model, c = load_policy(args.path, device=args.device)
-    env = args.env or c.meta.get("env") or c.config.get("env")
     result = evaluate_policy(
         model, env, args.episodes, seed=args.seed, deterministic=not args.stochastic
     )
@@ -240,7 +311,14 @@ def _bench_env(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"eval": _eval, "plot": _plot, "demo": _demo, "bench": _bench, "export": _export}
+COMMANDS = {
+    "record": _record,
+    "eval": _eval,
+    "plot": _plot,
+    "demo": _demo,
+    "bench": _bench,
+    "export": _export,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -251,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if argv else 2
         command, rest = argv[0], argv[1:]
         if command == "train":
-            algos = {"ppo": _train_ppo}
+            algos = {"ppo": _train_ppo, "bc": _train_bc}
             if not rest or rest[0] not in algos:
                 got = rest[0] if rest else "nothing"
                 raise UserError(

@@ -52,18 +52,26 @@ def evaluate_policy(
     max_parallel: int = 128,
 ) -> dict:
     """Run ``episodes`` full episodes of a trained policy (batched); see ``evaluate``."""
+    act = policy_actor(model, deterministic)
+
+    def check(env_spec) -> None:
+        _check_spec(model.spec, env_spec, env_name)
+
+    return evaluate(act, env_name, episodes, seed, max_parallel, check)
+
+
+def policy_actor(model: ActorCritic, deterministic: bool = True):
+    """obs dict (NumPy) -> actions (NumPy) for a trained actor-critic."""
     device = next(model.parameters()).device
 
+    @torch.no_grad()
     def act(obs: dict[str, np.ndarray]) -> np.ndarray:
         obs_t = {g: torch.from_numpy(x).to(device) for g, x in obs.items()}
         if deterministic:
             return model.policy(obs_t).cpu().numpy()
         return model.act(model.normalize(obs_t))[0].cpu().numpy()
 
-    def check(env_spec) -> None:
-        _check_spec(model.spec, env_spec, env_name)
-
-    return evaluate(act, env_name, episodes, seed, max_parallel, check)
+    return act
 
 
 def zero_action(env_spec):

@@ -1,0 +1,159 @@
+"""Behaviour cloning: the loss, temporal ensembling, and record -> train -> eval."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from physiflow.cli import main
+from physiflow.il.bc import BCPolicy, BCSpec, TemporalEnsembler, bc_loss
+
+
+def test_bc_loss_is_the_texts_squared_l2():
+    pred = torch.tensor([[1.0, 2.0], [0.0, 0.0]])
+    target = torch.tensor([[0.0, 0.0], [0.0, 3.0]])
+    assert bc_loss(pred, target).item() == pytest.approx(((1 + 4) + 9) / 2)
+
+
+def test_temporal_ensembling_of_consistent_chunks_is_exact():
+    ens = TemporalEnsembler(num_envs=1, chunk=4, action_dim=1, m=0.1)
+    for t in range(8):
+        pred = torch.tensor([[[float(t + j)] for j in range(4)]])
+        assert ens(pred).item() == pytest.approx(t)
+
+
+def test_temporal_ensembling_weights_older_predictions_more():
+    ens = TemporalEnsembler(num_envs=1, chunk=2, action_dim=1, m=1.0)
+    ens(torch.tensor([[[0.0], [0.0]]]))  # predicts 0 for the next step
+    got = ens(torch.tensor([[[1.0], [1.0]]])).item()  # the newer one says 1
+    assert got == pytest.approx(np.exp(-1.0) / (1 + np.exp(-1.0)))
+
+
+def test_policy_keeps_its_normalisation():
+    model = BCPolicy(BCSpec(obs_dim=3, action_dim=2))
+    model.set_normalization([1, 2, 3], [2, 2, 2], [10, 20], [0.5, 0.5])
+    state = model.state_dict()
+    assert torch.equal(state["action_mean"], torch.tensor([10.0, 20.0]))
+
+
+def test_record_train_eval(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "train",
+                "ppo",
+                "--preset",
+                "debug",
+                "--env",
+                "Pendulum-v1",
+                "--out",
+                str(tmp_path / "expert"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "record",
+                "--policy",
+                str(tmp_path / "expert"),
+                "--env",
+                "Pendulum-v1",
+                "--episodes",
+                "4",
+                "--out",
+                str(tmp_path / "demos"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "train",
+                "bc",
+                "--dataset",
+                str(tmp_path / "demos"),
+                "--env",
+                "Pendulum-v1",
+                "--out",
+                str(tmp_path / "bc"),
+                "--epochs",
+                "3",
+                "--chunk",
+                "4",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "bc"), "--episodes", "2"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 2 and result["mean_length"] == 200
+    with pytest.raises(SystemExit):
+        main(
+            [
+                "train",
+                "bc",
+                "--dataset",
+                str(tmp_path / "demos"),
+                "--env",
+                "Pendulum-v1",
+                "--out",
+                str(tmp_path / "bc2"),
+                "--epochs",
+                "x",
+            ]
+        )
+
+
+def test_dataset_that_does_not_fit_the_env(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "train",
+                "ppo",
+                "--preset",
+                "debug",
+                "--env",
+                "Pendulum-v1",
+                "--out",
+                str(tmp_path / "expert"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "record",
+                "--policy",
+                str(tmp_path / "expert"),
+                "--env",
+                "Pendulum-v1",
+                "--episodes",
+                "1",
+                "--out",
+                str(tmp_path / "demos"),
+            ]
+        )
+        == 0
+    )
+    capsys.readouterr()
+    code = main(
+        [
+            "train",
+            "bc",
+            "--dataset",
+            str(tmp_path / "demos"),
+            "--env",
+            "MountainCarContinuous-v0",
+            "--out",
+            str(tmp_path / "bc"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "observation.state" in err and len(err.strip().splitlines()) == 1

@@ -23,6 +23,7 @@ USAGE = """usage: physiflow <command> [options]
 commands:
   train ppo   train PPO on an env (CartPole-v1, any Gymnasium id, physiflow envs)
   train bc    behaviour cloning from a dataset
+  train distill  DAgger: a privileged teacher distilled into a student
   record      roll out an expert policy into a LeRobot-layout dataset
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
@@ -197,6 +198,14 @@ def _train_bc(argv: list[str]) -> int:
     return 0
 
 
+def _train_distill(argv: list[str]) -> int:
+    from physiflow.il.distill import DistillConfig, distill
+
+    cfg = tyro.cli(DistillConfig, args=argv, prog="physiflow train distill")
+    print(json.dumps(distill(cfg)))
+    return 0
+
+
 def _eval(argv: list[str]) -> int:
     from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
 
@@ -221,12 +230,17 @@ def _eval(argv: list[str]) -> int:
 
     probe = load_checkpoint(resolve_checkpoint(args.path))
     env = args.env or probe.meta.get("env") or probe.config.get("env")
-    if probe.meta.get("kind") == "bc":
+    if probe.meta.get("kind") in ("bc", "student"):
+        from physiflow.il.distill import student_actor
         from physiflow.il.train_bc import bc_actor, load_bc
 
         c = probe
         bc = load_bc(c)
-        result = evaluate(bc_actor(bc, 1), env, args.episodes, seed=args.seed)
+        if c.meta["kind"] == "student":
+            act = student_actor(bc, c.meta["history"])
+        else:
+            act = bc_actor(bc, 1)
+        result = evaluate(act, env, args.episodes, seed=args.seed)
         result.update(checkpoint=str(c.path), step=c.meta.get("step"))
         print(json.dumps(result))
         return 0
@@ -329,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if argv else 2
         command, rest = argv[0], argv[1:]
         if command == "train":
-            algos = {"ppo": _train_ppo, "bc": _train_bc}
+            algos = {"ppo": _train_ppo, "bc": _train_bc, "distill": _train_distill}
             if not rest or rest[0] not in algos:
                 got = rest[0] if rest else "nothing"
                 raise UserError(

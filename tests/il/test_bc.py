@@ -157,3 +157,61 @@ def test_dataset_that_does_not_fit_the_env(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert code == 2 and "observation.state" in err and len(err.strip().splitlines()) == 1
+
+
+def test_distill_a_privileged_teacher_into_a_student(tmp_path, capsys):
+    teacher = tmp_path / "teacher"
+    assert (
+        main(
+            [
+                "train",
+                "ppo",
+                "--preset",
+                "debug",
+                "--env",
+                "g1-stand",
+                "--num-envs",
+                "4",
+                "--actor-obs",
+                "policy",
+                "privileged",
+                "--total-steps",
+                "256",
+                "--out",
+                str(teacher),
+            ]
+        )
+        == 0
+    )
+    student = tmp_path / "student"
+    assert (
+        main(
+            [
+                "train",
+                "distill",
+                "--teacher",
+                str(teacher),
+                "--out",
+                str(student),
+                "--num-envs",
+                "4",
+                "--iterations",
+                "3",
+                "--steps-per-iteration",
+                "10",
+                "--teacher-iterations",
+                "1",
+                "--history",
+                "3",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    rows = [json.loads(line) for line in (student / "metrics.jsonl").read_text().splitlines()]
+    assert [r["actor"] for r in rows] == ["teacher", "student", "student"]
+    assert rows[-1]["buffer"] == 3 * 10 * 4  # every visited state labelled and kept
+    capsys.readouterr()
+    assert main(["eval", str(student), "--episodes", "2"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 2 and "success_rate" in result

@@ -80,6 +80,9 @@ class PPOConfig:
     """Divide rewards by the running std of the discounted return."""
     critic_obs: tuple[str, ...] = ("policy",)
     """Observation groups the critic reads (add ``privileged`` for an asymmetric critic)."""
+    actor_obs: tuple[str, ...] = ("policy",)
+    """Observation groups the actor reads; a privileged *teacher* for distillation adds
+    ``privileged`` here."""
 
     def __post_init__(self) -> None:
         _check(self.num_envs >= 1, f"--num-envs must be >= 1, got {self.num_envs}")
@@ -165,8 +168,9 @@ def to_dict(cfg: TrainConfig) -> dict:
 def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     ppo = dict(d.pop("ppo"))
-    for key in ("hidden_sizes", "critic_obs"):
-        ppo[key] = tuple(ppo[key])
+    for key in ("hidden_sizes", "critic_obs", "actor_obs"):
+        if key in ppo:
+            ppo[key] = tuple(ppo[key])
     known = {f.name for f in dataclasses.fields(PPOConfig)}
     unknown = set(ppo) - known
     if unknown:

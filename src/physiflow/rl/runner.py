@@ -47,7 +47,7 @@ def resolve_device(name: str, rank: int = 0) -> torch.device:
 
 def build_model(cfg: TrainConfig, spec) -> ActorCritic:
     p = cfg.ppo
-    actor_obs = ("policy",)
+    actor_obs = p.actor_obs
     model_spec = ModelSpec(
         obs_shapes=dict(spec.obs_shapes),
         action_space=spec.action_space,
@@ -73,11 +73,11 @@ class PPORunner:
 
         self.env = make(cfg.env, num_envs=p.num_envs, seed=cfg.seed + 1000 * self.rank)
         spec = self.env.spec
-        missing = [g for g in p.critic_obs if g not in spec.obs_shapes]
+        missing = [g for g in (*p.critic_obs, *p.actor_obs) if g not in spec.obs_shapes]
         if missing:
             raise UserError(
-                f"--critic-obs names {missing}, but {cfg.env} has observation groups "
-                f"{sorted(spec.obs_shapes)}"
+                f"--critic-obs/--actor-obs name {missing}, but {cfg.env} has observation "
+                f"groups {sorted(spec.obs_shapes)}"
             )
         self.model = build_model(cfg, spec).to(self.device)
         if self.world > 1:

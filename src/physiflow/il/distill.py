@@ -1,0 +1,191 @@
+"""Teacher-student distillation with DAgger (Ross et al. 2011, https://arxiv.org/abs/1011.0686).
+
+PhysiFlow's System 0 is a teacher-student motion tracker: a teacher trained with privileged
+state (true velocities, contact forces, pushes, physics parameters) is distilled into a
+student that sees only what a robot senses — the ``policy`` observation and a short history of
+it. The student acts (after ``teacher_iterations`` of the teacher acting, as DAgger's beta
+schedule), the teacher labels every visited state, the labels are aggregated, and the student
+is refit with the text's L2 loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physiflow import __version__
+from physiflow.envs import make
+from physiflow.errors import UserError
+from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
+from physiflow.rl.evaluate import load_policy
+from physiflow.rl.optim import Adam
+from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.logging import MetricsLogger
+from physiflow.utils.seeding import seed_everything
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """DAgger: the student acts, the teacher labels, the student refits on everything seen."""
+
+    teacher: Path | None = None
+    env: str | None = None
+    """Defaults to the teacher's env."""
+    out: Path | None = None
+    seed: int = 0
+    num_envs: int = 32
+    iterations: int = 20
+    steps_per_iteration: int = 100
+    """Control steps per env per iteration."""
+    teacher_iterations: int = 2
+    """Iterations in which the teacher acts (beta = 1) before the student takes over."""
+    history: int = 3
+    """Policy observations the student sees (this one and the ones before it)."""
+    epochs_per_iteration: int = 3
+    batch_size: int = 512
+    lr: float = 1e-3
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    max_buffer: int = 500_000
+    progress: bool = True
+
+
+class History:
+    """The last ``k`` policy observations of each env, oldest first, flattened."""
+
+    def __init__(self, num_envs: int, dim: int, k: int):
+        self.k, self.buf = k, np.zeros((num_envs, k, dim), dtype=np.float32)
+
+    def reset(self, obs: np.ndarray, mask: np.ndarray | None = None) -> None:
+        rows = slice(None) if mask is None else mask
+        self.buf[rows] = obs[rows][:, None, :]
+
+    def push(self, obs: np.ndarray) -> np.ndarray:
+        self.buf = np.roll(self.buf, -1, axis=1)
+        self.buf[:, -1] = obs
+        return self.buf.reshape(len(obs), -1)
+
+
+def distill(cfg: DistillConfig) -> dict:
+    if cfg.teacher is None or cfg.out is None:
+        raise UserError("train distill needs --teacher DIR and --out DIR")
+    if (cfg.out / "config.json").exists():
+        raise UserError(f"{cfg.out} already holds a run; choose another --out")
+    torch.set_num_threads(1)
+    gen = seed_everything(cfg.seed)
+    teacher, tc = load_policy(cfg.teacher)
+    env_name = cfg.env or tc.meta["env"]
+    env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed)
+    obs_dim = env.spec.obs_shapes["policy"][0]
+    action_dim = env.spec.action_space.dim
+    spec = BCSpec(obs_dim * cfg.history, action_dim, hidden_sizes=cfg.hidden_sizes)
+    student = BCPolicy(spec)
+    opt = Adam(student.parameters(), lr=cfg.lr)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    config = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    (cfg.out / "config.json").write_text(json.dumps(config, indent=2))
+    logger = MetricsLogger(cfg.out, tensorboard=False)
+
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    obs = env.reset()
+    hist = History(cfg.num_envs, obs_dim, cfg.history)
+    hist.reset(obs["policy"])
+    x = hist.push(obs["policy"])
+    start, step = time.perf_counter(), 0
+    from tqdm import tqdm
+
+    for it in tqdm(range(cfg.iterations), desc="distill", disable=not cfg.progress):
+        falls = episodes = 0
+        teacher_acts = it < cfg.teacher_iterations
+        for _ in range(cfg.steps_per_iteration):
+            with torch.no_grad():
+                label = teacher.policy({g: torch.from_numpy(v) for g, v in obs.items()}).numpy()
+                own = student(torch.from_numpy(x))[:, 0].numpy()
+            xs.append(x.copy())
+            ys.append(label)
+            obs, _, terminated, truncated, _ = env.step(label if teacher_acts else own)
+            done = terminated | truncated
+            falls += int(terminated.sum())
+            episodes += int(done.sum())
+            if done.any():
+                hist.reset(obs["policy"], done)
+            x = hist.push(obs["policy"])
+        X = np.concatenate(xs)[-cfg.max_buffer :]
+        Y = np.concatenate(ys)[-cfg.max_buffer :]
+        if it == 0:  # normalisation from the teacher's own state distribution
+            student.set_normalization(X.mean(0), X.std(0), Y.mean(0), Y.std(0))
+        Xt, Yt = torch.from_numpy(X), torch.from_numpy(Y)
+        total, batches = 0.0, 0
+        for _ in range(cfg.epochs_per_iteration):
+            perm = torch.randperm(len(Xt), generator=gen)
+            for idx in perm.split(cfg.batch_size):
+                pred = student.normalized(Xt[idx])[:, 0]
+                loss = bc_loss(pred, student.normalize_action(Yt[idx]))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss)
+                batches += 1
+                step += 1
+        logger.log(
+            {
+                "step": step,
+                "iteration": it + 1,
+                "wall_s": round(time.perf_counter() - start, 3),
+                "loss/distill": total / max(batches, 1),
+                "buffer": len(X),
+                "actor": "teacher" if teacher_acts else "student",
+                "falls_per_episode": falls / max(episodes, 1) if episodes else None,
+            }
+        )
+    logger.close()
+    env.close()
+    meta = {
+        "kind": "student",
+        "step": step,
+        "env": env_name,
+        "bc_spec": dataclasses.asdict(spec),
+        "history": cfg.history,
+        "teacher": str(tc.path),
+        "physiflow_version": __version__,
+    }
+    ckpt.save_checkpoint(
+        cfg.out / "checkpoints",
+        str(step),
+        config=config,
+        model=student.state_dict(),
+        trainer=opt.state_tensors(),
+        trainer_extra={},
+        meta=meta,
+        keep=1,
+    )
+    summary = {
+        "final_step": step,
+        "iterations": cfg.iterations,
+        "buffer": len(X),
+        "wall_s": round(time.perf_counter() - start, 3),
+    }
+    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def student_actor(model: BCPolicy, history: int):
+    """obs dict -> action for ``evaluate``: the student with its observation history."""
+    state = {"hist": None}
+
+    @torch.no_grad()
+    def act(obs: dict[str, np.ndarray]) -> np.ndarray:
+        p = obs["policy"]
+        if state["hist"] is None or state["hist"].buf.shape[0] != len(p):
+            state["hist"] = History(len(p), p.shape[1], history)
+            state["hist"].reset(p)
+        x = state["hist"].push(p)
+        return model(torch.from_numpy(x))[:, 0].numpy()
+
+    return act

@@ -215,3 +215,88 @@ def test_distill_a_privileged_teacher_into_a_student(tmp_path, capsys):
     assert main(["eval", str(student), "--episodes", "2"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 2 and "success_rate" in result
+
+
+def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path):
+    import dataclasses
+
+    from physiflow.il.train_bc import load_bc
+    from physiflow.rl.config import preset
+    from physiflow.rl.runner import PPORunner
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+
+    assert (
+        main(
+            [
+                "train",
+                "ppo",
+                "--preset",
+                "debug",
+                "--env",
+                "Pendulum-v1",
+                "--out",
+                str(tmp_path / "expert"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "record",
+                "--policy",
+                str(tmp_path / "expert"),
+                "--env",
+                "Pendulum-v1",
+                "--episodes",
+                "2",
+                "--out",
+                str(tmp_path / "demos"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "train",
+                "bc",
+                "--dataset",
+                str(tmp_path / "demos"),
+                "--env",
+                "Pendulum-v1",
+                "--out",
+                str(tmp_path / "bc"),
+                "--epochs",
+                "2",
+                "--hidden-sizes",
+                "16",
+                "--activation",
+                "tanh",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    bc = load_bc(load_checkpoint(latest_checkpoint(tmp_path / "bc" / "checkpoints")))
+    base = preset("debug", "Pendulum-v1")
+    cfg = dataclasses.replace(
+        base,
+        init_actor=tmp_path / "bc",
+        out=tmp_path / "ppo",
+        ppo=dataclasses.replace(base.ppo, normalize_obs=True, critic_warmup_iterations=2),
+    )
+    runner = PPORunner(cfg, tmp_path / "ppo")
+    obs = torch.randn(5, 3)
+    torch.testing.assert_close(
+        runner.model.policy({"policy": obs}), bc(obs)[:, 0], rtol=1e-4, atol=1e-4
+    )
+    actor_before = [p.detach().clone() for p in runner.model.actor.parameters()]
+    runner.train(callback=lambda r: r.iteration == 2)
+    for p, q in zip(runner.model.actor.parameters(), actor_before, strict=True):
+        assert torch.equal(p, q)  # two warm-up updates moved only the critic
+    with pytest.raises(Exception, match="the PPO actor needs"):
+        bad = dataclasses.replace(
+            cfg, out=tmp_path / "ppo2", ppo=dataclasses.replace(cfg.ppo, hidden_sizes=(32,))
+        )
+        PPORunner(bad, tmp_path / "ppo2")

@@ -190,3 +190,32 @@ def test_killing_record_keeps_finished_episodes(tmp_path):
     d = Dataset(out)
     assert 4 <= d.num_episodes < 400
     assert len(d) == 200 * d.num_episodes  # Pendulum episodes are 200 steps, all complete
+
+
+def test_lerobot_loads_a_physiflow_dataset(tmp_path):
+    pytest.importorskip("lerobot")  # LeRobot pins an older torch; see benchmarks/lerobot_compat.py
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "benchmarks" / "lerobot_compat.py"
+    spec = importlib.util.spec_from_file_location("lerobot_compat", path)
+    compat = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compat)
+    compat.write(tmp_path / "ds")
+    result = compat.check(tmp_path / "ds")
+    assert result["mismatched_frames"] == 0 and result["frames"] == 45
+
+
+def test_shape_one_features_are_scalar_columns(tmp_path):
+    w = DatasetWriter(
+        tmp_path / "ds",
+        fps=50,
+        features={
+            "observation.state": Feature("float32", (3,)),
+            "action": Feature("float32", (1,)),
+        },
+    )
+    w.add_episode({"observation.state": np.zeros((4, 3)), "action": np.ones((4, 1))}, "t")
+    table = pq.read_table(tmp_path / "ds" / "data" / "chunk-000" / "file-000.parquet")
+    assert pa.types.is_floating(table.schema.field("action").type)  # LeRobot needs a scalar
+    np.testing.assert_array_equal(Dataset(tmp_path / "ds").arrays["action"], np.ones((4, 1)))

@@ -187,9 +187,12 @@ class DatasetWriter:
             else:
                 flat = arr.reshape(t, -1).astype(np.float32)
                 self._vectors[name].append(flat)
-                columns[name] = pa.FixedSizeListArray.from_arrays(
-                    pa.array(flat.reshape(-1)), flat.shape[1]
-                )
+                if feat.shape == (1,):  # LeRobot reads shape-[1] features as scalar columns
+                    columns[name] = pa.array(flat[:, 0])
+                else:
+                    columns[name] = pa.FixedSizeListArray.from_arrays(
+                        pa.array(flat.reshape(-1)), flat.shape[1]
+                    )
         frame_index = np.arange(t, dtype=np.int64)
         columns["timestamp"] = pa.array((frame_index / self.fps).astype(np.float32))
         columns["frame_index"] = pa.array(frame_index)

@@ -36,6 +36,8 @@ class BCConfig:
     batch_size: int = 256
     lr: float = 1e-3
     hidden_sizes: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+    """To initialise PPO from this policy later, use the PPO preset's sizes and activation."""
     chunk: int = 1
     """H: actions predicted per step, executed with temporal ensembling."""
     ensemble_m: float = 0.01
@@ -72,7 +74,13 @@ def train_bc(cfg: BCConfig) -> dict:
     )
     end = data.episodes[n_eps - 1]["dataset_to_index"]
     indices = np.arange(end)
-    spec = BCSpec(obs_dim, action_dim, chunk=cfg.chunk, hidden_sizes=cfg.hidden_sizes)
+    spec = BCSpec(
+        obs_dim,
+        action_dim,
+        chunk=cfg.chunk,
+        hidden_sizes=cfg.hidden_sizes,
+        activation=cfg.activation,
+    )
     model = BCPolicy(spec)
     model.set_normalization(*data.normalization("observation.state"), *data.normalization("action"))
     opt = Adam(model.parameters(), lr=cfg.lr)

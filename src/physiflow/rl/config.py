@@ -80,6 +80,9 @@ class PPOConfig:
     """Divide rewards by the running std of the discounted return."""
     critic_obs: tuple[str, ...] = ("policy",)
     """Observation groups the critic reads (add ``privileged`` for an asymmetric critic)."""
+    critic_warmup_iterations: int = 0
+    """Updates that train only the critic (used with --init-actor, so that the first policy
+    updates do not destroy a cloned skill on the advice of an untrained critic)."""
     actor_obs: tuple[str, ...] = ("policy",)
     """Observation groups the actor reads; a privileged *teacher* for distillation adds
     ``privileged`` here."""
@@ -148,6 +151,8 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar on stderr."""
     tensorboard: bool = True
+    init_actor: Path | None = None
+    """Start the actor from a behaviour-cloning run (same hidden sizes and activation)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:
@@ -160,7 +165,7 @@ class TrainConfig:
 
 def to_dict(cfg: TrainConfig) -> dict:
     d = dataclasses.asdict(cfg)
-    for key in ("out", "resume"):
+    for key in ("out", "resume", "init_actor"):
         d[key] = None if d[key] is None else str(d[key])
     return d
 
@@ -175,7 +180,7 @@ def from_dict(d: dict) -> TrainConfig:
     unknown = set(ppo) - known
     if unknown:
         raise ConfigError(f"config has unknown PPO fields {sorted(unknown)}")
-    for key in ("out", "resume"):
+    for key in ("out", "resume", "init_actor"):
         d[key] = None if d.get(key) is None else Path(d[key])
     return TrainConfig(**d, ppo=PPOConfig(**ppo))
 

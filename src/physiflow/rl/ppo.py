@@ -92,7 +92,10 @@ class PPO:
                     values, mb.returns, mb.values if cfg.clip_value else None, clip_eps
                 )
                 ent = entropy.mean()
-                loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
+                if self.updates_done < cfg.critic_warmup_iterations:
+                    loss = cfg.value_coef * v_loss  # the actor waits for a useful critic
+                else:
+                    loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
 
                 self.optimizer.zero_grad()
                 loss.backward()

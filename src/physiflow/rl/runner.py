@@ -80,6 +80,8 @@ class PPORunner:
                 f"groups {sorted(spec.obs_shapes)}"
             )
         self.model = build_model(cfg, spec).to(self.device)
+        if cfg.init_actor is not None and not resume:
+            init_actor_from_bc(self.model, cfg.init_actor)
         if self.world > 1:
             # Same weights everywhere; then each rank samples its own actions.
             _broadcast_parameters(self.model)
@@ -372,6 +374,42 @@ def _progress(cfg: TrainConfig, initial: int, enabled: bool):
         dynamic_ncols=True,
         desc=f"ppo {cfg.env}",
     )
+
+
+def init_actor_from_bc(model: ActorCritic, bc_dir: Path) -> None:
+    """Copy a behaviour-cloning policy into the PPO actor exactly: the BC network's layers
+    become the actor's, its action de-normalisation is folded into the last layer, and its
+    observation statistics become the actor's observation normaliser."""
+    from physiflow.il.train_bc import load_bc
+    from physiflow.rl.evaluate import resolve_checkpoint
+
+    c = ckpt.load_checkpoint(resolve_checkpoint(bc_dir))
+    if c.meta.get("kind") != "bc":
+        raise UserError(f"--init-actor {bc_dir} is not a behaviour-cloning run")
+    bc = load_bc(c)
+    s, m = bc.spec, model.spec
+    want = (m.in_dim(m.actor_obs), m.action_space.dim, m.hidden_sizes, m.activation)
+    got = (s.obs_dim, s.action_dim, tuple(s.hidden_sizes), s.activation)
+    if m.layout != "separate" or s.chunk != 1 or want != got:
+        raise UserError(
+            f"--init-actor {bc_dir}: BC policy (obs, action, hidden, activation) = {got}, "
+            f"chunk {s.chunk}; the PPO actor needs {want}, chunk 1, separate layout"
+        )
+    with torch.no_grad():
+        bc_linears = [l for l in bc.net if isinstance(l, torch.nn.Linear)]
+        actor_linears = [l for l in model.actor if isinstance(l, torch.nn.Linear)]
+        for src, dst in zip(bc_linears, actor_linears, strict=True):
+            dst.weight.copy_(src.weight)
+            dst.bias.copy_(src.bias)
+        last = actor_linears[-1]
+        last.weight.mul_(bc.action_std[:, None])
+        last.bias.mul_(bc.action_std).add_(bc.action_mean)
+        if len(m.actor_obs) != 1 or "policy" not in model.obs_norm:
+            raise UserError("--init-actor needs --normalize-obs and an actor that reads 'policy'")
+        norm = model.obs_norm["policy"]
+        norm.mean.copy_(bc.obs_mean.double())
+        norm.var.copy_((bc.obs_std.double() ** 2) - norm.eps)
+        norm.count.fill_(1e6)
 
 
 def init_distributed(device: str) -> tuple[int, int]:

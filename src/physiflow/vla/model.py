@@ -1,0 +1,218 @@
+"""The VLA: ViT(image) + language(instruction) + MLP(state) -> one token sequence -> a
+multimodal transformer -> actions, decoded by OpenVLA-style action tokens, a pi0.5-style
+flow-matching action expert, or both (text §4.1, §4.2.1).
+
+Attention layout. The prefix (image patches, instruction tokens, the state token) attends
+bidirectionally to itself and never to actions, so its per-layer keys and values are computed
+once per observation and cached. Action tokens (discrete, in the token head) attend to the
+whole prefix and causally to each other, through the backbone's own layers. The flow expert
+has its own layers of the same depth; at layer l its action tokens attend to the prefix's
+layer-l keys/values and bidirectionally to each other. With ``insulate`` the expert's
+gradient does not flow into the prefix (knowledge insulation, pi0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from physiflow.vla.blocks import Block, sinusoidal
+from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
+
+IMAGE, LANGUAGE, STATE, ACTION = range(4)
+
+
+@dataclass(frozen=True)
+class VLAConfig:
+    state_dim: int
+    action_dim: int
+    chunk: int = 50
+    image_size: int = 64
+    patch: int = 8
+    width: int = 128
+    heads: int = 4
+    depth: int = 4
+    vit_depth: int = 2
+    lang_dim: int = 384
+    """Width of the language features fed in (MiniLM token embeddings are 384-wide)."""
+    head: str = "flow"
+    """``flow``, ``tokens`` or ``both``."""
+    bins: int = 256
+    flow_steps: int = 10
+    alpha: float = 10.0
+    """L = CE + alpha * L_flow."""
+    insulate: bool = True
+
+    def __post_init__(self) -> None:
+        if self.head not in ("flow", "tokens", "both"):
+            raise ValueError(f"head must be flow, tokens or both, got {self.head!r}")
+        if self.image_size % self.patch:
+            raise ValueError("image_size must be a multiple of patch")
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch) ** 2
+
+
+class VLA(nn.Module):
+    def __init__(self, cfg: VLAConfig):
+        super().__init__()
+        self.cfg = c = cfg
+        w = c.width
+        self.patch_embed = nn.Conv2d(3, w, c.patch, stride=c.patch)  # ViT patchify + project
+        self.vit = nn.ModuleList(Block(w, c.heads) for _ in range(c.vit_depth))
+        self.lang_proj = nn.Linear(c.lang_dim, w)
+        self.state_mlp = nn.Sequential(nn.Linear(c.state_dim, w), nn.ReLU(), nn.Linear(w, w))
+        self.modality = nn.Embedding(4, w)
+        self.backbone = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
+        if c.head in ("tokens", "both"):
+            self.token_embed = nn.Embedding(c.bins + 1, w)  # + BOS
+            self.dim_embed = nn.Embedding(c.action_dim, w)
+            self.token_out = nn.Linear(w, c.bins)
+        if c.head in ("flow", "both"):
+            self.expert = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
+            self.action_in = nn.Linear(c.action_dim, w)
+            self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
+            self.action_out = nn.Linear(w, c.action_dim)
+
+    # -- prefix ---------------------------------------------------------------------------
+    def encode_prefix(self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor):
+        """image [B, 3, S, S] in [0, 1]; lang [B, L, lang_dim] with lang_mask [B, L] (True =
+        real token); state [B, state_dim]. Returns the per-layer prefix (K, V) and the
+        prefix key mask [B, P]."""
+        b = image.shape[0]
+        x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)  # [B, N, W]
+        x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
+        for blk in self.vit:
+            x, _ = blk(x)
+        tokens = torch.cat(
+            [
+                x + self.modality.weight[IMAGE],
+                self.lang_proj(lang) + self.modality.weight[LANGUAGE],
+                self.state_mlp(state)[:, None] + self.modality.weight[STATE],
+            ],
+            dim=1,
+        )
+        pos = torch.arange(tokens.shape[1], device=tokens.device)
+        h = tokens + sinusoidal(pos, self.cfg.width)
+        keep = torch.cat(
+            [
+                torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device),
+                lang_mask.bool(),
+                torch.ones(b, 1, dtype=torch.bool, device=x.device),
+            ],
+            dim=1,
+        )
+        mask = keep[:, None, None, :]  # every prefix token sees every real prefix token
+        kvs = []
+        for blk in self.backbone:
+            h, kv = blk(h, mask)
+            kvs.append(kv)
+        return kvs, keep
+
+    @staticmethod
+    def _mask(keep: Tensor, n: int, causal: bool) -> Tensor:
+        """[B, 1, n, P + n]: queries see the real prefix, and their own tokens (causally or all)."""
+        b = keep.shape[0]
+        own = torch.ones(n, n, dtype=torch.bool, device=keep.device)
+        if causal:
+            own = torch.tril(own)
+        return torch.cat([keep[:, None, :].expand(b, n, -1), own.expand(b, n, n)], -1)[:, None]
+
+    # -- flow expert ----------------------------------------------------------------------
+    def velocity(self, kvs, keep: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
+        """v(a^tau, tau | prefix): [B, H, D] -> [B, H, D]."""
+        w = self.cfg.width
+        a = self.action_in(x_tau)
+        t = sinusoidal(tau * 1000.0, w)[:, None].expand_as(a)
+        h = self.time_mlp(torch.cat([a, t], -1)) + self.modality.weight[ACTION]
+        h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
+        mask = self._mask(keep, h.shape[1], causal=False)
+        for blk, (k, v) in zip(self.expert, kvs, strict=True):
+            if self.cfg.insulate:
+                k, v = k.detach(), v.detach()
+            h, _ = blk(h, mask, (k, v))
+        return self.action_out(h)
+
+    def flow_loss(self, kvs, keep, actions: Tensor, generator=None) -> Tensor:
+        noise = torch.randn(actions.shape, generator=generator).to(actions)
+        tau = sample_tau(actions.shape[0], generator=generator).to(actions)
+        v = self.velocity(kvs, keep, interpolate(actions, noise, tau), tau)
+        return F.mse_loss(v, velocity_target(actions, noise))
+
+    @torch.no_grad()
+    def sample_flow(self, image, lang, lang_mask, state, generator=None) -> Tensor:
+        """An action chunk [B, H, D] (normalised units): the prefix once, then 10 Euler steps."""
+        kvs, keep = self.encode_prefix(image, lang, lang_mask, state)
+        noise = torch.randn(
+            state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
+        ).to(state)
+        return euler(lambda x, t: self.velocity(kvs, keep, x, t), noise, self.cfg.flow_steps)
+
+    # -- action tokens --------------------------------------------------------------------
+    def _token_inputs(self, tokens_in: Tensor, start: int = 0) -> Tensor:
+        d = self.cfg.action_dim
+        n = tokens_in.shape[1]
+        idx = torch.arange(start, start + n, device=tokens_in.device)
+        h = self.token_embed(tokens_in) + self.dim_embed(idx % d) + self.modality.weight[ACTION]
+        return h + sinusoidal(idx, self.cfg.width)
+
+    def token_logits(self, kvs, keep, tokens: Tensor) -> Tensor:
+        """Teacher forcing: tokens [B, n] -> logits [B, n, bins] for each position."""
+        bos = torch.full_like(tokens[:, :1], self.cfg.bins)
+        h = self._token_inputs(torch.cat([bos, tokens[:, :-1]], 1))
+        mask = self._mask(keep, h.shape[1], causal=True)
+        for blk, kv in zip(self.backbone, kvs, strict=True):
+            h, _ = blk(h, mask, kv)
+        return self.token_out(h)
+
+    @torch.no_grad()
+    def sample_tokens(self, image, lang, lang_mask, state) -> Tensor:
+        """Greedy autoregressive decoding of H * D tokens with a key/value cache."""
+        kvs, keep = self.encode_prefix(image, lang, lang_mask, state)
+        b, n = state.shape[0], self.cfg.chunk * self.cfg.action_dim
+        cache = [(k, v) for k, v in kvs]
+        key_keep = keep
+        token = torch.full((b, 1), self.cfg.bins, dtype=torch.long, device=state.device)
+        out = []
+        for i in range(n):
+            h = self._token_inputs(token, start=i)
+            mask = torch.cat([key_keep, torch.ones(b, 1, dtype=torch.bool, device=h.device)], 1)
+            for layer, blk in enumerate(self.backbone):
+                h, (k, v) = blk(h, mask[:, None, None, :], cache[layer])
+                cache[layer] = (
+                    torch.cat([cache[layer][0], k], 2),
+                    torch.cat([cache[layer][1], v], 2),
+                )
+            key_keep = mask
+            token = self.token_out(h).argmax(-1)
+            out.append(token)
+        return torch.cat(out, 1).view(b, self.cfg.chunk, self.cfg.action_dim)
+
+    # -- training -------------------------------------------------------------------------
+    def loss(
+        self,
+        batch: dict[str, Tensor],
+        tokens: Tensor | None = None,
+        use_flow: bool = True,
+        generator=None,
+    ) -> dict[str, Tensor]:
+        """L = CE(tokens) + alpha * L_flow. ``batch`` holds image, lang, lang_mask, state and
+        actions [B, H, D] (normalised); ``tokens`` [B, H * D] are the discretised actions."""
+        kvs, keep = self.encode_prefix(
+            batch["image"], batch["lang"], batch["lang_mask"], batch["state"]
+        )
+        out: dict[str, Tensor] = {}
+        total = torch.zeros((), device=batch["state"].device)
+        if self.cfg.head in ("tokens", "both"):
+            logits = self.token_logits(kvs, keep, tokens)
+            out["ce"] = F.cross_entropy(logits.reshape(-1, self.cfg.bins), tokens.reshape(-1))
+            total = total + out["ce"]
+        if self.cfg.head in ("flow", "both") and use_flow:
+            out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator)
+            total = total + self.cfg.alpha * out["flow"]
+        out["loss"] = total
+        return out

@@ -1,0 +1,138 @@
+"""The VLA pieces against the text: flow matching, action tokens, attention layout."""
+
+import pytest
+import torch
+
+from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
+from physiflow.vla.model import VLA, VLAConfig
+from physiflow.vla.tokenizer import ActionTokenizer
+
+
+def test_interpolation_and_target_follow_the_texts_convention():
+    a, w = torch.full((2, 3, 1), 4.0), torch.full((2, 3, 1), 2.0)
+    tau = torch.tensor([0.0, 1.0])
+    x = interpolate(a, w, tau)
+    assert torch.equal(x[0], w[0]) and torch.equal(x[1], a[1])  # tau 0 = noise, 1 = action
+    mid = interpolate(a, w, torch.tensor([0.25, 0.25]))
+    assert torch.allclose(mid, torch.full_like(mid, 0.25 * 4 + 0.75 * 2))
+    assert torch.equal(velocity_target(a, w), a - w)
+
+
+def test_beta_sampling_favours_low_tau():
+    tau = sample_tau(100_000, generator=torch.Generator().manual_seed(0))
+    assert 0.0 <= tau.min() and tau.max() < 1.0
+    assert (tau < 0.5).float().mean() > 0.6  # Beta(1, 1.5): P(tau < 0.5) = 1 - 0.5^1.5 = 0.65
+    assert (tau < 0.5).float().mean() == pytest.approx(1 - 0.5**1.5, abs=0.01)
+
+
+def test_euler_is_exact_for_a_constant_field():
+    noise = torch.randn(4, 5, 2)
+    u = torch.randn(4, 5, 2)
+    out = euler(lambda x, t: u, noise, steps=10)
+    torch.testing.assert_close(out, noise + u)
+    # and for the true field of a straight path, from any noise
+    a = torch.randn(4, 5, 2)
+    torch.testing.assert_close(euler(lambda x, t: a - noise, noise, 10), a)
+
+
+def test_tokenisation_round_trip_within_half_a_bin():
+    q01, q99 = torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 5.0])
+    tok = ActionTokenizer(q01, q99)
+    a = torch.rand(1000, 2) * (q99 - q01) + q01
+    t = tok.encode(a)
+    assert t.min() >= 0 and t.max() <= 255
+    err = (tok.decode(t) - a).abs()
+    assert (err <= tok.bin_width / 2 + 1e-6).all()
+    assert tok.encode(torch.tensor([[9.0, -9.0]])).tolist() == [[255, 0]]  # clipped
+
+
+def _tiny(head="both", **kw):
+    cfg = VLAConfig(
+        state_dim=5,
+        action_dim=3,
+        chunk=4,
+        image_size=16,
+        patch=8,
+        width=32,
+        heads=2,
+        depth=2,
+        vit_depth=1,
+        lang_dim=8,
+        head=head,
+        **kw,
+    )
+    torch.manual_seed(0)
+    return VLA(cfg).eval()
+
+
+def _batch(b=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "image": torch.rand(b, 3, 16, 16, generator=g),
+        "lang": torch.randn(b, 4, 8, generator=g),
+        "lang_mask": torch.tensor([[1, 1, 1, 0], [1, 1, 1, 1]][:b], dtype=torch.bool),
+        "state": torch.randn(b, 5, generator=g),
+        "actions": torch.randn(b, 4, 3, generator=g),
+    }
+
+
+def test_actions_see_the_prefix_and_the_prefix_never_sees_actions():
+    model = _tiny()
+    b = _batch()
+    kvs, keep = model.encode_prefix(b["image"], b["lang"], b["lang_mask"], b["state"])
+    tau = torch.full((2,), 0.3)
+    v1 = model.velocity(kvs, keep, b["actions"], tau)
+    v2 = model.velocity(kvs, keep, b["actions"] + 1.0, tau)
+    assert not torch.allclose(v1, v2)  # the expert reads its own action tokens
+    b2 = dict(b, state=b["state"] + 1.0)
+    kvs2, _ = model.encode_prefix(b2["image"], b2["lang"], b2["lang_mask"], b2["state"])
+    assert not torch.allclose(model.velocity(kvs2, keep, b["actions"], tau), v1)  # and the prefix
+    # The prefix is computed without actions at all, so it cannot depend on them; padded
+    # language tokens are invisible: changing one changes nothing.
+    b3 = dict(b, lang=b["lang"].clone())
+    b3["lang"][0, 3] += 5.0
+    kvs3, _ = model.encode_prefix(b3["image"], b3["lang"], b3["lang_mask"], b3["state"])
+    v3 = model.velocity(kvs3, keep, b["actions"], tau)
+    torch.testing.assert_close(v3[0], v1[0])
+
+
+def test_token_decoding_is_causal_and_the_cache_matches_teacher_forcing():
+    model = _tiny(head="tokens")
+    b = _batch()
+    kvs, keep = model.encode_prefix(b["image"], b["lang"], b["lang_mask"], b["state"])
+    tokens = torch.randint(0, 256, (2, 12))
+    logits = model.token_logits(kvs, keep, tokens)
+    changed = tokens.clone()
+    changed[:, 5] = (changed[:, 5] + 1) % 256
+    logits2 = model.token_logits(kvs, keep, changed)
+    torch.testing.assert_close(logits[:, :6], logits2[:, :6])  # position 5 predicts from < 5
+    assert not torch.allclose(logits[:, 6:], logits2[:, 6:])
+    greedy = model.sample_tokens(b["image"], b["lang"], b["lang_mask"], b["state"])
+    forced = model.token_logits(kvs, keep, greedy.reshape(2, -1)).argmax(-1)
+    assert torch.equal(forced, greedy.reshape(2, -1))
+
+
+def test_losses_and_knowledge_insulation():
+    b = _batch()
+    tok = ActionTokenizer(torch.full((3,), -3.0), torch.full((3,), 3.0))
+    tokens = tok.encode(b["actions"]).reshape(2, -1)
+    model = _tiny(head="both").train()
+    out = model.loss(b, tokens)
+    torch.testing.assert_close(out["loss"], out["ce"] + 10.0 * out["flow"])
+    model.zero_grad()
+    model.flow_loss(
+        *model.encode_prefix(b["image"], b["lang"], b["lang_mask"], b["state"]), b["actions"]
+    ).backward()
+    assert model.patch_embed.weight.grad is None or model.patch_embed.weight.grad.abs().sum() == 0
+    leaky = _tiny(head="both", insulate=False).train()
+    leaky.flow_loss(
+        *leaky.encode_prefix(b["image"], b["lang"], b["lang_mask"], b["state"]), b["actions"]
+    ).backward()
+    assert leaky.patch_embed.weight.grad.abs().sum() > 0
+
+
+def test_flow_sampling_returns_a_chunk():
+    model = _tiny(head="flow")
+    b = _batch()
+    chunk = model.sample_flow(b["image"], b["lang"], b["lang_mask"], b["state"])
+    assert chunk.shape == (2, 4, 3) and torch.isfinite(chunk).all()

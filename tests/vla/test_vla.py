@@ -20,7 +20,7 @@ def test_interpolation_and_target_follow_the_texts_convention():
 
 def test_beta_sampling_favours_low_tau():
     tau = sample_tau(100_000, generator=torch.Generator().manual_seed(0))
-    assert 0.0 <= tau.min() and tau.max() < 1.0
+    assert tau.min() >= 0.0 and tau.max() < 1.0
     assert (tau < 0.5).float().mean() > 0.6  # Beta(1, 1.5): P(tau < 0.5) = 1 - 0.5^1.5 = 0.65
     assert (tau < 0.5).float().mean() == pytest.approx(1 - 0.5**1.5, abs=0.01)
 

@@ -248,8 +248,9 @@ def _debug() -> TrainConfig:
 
 
 def _g1_stand() -> TrainConfig:
-    # rsl_rl-style settings for legged robots, sized for a 2-core CPU: 64 envs x 32 steps,
-    # an asymmetric critic that also reads the privileged state.
+    # rsl_rl-style settings for legged robots, sized for a 2-core CPU: 64 envs x 64 steps
+    # (smaller batches made the KL-adaptive lr collapse), an asymmetric critic that also
+    # reads the privileged state.
     return TrainConfig(
         env="g1-stand",
         total_steps=20_000_000,
@@ -257,15 +258,16 @@ def _g1_stand() -> TrainConfig:
         log_interval=1,
         ppo=PPOConfig(
             num_envs=64,
-            num_steps=32,
+            num_steps=64,
             gamma=0.99,
             gae_lambda=0.95,
             lr=1e-3,
             lr_schedule="kl",
             desired_kl=0.01,
             epochs=5,
-            minibatch_size=512,
-            entropy_coef=0.005,
+            minibatch_size=1024,
+            # With an entropy bonus the policy's std kept growing once returns plateaued.
+            entropy_coef=0.0,
             clip_value=True,
             max_grad_norm=1.0,
             hidden_sizes=(256, 128, 128),

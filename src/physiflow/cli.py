@@ -29,6 +29,7 @@ commands:
   plot DIR... plot learning curves to a PNG
   export onnx DIR -o FILE.onnx   the actor and its normaliser as ONNX
   bench env   env control steps/s against the bare physics rate
+  bench vla   action-chunk latency of the VLA (flow or token head)
   demo        train PPO on CartPole-v1, evaluate it and plot its learning curve
 
 Run `physiflow <command> --help` for the options of each."""
@@ -97,6 +98,15 @@ class BenchEnvArgs:
     env: str = "g1-stand"
     num_envs: int = 64
     seconds: float = 3.0
+
+
+@dataclass(frozen=True)
+class BenchVLAArgs:
+    """Latency of one action chunk (50 steps) at the default VLA size, batch 1."""
+
+    head: Literal["flow", "tokens"] = "flow"
+    repeats: int = 30
+    threads: int | None = None
 
 
 @dataclass(frozen=True)
@@ -308,11 +318,19 @@ def _export(argv: list[str]) -> int:
 
 
 def _bench(argv: list[str]) -> int:
-    benches = {"env": _bench_env}
+    benches = {"env": _bench_env, "vla": _bench_vla}
     if not argv or argv[0] not in benches:
         got = argv[0] if argv else "nothing"
         raise UserError(f"`physiflow bench` needs one of {sorted(benches)}; got {got}")
     return benches[argv[0]](argv[1:])
+
+
+def _bench_vla(argv: list[str]) -> int:
+    from physiflow.vla.bench import bench_vla
+
+    args = tyro.cli(BenchVLAArgs, args=argv, prog="physiflow bench vla")
+    print(json.dumps(bench_vla(args.head, args.repeats, args.threads)))
+    return 0
 
 
 def _bench_env(argv: list[str]) -> int:

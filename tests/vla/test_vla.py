@@ -136,3 +136,11 @@ def test_flow_sampling_returns_a_chunk():
     b = _batch()
     chunk = model.sample_flow(b["image"], b["lang"], b["lang_mask"], b["state"])
     assert chunk.shape == (2, 4, 3) and torch.isfinite(chunk).all()
+
+
+def test_bench_vla_reports_latency():
+    from physiflow.vla.bench import bench_vla
+
+    result = bench_vla("flow", repeats=2, threads=1)
+    assert result["chunk"] == 50 and result["chunk_latency_ms_median"] > 0
+    assert result["chunk_latency_ms_p95"] >= result["chunk_latency_ms_median"]

@@ -1,0 +1,51 @@
+"""``physiflow bench vla``: time to produce one action chunk at the default model size."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from physiflow.vla.model import VLA, VLAConfig
+
+# The default g1-reach sizes: 15 actuated joints' worth of actions per step, a 64x64 camera.
+DEFAULT = dict(state_dim=43, action_dim=14, chunk=50, image_size=64, lang_tokens=12)
+
+
+def bench_vla(head: str, repeats: int = 30, threads: int | None = None) -> dict:
+    if threads is not None:
+        torch.set_num_threads(threads)
+    cfg = VLAConfig(
+        state_dim=DEFAULT["state_dim"],
+        action_dim=DEFAULT["action_dim"],
+        chunk=DEFAULT["chunk"],
+        image_size=DEFAULT["image_size"],
+        head=head,
+    )
+    model = VLA(cfg).eval()
+    batch = {
+        "image": torch.rand(1, 3, cfg.image_size, cfg.image_size),
+        "lang": torch.randn(1, DEFAULT["lang_tokens"], cfg.lang_dim),
+        "lang_mask": torch.ones(1, DEFAULT["lang_tokens"], dtype=torch.bool),
+        "state": torch.randn(1, cfg.state_dim),
+    }
+    sample = model.sample_flow if head == "flow" else model.sample_tokens
+    repeats = repeats if head == "flow" else max(3, repeats // 10)
+    for _ in range(2):
+        sample(**batch)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        sample(**batch)
+        times.append((time.perf_counter() - start) * 1e3)
+    return {
+        "head": head,
+        "chunk": cfg.chunk,
+        "action_dim": cfg.action_dim,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "chunk_latency_ms_median": round(float(np.median(times)), 2),
+        "chunk_latency_ms_p95": round(float(np.percentile(times, 95)), 2),
+        "repeats": repeats,
+        "torch_threads": torch.get_num_threads(),
+    }

@@ -30,6 +30,7 @@ commands:
   export onnx DIR -o FILE.onnx   the actor and its normaliser as ONNX
   bench env   env control steps/s against the bare physics rate
   bench vla   action-chunk latency of the VLA (flow or token head)
+  bench render  head-camera frames per second of g1-reach
   demo        train PPO on CartPole-v1, evaluate it and plot its learning curve
 
 Run `physiflow <command> --help` for the options of each."""
@@ -98,6 +99,14 @@ class BenchEnvArgs:
     env: str = "g1-stand"
     num_envs: int = 64
     seconds: float = 3.0
+
+
+@dataclass(frozen=True)
+class BenchRenderArgs:
+    """Head-camera frames per second (offscreen; MUJOCO_GL=egl on a machine without display)."""
+
+    env: str = "g1-reach"
+    frames: int = 200
 
 
 @dataclass(frozen=True)
@@ -181,17 +190,25 @@ def _record(argv: list[str]) -> int:
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     if args.scripted is not None:
-        raise UserError(f"no scripted expert named {args.scripted!r} (none are registered yet)")
-    model, _ = load_policy(args.policy)
+        from physiflow.il.record import scripted_expert
+
+        factory = scripted_expert(args.scripted)
+        if factory is None:
+            raise UserError(f"no scripted expert named {args.scripted!r}; expected g1-reach")
+        expert, bind = factory, True
+    else:
+        model, _ = load_policy(args.policy)
+        expert, bind = policy_actor(model), False
     try:
         result = record(
-            policy_actor(model),
+            expert,
             args.env,
             args.episodes,
             args.out,
             seed=args.seed,
             num_envs=args.num_envs,
             task=args.task,
+            bind_to_env=bind,
         )
     except KeyboardInterrupt:
         print(json.dumps({"dataset": str(args.out), "interrupted": True}))
@@ -318,11 +335,49 @@ def _export(argv: list[str]) -> int:
 
 
 def _bench(argv: list[str]) -> int:
-    benches = {"env": _bench_env, "vla": _bench_vla}
+    benches = {"env": _bench_env, "vla": _bench_vla, "render": _bench_render}
     if not argv or argv[0] not in benches:
         got = argv[0] if argv else "nothing"
         raise UserError(f"`physiflow bench` needs one of {sorted(benches)}; got {got}")
     return benches[argv[0]](argv[1:])
+
+
+def _bench_render(argv: list[str]) -> int:
+    import time
+
+    import numpy as np
+
+    from physiflow.envs import make
+
+    args = tyro.cli(BenchRenderArgs, args=argv, prog="physiflow bench render")
+    env = make(args.env, num_envs=1)
+    if not hasattr(env, "camera_images"):
+        raise UserError(f"env {args.env} has no camera; expected g1-reach")
+    env.reset()
+    env.camera_images()
+    start = time.perf_counter()
+    for _ in range(args.frames):
+        env.step(np.zeros((1, *env.spec.action_space.shape)))
+        env.camera_images()
+    total = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(args.frames):
+        env.camera_images()
+    render_only = time.perf_counter() - start
+    env.close()
+    shape = env.spec.extras["image_shape"]
+    print(
+        json.dumps(
+            {
+                "env": args.env,
+                "image": list(shape),
+                "frames": args.frames,
+                "frames_per_s": round(args.frames / render_only, 1),
+                "steps_with_frames_per_s": round(args.frames / total, 1),
+            }
+        )
+    )
+    return 0
 
 
 def _bench_vla(argv: list[str]) -> int:

@@ -65,7 +65,14 @@ def _register_builtin() -> None:
 
     register("g1-stand", g1_stand)
     register("g1-balance", g1_balance)
+
+    def g1_reach(num_envs: int = 1, seed: int = 0, **kwargs):
+        from physiflow.envs.g1.reach import G1Reach
+
+        return G1Reach(num_envs=num_envs, seed=seed, **kwargs)
+
     register("g1-walk", g1_walk)
+    register("g1-reach", g1_reach)
 
 
 _register_builtin()

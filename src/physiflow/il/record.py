@@ -22,8 +22,17 @@ TASKS = {
 }
 
 
+def scripted_expert(name: str):
+    """A task's scripted expert as a factory ``env -> act``; None if the task has none."""
+    if name == "g1-reach":
+        from physiflow.envs.g1.reach import ReachExpert
+
+        return ReachExpert
+    return None
+
+
 def record(
-    act: Callable[[dict[str, np.ndarray]], np.ndarray],
+    act: Callable[[dict[str, np.ndarray]], np.ndarray] | Callable,
     env_name: str,
     episodes: int,
     out: Path,
@@ -31,13 +40,22 @@ def record(
     num_envs: int = 16,
     task: str | None = None,
     progress: bool = True,
+    bind_to_env: bool = False,
+    images: bool = True,
+    env_kwargs: dict | None = None,
 ) -> dict:
-    """Record ``episodes`` complete episodes of ``act`` (obs dict -> actions) into ``out``."""
+    """Record ``episodes`` complete episodes of ``act`` (obs dict -> actions) into ``out``.
+    With ``bind_to_env``, ``act`` is a factory called with the env (scripted experts). Envs
+    with a camera (``camera_images``) also record ``observation.images.head``; envs with
+    per-episode instructions (``instructions``) store each episode's as its task."""
     from tqdm import tqdm
 
     n = max(1, min(num_envs, episodes))
-    env = make(env_name, num_envs=n, seed=seed)
+    env = make(env_name, num_envs=n, seed=seed, **(env_kwargs or {}))
+    if bind_to_env:
+        act = act(env)
     spec = env.spec
+    camera = images and hasattr(env, "camera_images")
     state_dim = spec.obs_shapes["policy"][0]
     action_dim = 1 if spec.action_space.kind == "discrete" else spec.action_space.dim
     writer = DatasetWriter(
@@ -46,37 +64,50 @@ def record(
         features={
             "observation.state": Feature("float32", (state_dim,)),
             "action": Feature("float32", (action_dim,)),
+            **(
+                {"observation.images.head": Feature("image", spec.extras["image_shape"])}
+                if camera
+                else {}
+            ),
         },
         robot_type="unitree_g1" if env_name.startswith("g1-") else None,
     )
     task = task or TASKS.get(env_name, env_name)
     states: list[list[np.ndarray]] = [[] for _ in range(n)]
     actions: list[list[np.ndarray]] = [[] for _ in range(n)]
+    frames: list[list[np.ndarray]] = [[] for _ in range(n)]
+    per_env_task = hasattr(env, "instructions")
     returns = np.zeros(n)
     finished_returns: list[float] = []
     successes: list[bool] = []
     obs = env.reset()
+    tasks = list(env.instructions) if per_env_task else [task] * n  # after reset draws them
     bar = tqdm(total=episodes, unit="episode", desc=f"record {env_name}", disable=not progress)
     try:
         while len(finished_returns) < episodes:
             action = act(obs)
             a = np.asarray(action, dtype=np.float32).reshape(n, action_dim)
+            images_now = env.camera_images() if camera else None
             for i in range(n):
                 states[i].append(obs["policy"][i].copy())
                 actions[i].append(a[i].copy())
+                if camera:
+                    frames[i].append(images_now[i])
             obs, reward, terminated, truncated, info = env.step(action)
             returns += reward
             for i in np.flatnonzero(terminated | truncated):
                 if len(finished_returns) >= episodes:
                     break
-                writer.add_episode(
-                    {"observation.state": np.stack(states[i]), "action": np.stack(actions[i])},
-                    task=task,
-                )
+                episode = {"observation.state": np.stack(states[i]), "action": np.stack(actions[i])}
+                if camera:
+                    episode["observation.images.head"] = np.stack(frames[i])
+                writer.add_episode(episode, task=tasks[i] if per_env_task else task)
                 finished_returns.append(float(returns[i]))
                 if "success" in info:
                     successes.append(bool(info["success"][i]))
-                states[i], actions[i], returns[i] = [], [], 0.0
+                states[i], actions[i], frames[i], returns[i] = [], [], [], 0.0
+                if per_env_task:
+                    tasks[i] = env.instructions[i]  # the instruction of the next episode
                 bar.update(1)
     finally:
         bar.close()

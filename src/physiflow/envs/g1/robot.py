@@ -135,8 +135,11 @@ class G1Model:
     sensor_adr: dict[str, slice]
 
     @staticmethod
-    def build(sim_dt: float = 0.002, gains: PDGains | None = None) -> G1Model:
+    def build(sim_dt: float = 0.002, gains: PDGains | None = None, edit=None) -> G1Model:
+        """``edit(spec)`` may add task objects (balls, cameras, constraints) before compiling."""
         spec = g1_spec(sim_dt, gains)
+        if edit is not None:
+            edit(spec)
         m = spec.compile()
         names = tuple(m.actuator(i).name for i in range(m.nu))
         joints = [m.joint(n) for n in names]

@@ -1,0 +1,385 @@
+"""``g1-reach``: language-conditioned reaching with the G1's arms.
+
+2-4 coloured balls float at random reachable positions in front of the robot; an instruction
+from templates names a hand and a ball ("touch the red ball with your left hand", "point at
+the blue ball with your right hand", "raise your right arm"). Success: the named palm within
+``success_radius`` of the named ball (touch), within 15 degrees of the ball's direction from
+the shoulder and at least 0.2 m out (point), or 0.25 m above the shoulder (raise); episodes
+end on success or after ``episode_s``.
+
+The policy moves the 14 arm joints (targets around the default pose); the legs and waist hold
+the home pose. The PD loop alone cannot keep the G1 upright (``g1-stand``'s baseline falls in
+about 1.3 s), so until the ``g1-balance`` controller is shipped the pelvis is welded to the
+world. A head camera renders only simple geometry (the floor, the balls, spheres on the
+palms): the full meshes are what makes software rendering slow, and the balls and hands are
+what the model must see.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from physiflow.envs.base import ActionSpace, EnvSpec, Obs
+from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM, G1Model
+from physiflow.envs.g1.sim import BatchedSim
+
+COLORS = {
+    "red": (0.9, 0.1, 0.1, 1.0),
+    "green": (0.1, 0.75, 0.2, 1.0),
+    "blue": (0.15, 0.3, 0.95, 1.0),
+    "yellow": (0.95, 0.85, 0.1, 1.0),
+}
+HANDS = ("left", "right")
+TEMPLATES = {
+    "touch": (
+        "touch the {color} ball with your {hand} hand",
+        "reach for the {color} ball with your {hand} hand",
+        "put your {hand} hand on the {color} ball",
+    ),
+    "point": ("point at the {color} ball with your {hand} hand",),
+    "raise": ("raise your {hand} arm",),
+}
+
+
+@dataclass(frozen=True)
+class ReachConfig:
+    sim_dt: float = 0.002
+    ctrl_dt: float = 0.02
+    episode_s: float = 4.0
+    num_balls: tuple[int, int] = (2, 4)
+    ball_radius: float = 0.04
+    workspace_low: tuple[float, float, float] = (0.18, -0.15, 0.90)
+    workspace_high: tuple[float, float, float] = (0.30, 0.15, 1.12)
+    min_separation: float = 0.1
+    success_radius: float = 0.05
+    task_weights: tuple[float, float, float] = (0.7, 0.15, 0.15)
+    """Probabilities of touch, point and raise instructions."""
+    image_size: int = 64
+    camera_pitch_deg: float = 40.0
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.episode_s / self.ctrl_dt))
+
+
+def _edit_scene(cfg: ReachConfig):
+    def edit(spec: mujoco.MjSpec) -> None:
+        world = spec.worldbody
+        for name, rgba in COLORS.items():
+            body = world.add_body(name=f"ball_{name}", mocap=True, pos=[0, 0, -5])
+            body.add_geom(
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                size=[cfg.ball_radius, 0, 0],
+                rgba=rgba,
+                contype=0,
+                conaffinity=0,
+                group=1,
+            )
+        for side in HANDS:  # what the camera sees of the hands
+            hand = spec.body(f"{side}_wrist_yaw_link")
+            palm = spec.site(f"{side}_palm")
+            hand.add_geom(
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                size=[0.035, 0, 0],
+                pos=palm.pos,
+                rgba=[0.95, 0.95, 0.95, 1],
+                contype=0,
+                conaffinity=0,
+                group=1,
+            )
+            spec.add_sensor(
+                name=f"{side}_palm_pos",
+                type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                objtype=mujoco.mjtObj.mjOBJ_SITE,
+                objname=f"{side}_palm",
+            )
+        phi = np.deg2rad(cfg.camera_pitch_deg)
+        spec.body("torso_link").add_camera(
+            name="head",
+            pos=[0.08, 0.0, 0.42],
+            xyaxes=[0, -1, 0, np.sin(phi), 0, np.cos(phi)],
+            fovy=75,
+        )
+        # Pelvis welded in place: the legs cannot stand by PD alone (see the docstring).
+        spec.add_equality(
+            type=mujoco.mjtEq.mjEQ_WELD, name1="pelvis", objtype=mujoco.mjtObj.mjOBJ_BODY
+        )
+
+    return edit
+
+
+class G1Reach:
+    name = "g1-reach"
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int = 0,
+        config: ReachConfig | None = None,
+        nthread: int | None = None,
+        templates: dict[str, tuple[str, ...]] | None = None,
+        compositions: set[tuple[str, str]] | None = None,
+    ):
+        """``templates`` replace the instruction templates (for paraphrase tests);
+        ``compositions`` restricts (color, hand) pairs of touch/point instructions."""
+        self.cfg = cfg = config or ReachConfig()
+        self.num_envs = n = num_envs
+        self.robot = r = G1Model.build(cfg.sim_dt, edit=_edit_scene(cfg))
+        m = r.model
+        self.sim = BatchedSim(m, n, cfg.substeps, nthread=nthread)
+        self.rng = np.random.default_rng(seed)
+        self.templates = templates or TEMPLATES
+        self.compositions = compositions
+        self.arm_idx = {
+            "left": np.array([r.joint_names.index(j) for j in LEFT_ARM]),
+            "right": np.array([r.joint_names.index(j) for j in RIGHT_ARM]),
+        }
+        self.act_idx = np.concatenate([self.arm_idx["left"], self.arm_idx["right"]])
+        self.palm_adr = {h: r.sensor_adr[f"{h}_palm_pos"] for h in HANDS}
+        self.ball_mocap = np.array([m.body_mocapid[m.body(f"ball_{c}").id] for c in COLORS])
+        self.shoulder = {"left": np.array([0.0, 0.1, 1.077]), "right": np.array([0.0, -0.1, 1.077])}
+        self.spec = EnvSpec(
+            name=self.name,
+            obs_shapes={"policy": (14 + 14 + 6,), "privileged": (len(COLORS) * 4 + 3,)},
+            action_space=ActionSpace(
+                "continuous", shape=(14,), low=(-np.inf,) * 14, high=(np.inf,) * 14
+            ),
+            max_episode_steps=cfg.max_steps,
+            control_dt=cfg.ctrl_dt,
+            has_success=True,
+            extras={"image_shape": (cfg.image_size, cfg.image_size, 3)},
+        )
+        self.elapsed = np.zeros(n, dtype=np.int64)
+        self.ball_pos = np.zeros((n, len(COLORS), 3))
+        self.ball_active = np.zeros((n, len(COLORS)), dtype=bool)
+        self.kind = np.array(["touch"] * n, dtype=object)
+        self.color = np.array(["red"] * n, dtype=object)
+        self.hand = np.array(["left"] * n, dtype=object)
+        self.instructions = [""] * n
+        self._renderer = None
+
+    # -- episodes -----------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> Obs:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._reset(np.arange(self.num_envs))
+        return self._obs()
+
+    def _reset(self, idx: np.ndarray) -> None:
+        r, cfg = self.robot, self.cfg
+        self.sim.set_state(idx, r.default_qpos, np.zeros(r.model.nv))
+        self.elapsed[idx] = 0
+        colors = list(COLORS)
+        lo, hi = np.array(cfg.workspace_low), np.array(cfg.workspace_high)
+        for i in idx:
+            # The instruction first: which kind, hand and colour; then the scene around it.
+            kind = self.rng.choice(list(self.templates), p=self._kind_probs())
+            if self.compositions is not None and kind != "raise":
+                pairs = sorted(self.compositions)
+                color, hand = pairs[self.rng.integers(len(pairs))]
+            else:
+                color = colors[self.rng.integers(len(colors))]
+                hand = HANDS[self.rng.integers(2)]
+            k = self.rng.integers(cfg.num_balls[0], cfg.num_balls[1] + 1)
+            others = [c for c in range(len(colors)) if colors[c] != color]
+            active = [colors.index(color), *self.rng.choice(others, size=k - 1, replace=False)]
+            self.ball_active[i] = False
+            self.ball_active[i, active] = True
+            placed: list[np.ndarray] = []
+            for b in range(len(colors)):
+                if not self.ball_active[i, b]:
+                    self.ball_pos[i, b] = (0.0, 0.0, -5.0)
+                    continue
+                for _ in range(100):
+                    p = self.rng.uniform(lo, hi)
+                    if all(np.linalg.norm(p - q) > cfg.min_separation for q in placed):
+                        break
+                placed.append(p)
+                self.ball_pos[i, b] = p
+            template = self.templates[kind][self.rng.integers(len(self.templates[kind]))]
+            self.kind[i], self.color[i], self.hand[i] = kind, color, hand
+            self.instructions[i] = template.format(color=color, hand=hand)
+
+    def _kind_probs(self) -> np.ndarray:
+        kinds = list(self.templates)
+        w = np.array(
+            [
+                dict(zip(("touch", "point", "raise"), self.cfg.task_weights, strict=True))[k]
+                for k in kinds
+            ]
+        )
+        return w / w.sum()
+
+    # -- step ---------------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict]:
+        r = self.robot
+        action = np.clip(np.asarray(action, dtype=np.float64), -3.0, 3.0)
+        targets = np.tile(r.default_joints, (self.num_envs, 1))
+        targets[:, self.act_idx] += action
+        targets = np.clip(targets, r.joint_low, r.joint_high)
+        self.sim.step(targets)
+        self.elapsed += 1
+        success = self.success()
+        truncated = (self.elapsed >= self.cfg.max_steps) & ~success
+        terminated = success.copy()  # the task is done (not a failure; success says which)
+        dist = self._target_distance()
+        reward = (-dist + 1.0 * success).astype(np.float32)
+        info: dict[str, Any] = {
+            "success": success.copy(),
+            "metrics": {"target_distance_m": dist},
+            "instructions": list(self.instructions),
+        }
+        obs = self._obs()
+        done = terminated | truncated
+        if done.any():
+            info["final_obs"] = {g: x.copy() for g, x in obs.items()}
+            idx = np.flatnonzero(done)
+            self._reset(idx)
+            fresh = self._obs()
+            for g in obs:
+                obs[g][idx] = fresh[g][idx]
+        return obs, reward, terminated, truncated, info
+
+    # -- geometry -----------------------------------------------------------------------------
+    def palms(self) -> dict[str, np.ndarray]:
+        sd = self.sim.sensordata
+        return {h: sd[:, a] for h, a in self.palm_adr.items()}
+
+    def target_point(self) -> np.ndarray:
+        """[N, 3] where the named palm should go for each env's instruction."""
+        colors = list(COLORS)
+        out = np.zeros((self.num_envs, 3))
+        for i in range(self.num_envs):
+            sh = self.shoulder[self.hand[i]]
+            if self.kind[i] == "raise":
+                out[i] = sh + np.array([0.05, 0.0, 0.35])
+                continue
+            ball = self.ball_pos[i, colors.index(self.color[i])]
+            if self.kind[i] == "touch":
+                out[i] = ball
+            else:  # point: out along the shoulder -> ball line, short of the ball
+                d = ball - sh
+                out[i] = sh + d / np.linalg.norm(d) * np.clip(np.linalg.norm(d) - 0.07, 0.21, 0.38)
+        return out
+
+    def _target_distance(self) -> np.ndarray:
+        palms = self.palms()
+        palm = np.stack([palms[h][i] for i, h in enumerate(self.hand)])
+        return np.linalg.norm(palm - self.target_point(), axis=1)
+
+    def success(self) -> np.ndarray:
+        palms = self.palms()
+        colors = list(COLORS)
+        ok = np.zeros(self.num_envs, dtype=bool)
+        for i in range(self.num_envs):
+            palm, sh = palms[self.hand[i]][i], self.shoulder[self.hand[i]]
+            if self.kind[i] == "raise":
+                ok[i] = palm[2] > sh[2] + 0.25
+                continue
+            ball = self.ball_pos[i, colors.index(self.color[i])]
+            if self.kind[i] == "touch":
+                ok[i] = np.linalg.norm(palm - ball) < self.cfg.success_radius
+            else:
+                a, b = palm - sh, ball - sh
+                cos = a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9)
+                ok[i] = cos > np.cos(np.deg2rad(15.0)) and np.linalg.norm(a) > 0.2
+        return ok
+
+    def _obs(self) -> Obs:
+        r = self.robot
+        q = self.sim.qpos[:, r.qpos_adr[self.act_idx]] - r.default_joints[self.act_idx]
+        qd = self.sim.qvel[:, r.qvel_adr[self.act_idx]] * 0.1
+        palms = self.palms()
+        pelvis = np.array([0.0, 0.0, r.default_qpos[2]])
+        policy = np.concatenate([q, qd, palms["left"] - pelvis, palms["right"] - pelvis], 1)
+        target = np.zeros((self.num_envs, 3))
+        target[:, 0] = [("touch", "point", "raise").index(k) for k in self.kind]
+        target[:, 1] = [list(COLORS).index(c) for c in self.color]
+        target[:, 2] = [HANDS.index(h) for h in self.hand]
+        privileged = np.concatenate(
+            [self.ball_pos.reshape(self.num_envs, -1), self.ball_active.astype(float), target], 1
+        )
+        return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}
+
+    # -- camera -------------------------------------------------------------------------------
+    def camera_images(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """Head-camera RGB images [len(idx), S, S, 3] uint8 (MUJOCO_GL=egl without a display)."""
+        m, s = self.robot.model, self.cfg.image_size
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(m, s, s)
+            self._render_data = mujoco.MjData(m)
+            self._vopt = mujoco.MjvOption()
+            self._vopt.geomgroup[:] = [1, 1, 0, 0, 0, 0]  # floor and proxies, no meshes
+        idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
+        out = np.zeros((len(idx), s, s, 3), dtype=np.uint8)
+        d = self._render_data
+        for j, i in enumerate(idx):
+            d.qpos[:] = self.sim.qpos[i]
+            d.mocap_pos[self.ball_mocap] = self.ball_pos[i]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_camlight(m, d)
+            self._renderer.update_scene(d, camera="head", scene_option=self._vopt)
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            out[j] = self._renderer.render()
+        return out
+
+    def render(self, index: int = 0) -> np.ndarray:
+        return self.camera_images(np.array([index]))[0]
+
+    def close(self) -> None:
+        self.sim.close()
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class ReachExpert:
+    """Scripted expert for ``g1-reach``: damped least-squares inverse kinematics on the named
+    arm's 7-joint chain (MuJoCo site Jacobians at the measured configuration). The error is
+    measured at the real palm and integrated into the commanded joint targets, which removes
+    the sag that gravity leaves under a pure PD loop; the step is capped, so trajectories are
+    smooth. The other arm returns to its default pose."""
+
+    def __init__(self, env: G1Reach, max_step_m: float = 0.02, damping: float = 0.05):
+        self.env, self.max_step, self.damping = env, max_step_m, damping
+        m = env.robot.model
+        self.data = mujoco.MjData(m)
+        self.cmd = np.zeros((env.num_envs, 14))
+        self.site = {h: m.site(f"{h}_palm").id for h in HANDS}
+        r = env.robot
+        self.dofs = {h: r.qvel_adr[env.arm_idx[h]] for h in HANDS}
+        self.cols = {"left": slice(0, 7), "right": slice(7, 14)}
+        self.low = r.joint_low[env.act_idx] - r.default_joints[env.act_idx]
+        self.high = r.joint_high[env.act_idx] - r.default_joints[env.act_idx]
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        env, m, d = self.env, self.env.robot.model, self.data
+        self.cmd[env.elapsed == 0] = 0.0  # a new episode starts from the default pose
+        targets = env.target_point()
+        jac = np.zeros((3, m.nv))
+        for i in range(env.num_envs):
+            hand = env.hand[i]
+            other = "right" if hand == "left" else "left"
+            d.qpos[:] = env.sim.qpos[i]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            err = targets[i] - d.site_xpos[self.site[hand]]
+            norm = np.linalg.norm(err)
+            if norm > self.max_step:
+                err *= self.max_step / norm
+            mujoco.mj_jacSite(m, d, jac, None, self.site[hand])
+            j = jac[:, self.dofs[hand]]
+            dq = j.T @ np.linalg.solve(j @ j.T + self.damping**2 * np.eye(3), err)
+            self.cmd[i, self.cols[hand]] += dq
+            self.cmd[i, self.cols[other]] *= 0.9
+        self.cmd = np.clip(self.cmd, self.low, self.high)
+        return self.cmd.copy()

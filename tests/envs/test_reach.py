@@ -1,0 +1,66 @@
+"""g1-reach: instructions, success tests, the scripted expert, the camera."""
+
+import numpy as np
+import pytest
+
+from physiflow.envs.g1.reach import COLORS, G1Reach, ReachExpert
+
+
+def test_instructions_name_a_present_ball_and_a_hand():
+    env = G1Reach(num_envs=16, seed=0)
+    env.reset()
+    colors = list(COLORS)
+    for i, text in enumerate(env.instructions):
+        assert env.hand[i] in text
+        if env.kind[i] != "raise":
+            assert env.color[i] in text
+            assert env.ball_active[i, colors.index(env.color[i])]
+    active = env.ball_active.sum(1)
+    assert active.min() >= 2 and active.max() <= 4
+
+
+def test_scripted_expert_succeeds_and_success_needs_the_named_hand():
+    env = G1Reach(num_envs=8, seed=3)
+    obs = env.reset()
+    expert = ReachExpert(env)
+    results = []
+    while len(results) < 16:
+        obs, _, term, trunc, info = env.step(expert(obs))
+        results += list(info["success"][term | trunc])
+    assert np.mean(results) >= 0.9
+    # Put the other palm on the ball: not a success.
+    env.reset()
+    i = int(np.flatnonzero(env.kind == "touch")[0]) if (env.kind == "touch").any() else None
+    if i is not None:
+        ball = env.ball_pos[i, list(COLORS).index(env.color[i])]
+        other = "right" if env.hand[i] == "left" else "left"
+        env.sim.sensordata[i, env.palm_adr[other]] = ball
+        env.sim.sensordata[i, env.palm_adr[env.hand[i]]] = ball + 0.3
+        assert not env.success()[i]
+        env.sim.sensordata[i, env.palm_adr[env.hand[i]]] = ball + 0.01
+        assert env.success()[i]
+
+
+def test_held_out_compositions_and_new_templates():
+    allowed = {("red", "left"), ("blue", "right")}
+    env = G1Reach(
+        num_envs=32,
+        seed=1,
+        compositions=allowed,
+        templates={"touch": ("tap the {color} sphere using the {hand} hand",)},
+    )
+    env.reset()
+    for i in range(32):
+        assert (env.color[i], env.hand[i]) in allowed or env.kind[i] == "raise"
+        assert env.instructions[i].startswith("tap the ")
+
+
+def test_camera_sees_the_balls():
+    pytest.importorskip("mujoco")
+    env = G1Reach(num_envs=2, seed=0)
+    env.reset()
+    images = env.camera_images()
+    assert images.shape == (2, 64, 64, 3) and images.dtype == np.uint8
+    # Saturated ball colours are in view (the floor and sky are grey).
+    spread = images.max(-1).astype(int) - images.min(-1).astype(int)
+    assert (spread > 100).mean() > 0.01

@@ -24,6 +24,7 @@ commands:
   train ppo   train PPO on an env (CartPole-v1, any Gymnasium id, physiflow envs)
   train bc    behaviour cloning from a dataset
   train distill  DAgger: a privileged teacher distilled into a student
+  train vla   a vision-language-action model on a g1-reach dataset
   record      roll out an expert policy into a LeRobot-layout dataset
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
@@ -54,6 +55,12 @@ class EvalArgs:
     video: Path | None = None
     """Also render one episode to this .mp4 (or .gif) file."""
     device: str = "cpu"
+    instructions: Path | None = None
+    """VLA on g1-reach: instruction templates ({color}, {hand}), one a line, used instead of
+    the training templates."""
+    replan: int = 10
+    """VLA: steps between chunk predictions (overlaps are blended)."""
+    max_parallel: int = 32
 
 
 @dataclass(frozen=True)
@@ -233,6 +240,14 @@ def _train_distill(argv: list[str]) -> int:
     return 0
 
 
+def _train_vla(argv: list[str]) -> int:
+    from physiflow.vla.train import VLATrainConfig, train_vla
+
+    cfg = tyro.cli(VLATrainConfig, args=argv, prog="physiflow train vla")
+    print(json.dumps(train_vla(cfg)))
+    return 0
+
+
 def _eval(argv: list[str]) -> int:
     from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
 
@@ -257,6 +272,25 @@ def _eval(argv: list[str]) -> int:
 
     probe = load_checkpoint(resolve_checkpoint(args.path))
     env = args.env or probe.meta.get("env") or probe.config.get("env")
+    if probe.meta.get("kind") == "vla":
+        from physiflow.vla.policy import load_vla, read_templates, vla_actor
+
+        model, language = load_vla(probe)
+        kwargs = {}
+        if args.instructions is not None:
+            kwargs["templates"] = read_templates(args.instructions)
+        result = evaluate(
+            vla_actor(model, language, probe.meta, args.replan),
+            env,
+            args.episodes,
+            seed=args.seed,
+            max_parallel=args.max_parallel,
+            bind_to_env=True,
+            env_kwargs=kwargs,
+        )
+        result.update(checkpoint=str(probe.path), step=probe.meta.get("step"))
+        print(json.dumps(result))
+        return 0
     if probe.meta.get("kind") in ("bc", "student"):
         from physiflow.il.distill import student_actor
         from physiflow.il.train_bc import bc_actor, load_bc
@@ -416,7 +450,12 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if argv else 2
         command, rest = argv[0], argv[1:]
         if command == "train":
-            algos = {"ppo": _train_ppo, "bc": _train_bc, "distill": _train_distill}
+            algos = {
+                "ppo": _train_ppo,
+                "bc": _train_bc,
+                "distill": _train_distill,
+                "vla": _train_vla,
+            }
             if not rest or rest[0] not in algos:
                 got = rest[0] if rest else "nothing"
                 raise UserError(

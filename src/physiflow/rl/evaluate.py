@@ -88,11 +88,19 @@ def zero_action(env_spec):
 
 
 def evaluate(
-    act, env_name: str, episodes: int, seed: int = 10_000, max_parallel: int = 128, check=None
+    act,
+    env_name: str,
+    episodes: int,
+    seed: int = 10_000,
+    max_parallel: int = 128,
+    check=None,
+    bind_to_env: bool = False,
+    env_kwargs: dict | None = None,
 ) -> dict:
     """Mean and std of the return over ``episodes`` complete episodes, and ``success_rate``
     where the env defines success. Each env in a batch contributes its first episode only,
-    so the result does not favour short episodes."""
+    so the result does not favour short episodes. With ``bind_to_env``, ``act`` is a factory
+    called with each env it will drive (policies that read the env's camera)."""
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
     returns: list[float] = []
@@ -103,15 +111,16 @@ def evaluate(
     batch_seed = seed
     while len(returns) < episodes:
         n = min(episodes - len(returns), max_parallel)
-        env = make(env_name, num_envs=n, seed=batch_seed)
+        env = make(env_name, num_envs=n, seed=batch_seed, **(env_kwargs or {}))
         if check is not None:
             check(env.spec)
         obs = env.reset()
+        step_fn = act(env) if bind_to_env else act
         ep_ret = np.zeros(n)
         ep_len = np.zeros(n, dtype=np.int64)
         finished = np.zeros(n, dtype=bool)
         while not finished.all():
-            obs, reward, terminated, truncated, info = env.step(act(obs))
+            obs, reward, terminated, truncated, info = env.step(step_fn(obs))
             live = ~finished
             for key, value in info.get("metrics", {}).items():
                 metric_sums[key] = metric_sums.get(key, 0.0) + float(np.asarray(value)[live].sum())

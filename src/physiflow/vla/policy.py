@@ -1,0 +1,103 @@
+"""Running a trained VLA in closed loop: chunks predicted every ``replan`` steps, overlapping
+chunks blended by temporal ensembling (older predictions weighted higher, as in ACT), so the
+seams between chunks stay smooth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physiflow.envs.g1.reach import TEMPLATES
+from physiflow.errors import UserError
+from physiflow.utils import checkpoint as ckpt
+from physiflow.vla.language import MiniLM, WordEmbedding
+from physiflow.vla.model import VLA, VLAConfig
+from physiflow.vla.tokenizer import ActionTokenizer
+
+
+def load_vla(c: ckpt.Checkpoint):
+    cfg = VLAConfig(**c.meta["vla_config"])
+    model = VLA(cfg)
+    ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)
+    if c.meta["language"] == "learned":
+        words = WordEmbedding(c.meta["vocabulary"][1:])
+        ckpt.load_into(
+            words, {k[6:]: v for k, v in c.model.items() if k.startswith("words.")}, c.path
+        )
+        language = words
+    else:
+        language = MiniLM()
+    return model.eval(), language
+
+
+class ChunkQueue:
+    """Per env, the chunks still covering future steps; ``action`` blends them."""
+
+    def __init__(self, num_envs: int, m: float = 0.1):
+        self.m = m
+        self.chunks: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(num_envs)]
+
+    def clear(self, i: int) -> None:
+        self.chunks[i] = []
+
+    def add(self, i: int, t: int, chunk: np.ndarray) -> None:
+        self.chunks[i] = [(s, c) for s, c in self.chunks[i] if t - s < len(c)] + [(t, chunk)]
+
+    def action(self, i: int, t: int) -> np.ndarray:
+        live = [(s, c) for s, c in self.chunks[i] if 0 <= t - s < len(c)]
+        weights = np.exp(-self.m * np.arange(len(live)))  # oldest first, highest weight
+        acts = np.stack([c[t - s] for s, c in live])
+        return (weights[:, None] * acts).sum(0) / weights.sum()
+
+
+def vla_actor(model: VLA, language, meta: dict, replan: int = 10):
+    """A factory ``env -> act`` for ``evaluate`` (the VLA needs the env's camera and
+    instructions, which are not part of the observation arrays)."""
+    q01, q99 = np.asarray(meta["q01"]), np.asarray(meta["q99"])
+    mean, std = np.asarray(meta["state_mean"]), np.asarray(meta["state_std"])
+    tokens = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))
+
+    def factory(env):
+        queue = ChunkQueue(env.num_envs)
+
+        @torch.no_grad()
+        def act(obs: dict[str, np.ndarray]) -> np.ndarray:
+            t = env.elapsed
+            for i in np.flatnonzero(t == 0):
+                queue.clear(i)
+            need = np.flatnonzero(t % replan == 0)
+            if len(need):
+                image = torch.from_numpy(env.camera_images(need)).permute(0, 3, 1, 2).float() / 255
+                state = torch.from_numpy((obs["policy"][need] - mean) / std).float()
+                lang, mask = language([env.instructions[i] for i in need])
+                if model.cfg.head == "tokens":
+                    chunk = tokens.decode(model.sample_tokens(image, lang, mask, state))
+                else:
+                    chunk = model.sample_flow(image, lang, mask, state)
+                chunk = (chunk.numpy() + 1.0) / 2.0 * (q99 - q01) + q01
+                for j, i in enumerate(need):
+                    queue.add(i, int(t[i]), chunk[j])
+            return np.stack([queue.action(i, int(t[i])) for i in range(env.num_envs)])
+
+        return act
+
+    return factory
+
+
+def read_templates(path: Path) -> dict[str, tuple[str, ...]]:
+    """One template a line with {color} and {hand}; a line with "point" is a pointing
+    instruction, one with "raise" a raising one, every other line a touching one."""
+    lines = [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    if not lines:
+        raise UserError(f"--instructions {path} has no templates")
+    out: dict[str, list[str]] = {}
+    for ln in lines:
+        if "{hand}" not in ln:
+            raise UserError(f"--instructions {path}: template {ln!r} has no {{hand}}")
+        kind = "point" if "point" in ln else "raise" if "raise" in ln else "touch"
+        if kind != "raise" and "{color}" not in ln:
+            raise UserError(f"--instructions {path}: template {ln!r} has no {{color}}")
+        out.setdefault(kind, []).append(ln)
+    return {k: tuple(v) for k, v in out.items() if k in TEMPLATES}

@@ -1,0 +1,123 @@
+"""Record g1-reach demos, train a tiny VLA, resume it, and run it in closed loop."""
+
+import json
+
+import numpy as np
+import pytest
+
+from physiflow.cli import main
+from physiflow.errors import UserError
+from physiflow.utils.logging import read_metrics
+from physiflow.vla.policy import ChunkQueue, read_templates
+
+TINY = [
+    "--batch-size",
+    "4",
+    "--width",
+    "32",
+    "--depth",
+    "1",
+    "--vit-depth",
+    "1",
+    "--chunk",
+    "8",
+    "--log-every",
+    "5",
+    "--save-every",
+    "10",
+    "--no-progress",
+]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vla") / "demos"
+    assert (
+        main(
+            [
+                "record",
+                "--scripted",
+                "g1-reach",
+                "--env",
+                "g1-reach",
+                "--episodes",
+                "4",
+                "--num-envs",
+                "4",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+@pytest.mark.parametrize("head", ["flow", "tokens", "both"])
+def test_tiny_train_then_resume(tmp_path, demos, head):
+    run = tmp_path / head
+    extra = ["--token-pretrain-steps", "5"] if head == "both" else []
+    assert (
+        main(
+            [
+                "train",
+                "vla",
+                "--dataset",
+                str(demos),
+                "--out",
+                str(run),
+                "--head",
+                head,
+                "--language",
+                "learned",
+                "--steps",
+                "10",
+                *TINY,
+                *extra,
+            ]
+        )
+        == 0
+    )
+    assert main(["train", "vla", "--resume", str(run), "--steps", "20"]) == 0
+    rows = read_metrics(run / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [5, 10, 15, 20]
+    if head == "both":
+        assert "loss/flow" not in rows[0] and "loss/flow" in rows[-1]  # hybrid schedule
+
+
+def test_closed_loop_eval_with_new_instructions(tmp_path, demos, capsys):
+    run = tmp_path / "flow"
+    assert (
+        main(["train", "vla", "--dataset", str(demos), "--out", str(run), "--steps", "10", *TINY])
+        == 0
+    )
+    templates = tmp_path / "paraphrases.txt"
+    templates.write_text("tap the {color} sphere using your {hand} hand\n")
+    capsys.readouterr()
+    assert (
+        main(
+            ["eval", str(run), "--episodes", "2", "--instructions", str(templates), "--replan", "4"]
+        )
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
+
+
+def test_instruction_files_are_validated(tmp_path):
+    bad = tmp_path / "t.txt"
+    bad.write_text("touch the ball\n")
+    with pytest.raises(UserError, match="no {hand}"):
+        read_templates(bad)
+    bad.write_text("point with your {hand} hand\n")
+    with pytest.raises(UserError, match="no {color}"):
+        read_templates(bad)
+
+
+def test_chunk_queue_blends_overlapping_chunks():
+    q = ChunkQueue(1, m=0.0)
+    q.add(0, 0, np.zeros((4, 1)))
+    q.add(0, 2, np.ones((4, 1)))
+    assert q.action(0, 1)[0] == 0.0  # only the first chunk covers step 1
+    assert q.action(0, 3)[0] == pytest.approx(0.5)  # both cover step 3: equal weights at m = 0
+    assert q.action(0, 5)[0] == 1.0

@@ -23,9 +23,9 @@ from physiflow import __version__
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
+from physiflow.il.train_bc import finish_run
 from physiflow.rl.evaluate import load_policy
 from physiflow.rl.optim import Adam
-from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.logging import MetricsLogger
 from physiflow.utils.seeding import seed_everything
 
@@ -155,24 +155,13 @@ def distill(cfg: DistillConfig) -> dict:
         "teacher": str(tc.path),
         "physiflow_version": __version__,
     }
-    ckpt.save_checkpoint(
-        cfg.out / "checkpoints",
-        str(step),
-        config=config,
-        model=student.state_dict(),
-        trainer=opt.state_tensors(),
-        trainer_extra={},
-        meta=meta,
-        keep=1,
-    )
     summary = {
         "final_step": step,
         "iterations": cfg.iterations,
         "buffer": len(X),
         "wall_s": round(time.perf_counter() - start, 3),
     }
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return finish_run(cfg.out, step, config, student, opt, meta, summary)
 
 
 def student_actor(model: BCPolicy, history: int):

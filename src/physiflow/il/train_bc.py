@@ -127,16 +127,6 @@ def train_bc(cfg: BCConfig) -> dict:
         "frames": int(end),
         "physiflow_version": __version__,
     }
-    ckpt.save_checkpoint(
-        cfg.out / "checkpoints",
-        str(step),
-        config=config,
-        model=model.state_dict(),
-        trainer=opt.state_tensors(),
-        trainer_extra={},
-        meta=meta,
-        keep=1,
-    )
     summary = {
         "final_step": step,
         "epochs": cfg.epochs,
@@ -145,7 +135,22 @@ def train_bc(cfg: BCConfig) -> dict:
         "final_loss": total / max(batches, 1),
         "wall_s": round(time.perf_counter() - start, 3),
     }
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return finish_run(cfg.out, step, config, model, opt, meta, summary)
+
+
+def finish_run(out: Path, step: int, config: dict, model, opt, meta: dict, summary: dict) -> dict:
+    """The final checkpoint and summary.json of a supervised run (BC, distillation)."""
+    ckpt.save_checkpoint(
+        out / "checkpoints",
+        str(step),
+        config=config,
+        model=model.state_dict(),
+        trainer=opt.state_tensors(),
+        trainer_extra={},
+        meta=meta,
+        keep=1,
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 

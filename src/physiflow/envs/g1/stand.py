@@ -115,6 +115,8 @@ class G1Stand:
             m, n, cfg.substeps, nthread=nthread, per_env_models=cfg.randomization.enabled
         )
         self.rng = np.random.default_rng(seed)
+        if cfg.actuated not in ("all", "lower"):
+            raise UserError(f"actuated must be 'all' or 'lower', got {cfg.actuated!r}")
         self.act_idx = (
             np.arange(m.nu)
             if cfg.actuated == "all"
@@ -123,7 +125,6 @@ class G1Stand:
             )
         )
         na = len(self.act_idx)
-        self._base_kp = m.actuator_gainprm[:, 0].copy()
         self._base_friction = m.geom_friction[:, 0].copy()
         self._base_mass = m.body_mass.copy()
         self._weight = float(m.body_mass.sum() * 9.81)

@@ -1,4 +1,5 @@
-"""The ``physiflow`` command: train (ppo, bc, distill, vla) / record / eval / plot / export / bench / demo.
+"""The ``physiflow`` command: train (ppo, bc, distill, vla), record, eval, plot, export,
+bench and demo.
 
 Each subcommand is a typed dataclass; tyro turns its fields and docstrings into flags and
 ``--help``. Errors in user input print one line and exit with status 2.

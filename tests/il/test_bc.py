@@ -37,45 +37,14 @@ def test_policy_keeps_its_normalisation():
     assert torch.equal(state["action_mean"], torch.tensor([10.0, 20.0]))
 
 
-def test_record_train_eval(tmp_path, capsys):
-    assert (
-        main(
-            [
-                "train",
-                "ppo",
-                "--preset",
-                "debug",
-                "--env",
-                "Pendulum-v1",
-                "--out",
-                str(tmp_path / "expert"),
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "record",
-                "--policy",
-                str(tmp_path / "expert"),
-                "--env",
-                "Pendulum-v1",
-                "--episodes",
-                "4",
-                "--out",
-                str(tmp_path / "demos"),
-            ]
-        )
-        == 0
-    )
+def test_record_train_eval(tmp_path, pendulum_demos, capsys):
     assert (
         main(
             [
                 "train",
                 "bc",
                 "--dataset",
-                str(tmp_path / "demos"),
+                str(pendulum_demos),
                 "--env",
                 "Pendulum-v1",
                 "--out",
@@ -99,7 +68,7 @@ def test_record_train_eval(tmp_path, capsys):
                 "train",
                 "bc",
                 "--dataset",
-                str(tmp_path / "demos"),
+                str(pendulum_demos),
                 "--env",
                 "Pendulum-v1",
                 "--out",
@@ -110,45 +79,14 @@ def test_record_train_eval(tmp_path, capsys):
         )
 
 
-def test_dataset_that_does_not_fit_the_env(tmp_path, capsys):
-    assert (
-        main(
-            [
-                "train",
-                "ppo",
-                "--preset",
-                "debug",
-                "--env",
-                "Pendulum-v1",
-                "--out",
-                str(tmp_path / "expert"),
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "record",
-                "--policy",
-                str(tmp_path / "expert"),
-                "--env",
-                "Pendulum-v1",
-                "--episodes",
-                "1",
-                "--out",
-                str(tmp_path / "demos"),
-            ]
-        )
-        == 0
-    )
+def test_dataset_that_does_not_fit_the_env(tmp_path, pendulum_demos, capsys):
     capsys.readouterr()
     code = main(
         [
             "train",
             "bc",
             "--dataset",
-            str(tmp_path / "demos"),
+            str(pendulum_demos),
             "--env",
             "MountainCarContinuous-v0",
             "--out",
@@ -217,7 +155,7 @@ def test_distill_a_privileged_teacher_into_a_student(tmp_path, capsys):
     assert result["episodes"] == 2 and "success_rate" in result
 
 
-def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path):
+def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_demos):
     import dataclasses
 
     from physiflow.il.train_bc import load_bc
@@ -229,40 +167,9 @@ def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path):
         main(
             [
                 "train",
-                "ppo",
-                "--preset",
-                "debug",
-                "--env",
-                "Pendulum-v1",
-                "--out",
-                str(tmp_path / "expert"),
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "record",
-                "--policy",
-                str(tmp_path / "expert"),
-                "--env",
-                "Pendulum-v1",
-                "--episodes",
-                "2",
-                "--out",
-                str(tmp_path / "demos"),
-            ]
-        )
-        == 0
-    )
-    assert (
-        main(
-            [
-                "train",
                 "bc",
                 "--dataset",
-                str(tmp_path / "demos"),
+                str(pendulum_demos),
                 "--env",
                 "Pendulum-v1",
                 "--out",

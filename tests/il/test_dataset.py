@@ -140,24 +140,7 @@ def test_an_unlisted_data_file_is_ignored(tmp_path):
     assert Dataset(tmp_path / "ds").num_episodes == 3
 
 
-def test_killing_record_keeps_finished_episodes(tmp_path):
-    from physiflow.cli import main
-
-    assert (
-        main(
-            [
-                "train",
-                "ppo",
-                "--preset",
-                "debug",
-                "--env",
-                "Pendulum-v1",
-                "--out",
-                str(tmp_path / "expert"),
-            ]
-        )
-        == 0
-    )
+def test_killing_record_keeps_finished_episodes(tmp_path, pendulum_expert):
     out = tmp_path / "demos"
     proc = subprocess.Popen(
         [
@@ -166,7 +149,7 @@ def test_killing_record_keeps_finished_episodes(tmp_path):
             "physiflow",
             "record",
             "--policy",
-            str(tmp_path / "expert"),
+            str(pendulum_expert),
             "--env",
             "Pendulum-v1",
             "--episodes",

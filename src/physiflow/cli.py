@@ -298,11 +298,13 @@ def _eval(argv: list[str]) -> int:
 
         c = probe
         bc = load_bc(c)
-        if c.meta["kind"] == "student":
-            act = student_actor(bc, c.meta["history"])
-        else:
-            act = bc_actor(bc, 1)
-        result = evaluate(act, env, args.episodes, seed=args.seed)
+
+        def fresh_actor(_env):  # per batch of envs: history and chunk queues start empty
+            if c.meta["kind"] == "student":
+                return student_actor(bc, c.meta["history"])
+            return bc_actor(bc, 1)
+
+        result = evaluate(fresh_actor, env, args.episodes, seed=args.seed, bind_to_env=True)
         result.update(checkpoint=str(c.path), step=c.meta.get("step"))
         print(json.dumps(result))
         return 0

@@ -113,3 +113,34 @@ def test_running_norm_is_frozen_until_commit():
     before = norm(torch.tensor([[3.0]]))
     norm.observe(torch.full((100, 1), 50.0))
     assert norm(torch.tensor([[3.0]])) == pytest.approx(before.item())
+
+
+def test_init_from_ppo_widens_the_actor_exactly(tmp_path):
+    """A ``policy`` actor warm-starts a ``policy`` + ``privileged`` teacher: same actions and
+    values at first, since the new input columns start at zero weight."""
+    import dataclasses
+    from pathlib import Path
+
+    from physiflow.rl.config import preset
+    from physiflow.rl.evaluate import load_policy
+    from physiflow.rl.runner import PPORunner
+
+    shipped = Path(__file__).parents[2] / "checkpoints" / "g1-stand"
+    old, _ = load_policy(shipped)
+    base = preset("g1-stand", "g1-stand")
+    cfg = dataclasses.replace(
+        base,
+        init_actor=shipped,
+        ppo=dataclasses.replace(
+            base.ppo, num_envs=2, minibatch_size=64, actor_obs=("policy", "privileged")
+        ),
+    )
+    new = PPORunner(cfg, tmp_path).model
+    obs = {g: torch.randn(4, *s) for g, s in old.spec.obs_shapes.items()}
+    torch.testing.assert_close(new.policy(obs), old.policy(obs))
+    norm_obs = old.normalize(obs)
+    torch.testing.assert_close(new.value(norm_obs), old.value(norm_obs))
+    assert new.actor[0].weight.shape[1] > old.actor[0].weight.shape[1]
+    with pytest.raises(Exception, match="the body must match"):
+        bad = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, hidden_sizes=(32,)))
+        PPORunner(bad, tmp_path)

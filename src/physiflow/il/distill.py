@@ -130,7 +130,7 @@ def distill(cfg: DistillConfig) -> dict:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                total += float(loss)
+                total += float(loss.detach())
                 batches += 1
                 step += 1
         logger.log(

@@ -106,7 +106,7 @@ def train_bc(cfg: BCConfig) -> dict:
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss)
+            total += float(loss.detach())
             batches += 1
             step += 1
         logger.log(

@@ -152,7 +152,9 @@ class TrainConfig:
     """Show a progress bar on stderr."""
     tensorboard: bool = True
     init_actor: Path | None = None
-    """Start the actor from a behaviour-cloning run (same hidden sizes and activation)."""
+    """Start the actor from a behaviour-cloning run (same hidden sizes and activation) or
+    from a PPO run (same body; its actor's observation groups first, new ones start at
+    zero weight, the critic is copied where it matches)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:

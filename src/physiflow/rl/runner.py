@@ -81,7 +81,7 @@ class PPORunner:
             )
         self.model = build_model(cfg, spec).to(self.device)
         if cfg.init_actor is not None and not resume:
-            init_actor_from_bc(self.model, cfg.init_actor)
+            init_actor(self.model, cfg.init_actor)
         if self.world > 1:
             # Same weights everywhere; then each rank samples its own actions.
             _broadcast_parameters(self.model)
@@ -374,6 +374,60 @@ def _progress(cfg: TrainConfig, initial: int, enabled: bool):
         dynamic_ncols=True,
         desc=f"ppo {cfg.env}",
     )
+
+
+def init_actor(model: ActorCritic, path: Path) -> None:
+    """``--init-actor``: start from a behaviour-cloning run or from a PPO run."""
+    from physiflow.rl.evaluate import resolve_checkpoint
+
+    c = ckpt.load_checkpoint(resolve_checkpoint(path))
+    if c.meta.get("kind") == "bc":
+        init_actor_from_bc(model, path)
+    elif "model_spec" in c.meta:
+        init_from_ppo(model, c)
+    else:
+        raise UserError(
+            f"--init-actor {path}: expected a behaviour-cloning or PPO run, "
+            f"got a {c.meta.get('kind', 'unknown')!r} checkpoint"
+        )
+
+
+def init_from_ppo(model: ActorCritic, c: ckpt.Checkpoint) -> None:
+    """Warm-start from a PPO checkpoint whose actor reads a prefix of this actor's groups
+    (e.g. a ``policy`` actor becoming a ``policy`` + ``privileged`` teacher): the extra input
+    columns of the first layer start at zero, so the new actor computes exactly the old one's
+    actions; the critic, log-std and observation normalisers are copied where they match."""
+    old = ModelSpec.from_dict(c.meta["model_spec"])
+    m = model.spec
+    n = len(old.actor_obs)
+    same_body = (old.layout, old.hidden_sizes, old.activation, old.action_space.dim) == (
+        m.layout,
+        m.hidden_sizes,
+        m.activation,
+        m.action_space.dim,
+    )
+    prefix = tuple(m.actor_obs[:n]) == tuple(old.actor_obs) and all(
+        old.obs_shapes[g] == m.obs_shapes[g] for g in old.actor_obs
+    )
+    if m.layout != "separate" or not same_body or not prefix:
+        raise UserError(
+            f"--init-actor {c.path}: PPO actor (layout, hidden, activation, actions, obs) = "
+            f"{(old.layout, old.hidden_sizes, old.activation, old.action_space.dim, old.actor_obs)}"
+            f" cannot start {(m.layout, m.hidden_sizes, m.activation, m.action_space.dim)} "
+            f"reading {m.actor_obs}: the body must match and the old groups must come first"
+        )
+    state = c.model
+    own = model.state_dict()
+    with torch.no_grad():
+        for key, value in state.items():
+            if key not in own:
+                continue
+            if key == "actor.0.weight" and value.shape != own[key].shape:
+                w = torch.zeros_like(own[key])
+                w[:, : value.shape[1]] = value
+                own[key].copy_(w)
+            elif value.shape == own[key].shape:
+                own[key].copy_(value)
 
 
 def init_actor_from_bc(model: ActorCritic, bc_dir: Path) -> None:

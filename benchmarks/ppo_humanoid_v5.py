@@ -26,8 +26,10 @@ import torch
 from physiflow.rl.config import preset
 from physiflow.rl.evaluate import evaluate_policy
 from physiflow.rl.runner import PPORunner
+from physiflow.utils.logging import read_metrics
 
 RESULT = Path(__file__).parent / "results" / "ppo_humanoid_v5.json"
+PLOT = Path(__file__).resolve().parents[1] / "docs" / "ppo_humanoid_v5.png"
 
 
 def run_physiflow(seed: int, steps: int) -> dict:
@@ -44,7 +46,17 @@ def run_physiflow(seed: int, steps: int) -> dict:
     runner.train()
     wall = time.perf_counter() - start
     result = evaluate_policy(runner.model, "Humanoid-v5", episodes=10, seed=10_000 + seed)
-    return {"seed": seed, "wall_s": round(wall, 1), "eval_return": result["mean_return"]}
+    curve = [
+        (r["step"], round(r["episode_return_100"], 1))
+        for r in read_metrics(cfg.out / "metrics.jsonl")
+        if r.get("episode_return_100") is not None
+    ]
+    return {
+        "seed": seed,
+        "wall_s": round(wall, 1),
+        "eval_return": result["mean_return"],
+        "curve": curve,
+    }
 
 
 def run_sb3(seed: int, steps: int) -> dict:
@@ -73,28 +85,44 @@ def run_sb3(seed: int, steps: int) -> dict:
         device="cpu",
         verbose=0,
     )
-    model.learn(steps)
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    curve: list[tuple[int, float]] = []
+
+    class Curve(BaseCallback):  # the mean of the last 100 training episodes, per rollout
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if len(self.model.ep_info_buffer):
+                mean = float(np.mean([e["r"] for e in self.model.ep_info_buffer]))
+                curve.append((int(self.num_timesteps), round(mean, 1)))
+
+    model.learn(steps, callback=Curve())
     wall = time.perf_counter() - start
     eval_env = VecNormalize(
         make_vec_env("Humanoid-v5", n_envs=1, seed=10_000 + seed), training=False, norm_reward=False
     )
     eval_env.obs_rms = env.obs_rms
     mean, _ = sb3_evaluate(model, eval_env, n_eval_episodes=10, deterministic=True)
-    return {"seed": seed, "wall_s": round(wall, 1), "eval_return": float(mean)}
+    return {"seed": seed, "wall_s": round(wall, 1), "eval_return": float(mean), "curve": curve}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--only", choices=("physiflow", "sb3"), help="run one learner (pilots)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    runs = {"physiflow": [], "sb3": []}
+    learners = [(n, f) for n, f in (("physiflow", run_physiflow), ("sb3", run_sb3))]
+    learners = [(n, f) for n, f in learners if args.only in (None, n)]
+    runs: dict[str, list] = {n: [] for n, _ in learners}
     for seed in range(args.seeds):
-        for name, fn in (("physiflow", run_physiflow), ("sb3", run_sb3)):
+        for name, fn in learners:
             r = fn(seed, args.steps)
             runs[name].append(r)
-            print(name, r, flush=True)
+            print(name, {k: v for k, v in r.items() if k != "curve"}, flush=True)
     summary = {
         "steps": args.steps,
         "runs": runs,
@@ -105,9 +133,37 @@ def main() -> None:
         "numpy": np.__version__,
         "torch": torch.__version__,
     }
+    if args.only is not None:
+        print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
+        return  # a pilot: the result file holds full comparisons only
     RESULT.parent.mkdir(parents=True, exist_ok=True)
     RESULT.write_text(json.dumps(summary, indent=2))
+    plot(runs, PLOT)
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
+
+
+def plot(runs: dict[str, list], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for (name, rs), color in zip(runs.items(), ("tab:blue", "tab:orange"), strict=False):
+        for i, r in enumerate(rs):
+            steps, ret = zip(*r["curve"], strict=True) if r["curve"] else ((), ())
+            label = f"{name} (eval at 1M: {np.mean([x['eval_return'] for x in rs]):.0f})"
+            ax.plot(steps, ret, color=color, lw=1.2, label=label if i == 0 else None)
+    ax.axhline(716, color="k", ls="--", lw=1, label="CleanRL PPO, Humanoid-v4 (716)")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("training return (last 100 episodes)")
+    ax.set_title("Humanoid-v5, PPO with CleanRL's settings")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -191,7 +191,9 @@ def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_
         base,
         init_actor=tmp_path / "bc",
         out=tmp_path / "ppo",
-        ppo=dataclasses.replace(base.ppo, normalize_obs=True, critic_warmup_iterations=2),
+        ppo=dataclasses.replace(
+            base.ppo, normalize_obs=True, critic_warmup_iterations=2, lr_schedule="kl"
+        ),
     )
     runner = PPORunner(cfg, tmp_path / "ppo")
     obs = torch.randn(5, 3)
@@ -202,6 +204,8 @@ def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_
     runner.train(callback=lambda r: r.iteration == 2)
     for p, q in zip(runner.model.actor.parameters(), actor_before, strict=True):
         assert torch.equal(p, q)  # two warm-up updates moved only the critic
+    # The KL-adaptive step size must not grow while the actor is held (KL = 0 there).
+    assert runner.algo.lr == cfg.ppo.lr
     with pytest.raises(Exception, match="the PPO actor needs"):
         bad = dataclasses.replace(
             cfg, out=tmp_path / "ppo2", ppo=dataclasses.replace(cfg.ppo, hidden_sizes=(32,))

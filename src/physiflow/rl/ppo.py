@@ -76,6 +76,7 @@ class PPO:
         # policy objective, value loss, entropy, approx KL, clip fraction, minibatches
         stats = torch.zeros(6, device=device)
         epochs_run = 0
+        warming_up = self.updates_done < cfg.critic_warmup_iterations  # the critic alone
         for _ in range(cfg.epochs):
             epoch_kl = torch.zeros((), device=device)
             epoch_n = 0
@@ -92,7 +93,7 @@ class PPO:
                     values, mb.returns, mb.values if cfg.clip_value else None, clip_eps
                 )
                 ent = entropy.mean()
-                if self.updates_done < cfg.critic_warmup_iterations:
+                if warming_up:
                     loss = cfg.value_coef * v_loss  # the actor waits for a useful critic
                 else:
                     loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
@@ -122,7 +123,9 @@ class PPO:
                 dist.all_reduce(epoch_kl)
                 epoch_kl = epoch_kl / self.world
             mean_kl = float(epoch_kl)
-            if cfg.lr_schedule == "kl":
+            if cfg.lr_schedule == "kl" and not warming_up:
+                # During the critic warm-up the actor does not move, so KL = 0 would only
+                # inflate the step size for the first real update.
                 self._adapt_lr(mean_kl)
             if cfg.target_kl is not None and mean_kl > cfg.target_kl:
                 break

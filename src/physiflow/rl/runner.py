@@ -392,42 +392,71 @@ def init_actor(model: ActorCritic, path: Path) -> None:
         )
 
 
-def init_from_ppo(model: ActorCritic, c: ckpt.Checkpoint) -> None:
-    """Warm-start from a PPO checkpoint whose actor reads a prefix of this actor's groups
-    (e.g. a ``policy`` actor becoming a ``policy`` + ``privileged`` teacher): the extra input
-    columns of the first layer start at zero, so the new actor computes exactly the old one's
-    actions; the critic, log-std and observation normalisers are copied where they match."""
+def init_from_ppo(model: ActorCritic, c: ckpt.Checkpoint, adapt_count: float = 1e4) -> None:
+    """Warm-start from a PPO checkpoint on a task whose observations extend the old ones:
+    the old actor's groups come first in the new actor, and each old group is a prefix of
+    the new group of that name (``g1-stand``'s ``policy`` is a prefix of ``g1-balance``'s,
+    which appends the arm references; a ``policy`` actor may become ``policy`` +
+    ``privileged``). First-layer weights of the new input columns start at zero, so actor
+    and critic compute exactly the old outputs on the old inputs; the rest is copied. The
+    normalisers keep their statistics but their count is capped at ``adapt_count`` so the
+    statistics adapt to the new task's observation distribution within a few rollouts."""
     old = ModelSpec.from_dict(c.meta["model_spec"])
     m = model.spec
-    n = len(old.actor_obs)
-    same_body = (old.layout, old.hidden_sizes, old.activation, old.action_space.dim) == (
-        m.layout,
-        m.hidden_sizes,
-        m.activation,
-        m.action_space.dim,
-    )
-    prefix = tuple(m.actor_obs[:n]) == tuple(old.actor_obs) and all(
-        old.obs_shapes[g] == m.obs_shapes[g] for g in old.actor_obs
-    )
-    if m.layout != "separate" or not same_body or not prefix:
-        raise UserError(
-            f"--init-actor {c.path}: PPO actor (layout, hidden, activation, actions, obs) = "
-            f"{(old.layout, old.hidden_sizes, old.activation, old.action_space.dim, old.actor_obs)}"
-            f" cannot start {(m.layout, m.hidden_sizes, m.activation, m.action_space.dim)} "
-            f"reading {m.actor_obs}: the body must match and the old groups must come first"
+
+    def prefix(old_groups, new_groups) -> bool:
+        return tuple(new_groups[: len(old_groups)]) == tuple(old_groups) and all(
+            len(old.obs_shapes[g]) == len(m.obs_shapes[g]) == 1
+            and old.obs_shapes[g][0] <= m.obs_shapes[g][0]
+            for g in old_groups
         )
-    state = c.model
-    own = model.state_dict()
+
+    body = (old.layout, old.hidden_sizes, old.activation, old.action_space.dim)
+    if (
+        m.layout != "separate"
+        or body != (m.layout, m.hidden_sizes, m.activation, m.action_space.dim)
+        or not prefix(old.actor_obs, m.actor_obs)
+    ):
+        raise UserError(
+            f"--init-actor {c.path}: PPO actor (layout, hidden, activation, actions) = {body} "
+            f"reading {old.actor_obs} {[old.obs_shapes[g] for g in old.actor_obs]} cannot "
+            f"start {(m.layout, m.hidden_sizes, m.activation, m.action_space.dim)} reading "
+            f"{m.actor_obs}: the body must match and the old groups must come first"
+        )
+    state, own = c.model, model.state_dict()
+
+    def columns(groups, spec) -> dict[str, int]:
+        out, at = {}, 0
+        for g in groups:
+            out[g], at = at, at + spec.obs_shapes[g][0]
+        return out
+
     with torch.no_grad():
-        for key, value in state.items():
-            if key not in own:
+        for net, old_groups, new_groups in (
+            ("actor", old.actor_obs, m.actor_obs),
+            ("critic", old.critic_obs, m.critic_obs),
+        ):
+            if net == "critic" and not prefix(old_groups, new_groups):
+                continue  # a critic reading other groups starts fresh
+            for key in [k for k in state if k.startswith(f"{net}.")]:
+                if key == f"{net}.0.weight":
+                    w = torch.zeros_like(own[key])
+                    src, dst = columns(old_groups, old), columns(new_groups, m)
+                    for g in old_groups:
+                        d = old.obs_shapes[g][0]
+                        w[:, dst[g] : dst[g] + d] = state[key][:, src[g] : src[g] + d]
+                    own[key].copy_(w)
+                else:
+                    own[key].copy_(state[key])
+        if "log_std" in state and "log_std" in own:
+            own["log_std"].copy_(state["log_std"])
+        for g, norm in model.obs_norm.items():
+            if f"obs_norm.{g}.mean" not in state:
                 continue
-            if key == "actor.0.weight" and value.shape != own[key].shape:
-                w = torch.zeros_like(own[key])
-                w[:, : value.shape[1]] = value
-                own[key].copy_(w)
-            elif value.shape == own[key].shape:
-                own[key].copy_(value)
+            d = min(norm.mean.shape[0], state[f"obs_norm.{g}.mean"].shape[0])
+            norm.mean[:d] = state[f"obs_norm.{g}.mean"][:d]
+            norm.var[:d] = state[f"obs_norm.{g}.var"][:d]
+            norm.count.fill_(min(float(state[f"obs_norm.{g}.count"]), adapt_count))
 
 
 def init_actor_from_bc(model: ActorCritic, bc_dir: Path) -> None:

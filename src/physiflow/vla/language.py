@@ -32,7 +32,10 @@ class MiniLM:
 
 
 def pad(seqs: list[Tensor], max_len: int) -> tuple[Tensor, Tensor]:
+    """Stack to [B, L, dim] with a mask of the real tokens; L is the longest sequence, capped
+    at ``max_len`` (no compute is spent on padding that every row would share)."""
     dim = seqs[0].shape[-1]
+    max_len = min(max_len, max(len(s) for s in seqs))
     feats = torch.zeros(len(seqs), max_len, dim)
     mask = torch.zeros(len(seqs), max_len, dtype=torch.bool)
     for i, s in enumerate(seqs):

@@ -106,7 +106,8 @@ class VLA(nn.Module):
             ],
             dim=1,
         )
-        mask = keep[:, None, None, :]  # every prefix token sees every real prefix token
+        # Every prefix token sees every real prefix token (no mask at all when none is padding).
+        mask = None if bool(keep.all()) else keep[:, None, None, :]
         kvs = []
         for blk in self.backbone:
             h, kv = blk(h, mask)
@@ -123,14 +124,18 @@ class VLA(nn.Module):
         return torch.cat([keep[:, None, :].expand(b, n, -1), own.expand(b, n, n)], -1)[:, None]
 
     # -- flow expert ----------------------------------------------------------------------
-    def velocity(self, kvs, keep: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
-        """v(a^tau, tau | prefix): [B, H, D] -> [B, H, D]."""
+    def velocity(
+        self, kvs, keep: Tensor, x_tau: Tensor, tau: Tensor, mask: Tensor | None = None
+    ) -> Tensor:
+        """v(a^tau, tau | prefix): [B, H, D] -> [B, H, D]. ``mask`` may be passed in when it
+        is the same for many calls (the 10 Euler steps); None builds it from ``keep``."""
         w = self.cfg.width
         a = self.action_in(x_tau)
         t = sinusoidal(tau * 1000.0, w)[:, None].expand_as(a)
         h = self.time_mlp(torch.cat([a, t], -1)) + self.modality.weight[ACTION]
         h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
-        mask = self._mask(keep, h.shape[1], causal=False)
+        if mask is None:
+            mask = self._mask(keep, h.shape[1], causal=False)
         for blk, (k, v) in zip(self.expert, kvs, strict=True):
             if self.cfg.insulate:
                 k, v = k.detach(), v.detach()
@@ -150,7 +155,9 @@ class VLA(nn.Module):
         noise = torch.randn(
             state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
         ).to(state)
-        return euler(lambda x, t: self.velocity(kvs, keep, x, t), noise, self.cfg.flow_steps)
+        # Every key is real (one instruction, no padding): no mask, the fast attention path.
+        mask = None if bool(keep.all()) else self._mask(keep, self.cfg.chunk, causal=False)
+        return euler(lambda x, t: self.velocity(kvs, keep, x, t, mask), noise, self.cfg.flow_steps)
 
     # -- action tokens --------------------------------------------------------------------
     def _token_inputs(self, tokens_in: Tensor, start: int = 0) -> Tensor:

@@ -288,7 +288,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench" / "bc")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--budget", type=int, default=800_000, help="env steps per PPO run (init)")
-    ap.add_argument("--warmup", type=int, default=10, help="critic-only PPO updates (init)")
+    ap.add_argument("--warmup", type=int, default=50, help="critic-only PPO updates (init)")
     ap.add_argument("--teacher-steps", type=int, default=1_000_000)
     ap.add_argument("--distill-iterations", type=int, default=20)
     args = ap.parse_args()

@@ -61,6 +61,9 @@ class EvalArgs:
     the training templates."""
     replan: int = 10
     """VLA: steps between chunk predictions (overlaps are blended)."""
+    compositions: tuple[str, ...] = ()
+    """g1-reach: the (colour, hand) pairs of touch/point instructions, as COLOR:HAND pairs
+    or a named split: ``train`` or ``held-out`` (red:left, blue:right); default every pair."""
     max_parallel: int = 32
 
 
@@ -89,6 +92,9 @@ class RecordArgs:
     num_envs: int = 16
     task: str | None = None
     """The language instruction stored with every frame (defaults to the task's)."""
+    compositions: tuple[str, ...] = ()
+    """g1-reach: record only these (colour, hand) pairs (COLOR:HAND, or ``train`` for every
+    pair but the held-out red:left and blue:right)."""
 
 
 @dataclass(frozen=True)
@@ -217,12 +223,23 @@ def _record(argv: list[str]) -> int:
             num_envs=args.num_envs,
             task=args.task,
             bind_to_env=bind,
+            env_kwargs=_reach_kwargs(args.env, args.compositions),
         )
     except KeyboardInterrupt:
         print(json.dumps({"dataset": str(args.out), "interrupted": True}))
         return 130
     print(json.dumps(result))
     return 0
+
+
+def _reach_kwargs(env: str, compositions: tuple[str, ...]) -> dict | None:
+    if not compositions:
+        return None
+    if env != "g1-reach":
+        raise UserError(f"--compositions applies to g1-reach only, not {env}")
+    from physiflow.envs.g1.reach import parse_compositions
+
+    return {"compositions": parse_compositions(compositions)}
 
 
 def _train_bc(argv: list[str]) -> int:
@@ -277,7 +294,7 @@ def _eval(argv: list[str]) -> int:
         from physiflow.vla.policy import load_vla, read_templates, vla_actor
 
         model, language = load_vla(probe)
-        kwargs = {}
+        kwargs = _reach_kwargs(env, args.compositions) or {}
         if args.instructions is not None:
             kwargs["templates"] = read_templates(args.instructions)
         result = evaluate(

@@ -64,3 +64,17 @@ def test_camera_sees_the_balls():
     # Saturated ball colours are in view (the floor and sky are grey).
     spread = images.max(-1).astype(int) - images.min(-1).astype(int)
     assert (spread > 100).mean() > 0.01
+
+
+def test_composition_splits_and_bad_pairs():
+    from physiflow.envs.g1.reach import HANDS, HELD_OUT, SPLITS, parse_compositions
+    from physiflow.errors import UserError
+
+    assert parse_compositions(()) is None
+    assert parse_compositions(("held-out",)) == HELD_OUT
+    train = parse_compositions(("train",))
+    assert not train & HELD_OUT and len(train | HELD_OUT) == len(COLORS) * len(HANDS)
+    assert {c for c, _ in SPLITS["train"]} == set(COLORS)  # every colour is still seen
+    assert parse_compositions(("red:left", "green:right")) == {("red", "left"), ("green", "right")}
+    with pytest.raises(UserError, match="expected COLOR:HAND"):
+        parse_compositions(("purple:left",))

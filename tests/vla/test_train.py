@@ -85,6 +85,17 @@ def test_tiny_train_then_resume(tmp_path, demos, head):
         assert "loss/flow" not in rows[0] and "loss/flow" in rows[-1]  # hybrid schedule
 
 
+def test_time_budget_stops_training_and_saves(tmp_path, demos):
+    from physiflow.utils.checkpoint import latest_checkpoint
+
+    run = tmp_path / "budget"
+    args = ["train", "vla", "--dataset", str(demos), "--out", str(run), "--steps", "100000"]
+    assert main([*args, "--minutes", "0.002", *TINY]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert 1 <= summary["final_step"] < 100000
+    assert latest_checkpoint(run / "checkpoints").name == str(summary["final_step"])
+
+
 def test_closed_loop_eval_with_new_instructions(tmp_path, demos, capsys):
     run = tmp_path / "flow"
     assert (

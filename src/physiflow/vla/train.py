@@ -36,6 +36,8 @@ class VLATrainConfig:
     head: Literal["flow", "tokens", "both"] = "flow"
     seed: int = 0
     steps: int = 4000
+    minutes: float | None = None
+    """Also stop once this much training time has passed (summed over resumed sessions)."""
     batch_size: int = 32
     lr: float = 3e-4
     chunk: int = 50
@@ -112,7 +114,9 @@ def train_vla(cfg: VLATrainConfig) -> dict:
     resume = cfg.resume is not None
     if resume:
         saved = json.loads((cfg.resume / "config.json").read_text())
-        saved.update(steps=cfg.steps, resume=str(cfg.resume), out=str(cfg.resume))
+        saved.update(
+            steps=cfg.steps, minutes=cfg.minutes, resume=str(cfg.resume), out=str(cfg.resume)
+        )
         cfg = VLATrainConfig(
             **{
                 k: (Path(v) if k in ("dataset", "out", "resume") and v else v)
@@ -139,7 +143,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
     opt = Adam(params, lr=cfg.lr)
     language = word_emb if word_emb is not None else MiniLM()
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
-    step = 0
+    step, wall_before = 0, 0.0
     if resume:
         path = ckpt.latest_checkpoint(cfg.out / "checkpoints")
         if path is not None:
@@ -155,6 +159,8 @@ def train_vla(cfg: VLATrainConfig) -> dict:
             gen.set_state(c.trainer["shuffle_rng"])
             torch.set_rng_state(c.trainer["torch_rng"])
             step = int(c.trainer["step"])
+            if "wall_s" in c.trainer:
+                wall_before = float(c.trainer["wall_s"])
         truncate_metrics(cfg.out / "metrics.jsonl", step)
     cfg.out.mkdir(parents=True, exist_ok=True)
     config = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
@@ -162,7 +168,10 @@ def train_vla(cfg: VLATrainConfig) -> dict:
     logger = MetricsLogger(cfg.out, tensorboard=False)
     from tqdm import tqdm
 
+    saved = {"step": step}
+
     def save() -> None:
+        saved["step"] = step
         state = {f"model.{k}": v for k, v in model.state_dict().items()}
         if word_emb is not None:
             state.update({f"words.{k}": v for k, v in word_emb.state_dict().items()})
@@ -182,6 +191,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
         trainer = {
             **opt.state_tensors(),
             "step": torch.tensor(step),
+            "wall_s": torch.tensor(wall(), dtype=torch.float64),
             "shuffle_rng": gen.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
@@ -197,9 +207,14 @@ def train_vla(cfg: VLATrainConfig) -> dict:
         )
 
     start = time.perf_counter()
+
+    def wall() -> float:  # training seconds, over every session of this run
+        return wall_before + time.perf_counter() - start
+
+    limit = float("inf") if cfg.minutes is None else cfg.minutes * 60.0
     sums: dict[str, float] = {}
     bar = tqdm(total=cfg.steps, initial=step, desc=f"vla {cfg.head}", disable=not cfg.progress)
-    while step < cfg.steps:
+    while step < cfg.steps and wall() < limit:
         idx = torch.randint(0, len(ds), (cfg.batch_size,), generator=gen).numpy()
         b = data.batch(idx)
         b["lang"], b["lang_mask"] = language(b["texts"])
@@ -220,7 +235,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
             logger.log(
                 {
                     "step": step,
-                    "wall_s": round(time.perf_counter() - start, 3),
+                    "wall_s": round(wall(), 3),
                     **{f"loss/{k}": v / n for k, v in sums.items()},
                 }
             )
@@ -229,8 +244,10 @@ def train_vla(cfg: VLATrainConfig) -> dict:
         if step % cfg.save_every == 0 or step == cfg.steps:
             save()
         bar.update(1)
+    if saved["step"] != step:
+        save()  # stopped by the time limit between saves
     bar.close()
     logger.close()
-    summary = {"final_step": step, "wall_s": round(time.perf_counter() - start, 1)}
+    summary = {"final_step": step, "wall_s": round(wall(), 1)}
     (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

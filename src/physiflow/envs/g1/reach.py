@@ -45,6 +45,37 @@ TEMPLATES = {
 }
 
 
+HELD_OUT = frozenset({("red", "left"), ("blue", "right")})
+"""The (colour, hand) pairs kept out of training data, for tests of compositional transfer:
+every colour and every hand still appears in training, never these two together."""
+SPLITS = {
+    "held-out": HELD_OUT,
+    "train": frozenset((c, h) for c in COLORS for h in HANDS) - HELD_OUT,
+}
+
+
+def parse_compositions(items: tuple[str, ...] | list[str]) -> frozenset[tuple[str, str]] | None:
+    """``("train",)``, ``("held-out",)`` or pairs like ``("red:left", "blue:right")`` -> a set of
+    (colour, hand) pairs; empty -> None (every pair)."""
+    from physiflow.errors import UserError
+
+    if not items:
+        return None
+    if len(items) == 1 and items[0] in SPLITS:
+        return SPLITS[items[0]]
+    pairs = set()
+    for item in items:
+        color, _, hand = item.partition(":")
+        if color not in COLORS or hand not in HANDS:
+            raise UserError(
+                f"--compositions {item!r}: expected COLOR:HAND with COLOR in "
+                f"{', '.join(COLORS)} and HAND in {', '.join(HANDS)}, or one of "
+                f"{', '.join(SPLITS)}"
+            )
+        pairs.add((color, hand))
+    return frozenset(pairs)
+
+
 @dataclass(frozen=True)
 class ReachConfig:
     sim_dt: float = 0.002

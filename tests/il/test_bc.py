@@ -201,11 +201,14 @@ def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_
         runner.model.policy({"policy": obs}), bc(obs)[:, 0], rtol=1e-4, atol=1e-4
     )
     actor_before = [p.detach().clone() for p in runner.model.actor.parameters()]
+    stats_before = runner.model.obs_norm["policy"].mean.clone()
     runner.train(callback=lambda r: r.iteration == 2)
     for p, q in zip(runner.model.actor.parameters(), actor_before, strict=True):
         assert torch.equal(p, q)  # two warm-up updates moved only the critic
     # The KL-adaptive step size must not grow while the actor is held (KL = 0 there).
     assert runner.algo.lr == cfg.ppo.lr
+    # ... and the cloned actor keeps the observation statistics it was fitted with.
+    assert torch.equal(runner.model.obs_norm["policy"].mean, stats_before)
     with pytest.raises(Exception, match="the PPO actor needs"):
         bad = dataclasses.replace(
             cfg, out=tmp_path / "ppo2", ppo=dataclasses.replace(cfg.ppo, hidden_sizes=(32,))

@@ -159,9 +159,11 @@ class ActorCritic(nn.Module):
             return obs
         return {g: self.obs_norm[g](x) if g in self.obs_norm else x for g, x in obs.items()}
 
-    def observe(self, obs: dict[str, Tensor]) -> None:
+    def observe(self, obs: dict[str, Tensor], skip: tuple[str, ...] = ()) -> None:
+        """Accumulate statistics of every group but those in ``skip`` (frozen ones)."""
         for g, norm in self.obs_norm.items():
-            norm.observe(obs[g])
+            if g not in skip:
+                norm.observe(obs[g])
 
     def commit_normalizers(self) -> None:
         for norm in self.obs_norm.values():

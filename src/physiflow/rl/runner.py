@@ -82,6 +82,10 @@ class PPORunner:
         self.model = build_model(cfg, spec).to(self.device)
         if cfg.init_actor is not None and not resume:
             init_actor(self.model, cfg.init_actor)
+        # A behaviour-cloned actor keeps the observation statistics it was fitted with: if they
+        # drifted with the states PPO's exploration visits, the cloned skill would decay
+        # before the actor had been updated once.
+        self.frozen_norms = _bc_groups(cfg)
         if self.world > 1:
             # Same weights everywhere; then each rank samples its own actions.
             _broadcast_parameters(self.model)
@@ -163,7 +167,7 @@ class PPORunner:
             )
             self.global_step += p.num_envs * self.world
             self.obs = self._to_torch(next_obs)
-            self.model.observe(self.obs)
+            self.model.observe(self.obs, skip=self.frozen_norms)
             if done.any():
                 if truncated.any():
                     final = self.model.normalize(self._to_torch(info["final_obs"]))
@@ -374,6 +378,16 @@ def _progress(cfg: TrainConfig, initial: int, enabled: bool):
         dynamic_ncols=True,
         desc=f"ppo {cfg.env}",
     )
+
+
+def _bc_groups(cfg: TrainConfig) -> tuple[str, ...]:
+    """The actor's observation groups when it starts from a behaviour-cloning run."""
+    if cfg.init_actor is None:
+        return ()
+    from physiflow.rl.evaluate import resolve_checkpoint
+
+    meta = json.loads((resolve_checkpoint(cfg.init_actor) / "meta.json").read_text())
+    return tuple(cfg.ppo.actor_obs) if meta.get("kind") == "bc" else ()
 
 
 def init_actor(model: ActorCritic, path: Path) -> None:

@@ -9,8 +9,27 @@ import torch
 
 from physiflow.vla.model import VLA, VLAConfig
 
-# The default g1-reach sizes: 15 actuated joints' worth of actions per step, a 64x64 camera.
-DEFAULT = dict(state_dim=43, action_dim=14, chunk=50, image_size=64, lang_tokens=12)
+# The default g1-reach sizes: 14 arm joints' worth of actions per step, a 64x64 camera.
+DEFAULT = dict(state_dim=34, action_dim=14, chunk=50, image_size=64, lang_tokens=12)
+
+
+def chunk_latency(model: VLA, batch: dict, head: str, repeats: int = 30) -> dict:
+    """Median and p95 milliseconds to produce one chunk with ``head`` for a batch of one
+    observation (image, lang, lang_mask, state); two warm-up calls first."""
+    sample = model.sample_flow if head != "tokens" else model.sample_tokens
+    for _ in range(2):
+        sample(**batch)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        sample(**batch)
+        times.append((time.perf_counter() - start) * 1e3)
+    return {
+        "chunk_latency_ms_median": round(float(np.median(times)), 2),
+        "chunk_latency_ms_p95": round(float(np.percentile(times, 95)), 2),
+        "repeats": repeats,
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 def bench_vla(head: str, repeats: int = 30, threads: int | None = None) -> dict:
@@ -30,22 +49,11 @@ def bench_vla(head: str, repeats: int = 30, threads: int | None = None) -> dict:
         "lang_mask": torch.ones(1, DEFAULT["lang_tokens"], dtype=torch.bool),
         "state": torch.randn(1, cfg.state_dim),
     }
-    sample = model.sample_flow if head == "flow" else model.sample_tokens
     repeats = repeats if head == "flow" else max(3, repeats // 10)
-    for _ in range(2):
-        sample(**batch)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        sample(**batch)
-        times.append((time.perf_counter() - start) * 1e3)
     return {
         "head": head,
         "chunk": cfg.chunk,
         "action_dim": cfg.action_dim,
         "parameters": sum(p.numel() for p in model.parameters()),
-        "chunk_latency_ms_median": round(float(np.median(times)), 2),
-        "chunk_latency_ms_p95": round(float(np.percentile(times, 95)), 2),
-        "repeats": repeats,
-        "torch_threads": torch.get_num_threads(),
+        **chunk_latency(model, batch, head, repeats),
     }

@@ -40,12 +40,12 @@ class VLATrainConfig:
     """Also stop once this much training time has passed (summed over resumed sessions)."""
     batch_size: int = 32
     lr: float = 3e-4
-    chunk: int = 50
-    width: int = 128
-    depth: int = 4
-    heads: int = 4
-    vit_depth: int = 2
-    patch: int = 8
+    chunk: int = VLAConfig.chunk
+    width: int = VLAConfig.width
+    depth: int = VLAConfig.depth
+    heads: int = VLAConfig.heads
+    vit_depth: int = VLAConfig.vit_depth
+    patch: int = VLAConfig.patch
     language: Literal["minilm", "learned"] = "minilm"
     token_pretrain_steps: int = 0
     """The text's hybrid schedule (head ``both``): token loss alone for these steps first."""

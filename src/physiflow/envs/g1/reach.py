@@ -366,11 +366,34 @@ class G1Reach:
     def render(self, index: int = 0) -> np.ndarray:
         return self.camera_images(np.array([index]))[0]
 
+    def render_scene(self, index: int = 0, size: int = 240) -> np.ndarray:
+        """A view from in front of the robot, full meshes, for videos (slow in software:
+        a few tens of frames/s)."""
+        m = self.robot.model
+        if getattr(self, "_scene_renderer", None) is None or self._scene_size != size:
+            self._scene_renderer = mujoco.Renderer(m, size, size)
+            self._scene_size = size
+            self._scene_cam = mujoco.MjvCamera()
+            self._scene_cam.lookat[:] = (0.15, 0.0, 0.95)
+            self._scene_cam.distance, self._scene_cam.azimuth = 1.7, 150.0
+            self._scene_cam.elevation = -20.0
+            self._scene_data = mujoco.MjData(m)
+        d = self._scene_data
+        d.qpos[:] = self.sim.qpos[index]
+        d.mocap_pos[self.ball_mocap] = self.ball_pos[index]
+        mujoco.mj_forward(m, d)
+        self._scene_renderer.update_scene(d, camera=self._scene_cam)
+        self._scene_renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        return self._scene_renderer.render()
+
     def close(self) -> None:
         self.sim.close()
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if getattr(self, "_scene_renderer", None) is not None:
+            self._scene_renderer.close()
+            self._scene_renderer = None
 
 
 class ReachExpert:

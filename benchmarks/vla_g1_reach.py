@@ -1,0 +1,271 @@
+"""VLA heads side by side on g1-reach: OpenVLA-style action tokens, the pi0.5-style flow
+expert, and both (L = CE + 10 L_flow), trained on the same data with the same time budget.
+
+Sub-commands (each resumable; results in ``benchmarks/results/vla_g1_reach.json``):
+
+- ``record``: scripted-expert demonstrations of the ``train`` split (every colour x hand pair
+  but red:left and blue:right) into ``runs/bench/vla/reach``.
+- ``train --head H --minutes M``: ``physiflow train vla`` on that dataset for M minutes of
+  this machine (``--resume`` continues a run cut short).
+- ``eval``: for every trained head, closed-loop success over 100 held-out scenes (new seeds,
+  training compositions) and 100 episodes of the held-out compositions; chunk latency
+  (median, p95, batch of one); action smoothness (mean squared jerk of the executed joint
+  targets, rad^2/s^6). Writes the table and ``docs/vla_heads.png``.
+- ``video --run DIR``: a successful episode of a run, scene view beside the head camera.
+
+    python benchmarks/vla_g1_reach.py record --episodes 1500
+    python benchmarks/vla_g1_reach.py train --head flow --minutes 20
+    python benchmarks/vla_g1_reach.py eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physiflow.envs.g1.reach import SPLITS
+from physiflow.rl.evaluate import evaluate
+
+ROOT = Path(__file__).resolve().parents[1]
+WORK = ROOT / "runs" / "bench" / "vla"
+DATA = WORK / "reach"
+RESULT = Path(__file__).parent / "results" / "vla_g1_reach.json"
+HEADS = ("tokens", "flow", "both")
+EVAL_SEED = 10_000
+
+
+def record_demos(episodes: int) -> None:
+    from physiflow.envs.g1.reach import ReachExpert
+    from physiflow.il.record import record
+
+    result = record(
+        ReachExpert,
+        "g1-reach",
+        episodes,
+        DATA,
+        seed=0,
+        num_envs=16,
+        bind_to_env=True,
+        env_kwargs={"compositions": SPLITS["train"]},
+    )
+    print(json.dumps(result))
+
+
+def train(head: str, minutes: float, steps: int) -> None:
+    from physiflow.vla.train import VLATrainConfig, train_vla
+
+    run = WORK / head
+    if (run / "config.json").exists():
+        cfg = VLATrainConfig(resume=run, steps=steps, minutes=minutes)
+    else:
+        cfg = VLATrainConfig(dataset=DATA, out=run, head=head, steps=steps, minutes=minutes)
+    print(json.dumps(train_vla(cfg)))
+
+
+class Recorder:
+    """Wraps a VLA actor factory; keeps the executed actions of each env's first episode."""
+
+    def __init__(self, factory):
+        self.factory, self.episodes = factory, []
+
+    def __call__(self, env):
+        act = self.factory(env)
+        actions = [[] for _ in range(env.num_envs)]
+        started = np.zeros(env.num_envs, dtype=bool)
+        done = np.zeros(env.num_envs, dtype=bool)
+        self.episodes.append(actions)
+
+        def step(obs):
+            a = act(obs)
+            fresh = env.elapsed == 0
+            done[fresh & started] = True  # a second episode began
+            started[fresh] = True
+            for i in np.flatnonzero(~done):
+                actions[i].append(a[i].copy())
+            return a
+
+        return step
+
+    def mean_squared_jerk(self, dt: float) -> float:
+        values = []
+        for batch in self.episodes:
+            for seq in batch:
+                if len(seq) >= 4:
+                    jerk = np.diff(np.stack(seq), n=3, axis=0) / dt**3
+                    values.append(float((jerk**2).mean()))
+        return float(np.mean(values))
+
+
+def evaluate_run(run: Path, episodes: int) -> dict:
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+    from physiflow.vla.bench import chunk_latency
+    from physiflow.vla.policy import load_vla, vla_actor
+
+    c = load_checkpoint(latest_checkpoint(run / "checkpoints"))
+    model, language = load_vla(c)
+    out = {"run": str(run.relative_to(ROOT)), "step": c.meta["step"]}
+    summary = (
+        json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    )
+    out["train_minutes"] = round(summary.get("wall_s", float("nan")) / 60, 1)
+    out["parameters"] = sum(p.numel() for p in model.parameters())
+    for name, split in (("held_out_scenes", "train"), ("held_out_compositions", "held-out")):
+        rec = Recorder(vla_actor(model, language, c.meta))
+        r = evaluate(
+            rec,
+            "g1-reach",
+            episodes,
+            seed=EVAL_SEED,
+            max_parallel=50,
+            bind_to_env=True,
+            env_kwargs={"compositions": SPLITS[split]},
+        )
+        out[f"success_{name}"] = r["success_rate"]
+        if name == "held_out_scenes":
+            out["mean_squared_jerk"] = round(rec.mean_squared_jerk(0.02), 1)
+        print(name, r["success_rate"], flush=True)
+    from physiflow.envs import make
+
+    env = make("g1-reach", num_envs=1, seed=EVAL_SEED)
+    obs = env.reset()
+    image = torch.from_numpy(env.camera_images()).permute(0, 3, 1, 2).float() / 255
+    state = (obs["policy"] - np.asarray(c.meta["state_mean"])) / np.asarray(c.meta["state_std"])
+    lang, mask = language(env.instructions)
+    batch = {
+        "image": image,
+        "lang": lang,
+        "lang_mask": mask,
+        "state": torch.from_numpy(state).float(),
+    }
+    env.close()
+    head = model.cfg.head
+    with torch.no_grad():
+        out["latency"] = {
+            h: chunk_latency(model, batch, h, repeats=30 if h != "tokens" else 5)
+            for h in (("tokens", "flow") if head == "both" else (head,))
+        }
+    return out
+
+
+def eval_all(episodes: int) -> None:
+    results = json.loads(RESULT.read_text()) if RESULT.exists() else {}
+    for head in HEADS:
+        run = WORK / head
+        if (run / "checkpoints").is_dir():
+            results[head] = evaluate_run(run, episodes)
+            print(json.dumps(results[head]), flush=True)
+    RESULT.parent.mkdir(parents=True, exist_ok=True)
+    RESULT.write_text(json.dumps(results, indent=2) + "\n")
+    plot(results, ROOT / "docs" / "vla_heads.png")
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    heads = [h for h in HEADS if h in results]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=120)
+    x = np.arange(len(heads))
+    a.bar(
+        x - 0.2,
+        [results[h]["success_held_out_scenes"] for h in heads],
+        0.4,
+        label="held-out scenes",
+    )
+    a.bar(
+        x + 0.2,
+        [results[h]["success_held_out_compositions"] for h in heads],
+        0.4,
+        label="held-out compositions",
+    )
+    a.set_xticks(x, heads)
+    a.set_ylim(0, 1)
+    a.set_ylabel("success rate (100 episodes)")
+    a.legend(fontsize=8)
+    lat = [
+        results[h]["latency"]["flow" if h == "both" else h]["chunk_latency_ms_median"]
+        for h in heads
+    ]
+    b.bar(x, lat, 0.5, color="tab:gray")
+    b.set_yscale("log")
+    b.set_xticks(x, heads)
+    b.set_ylabel("ms per 50-step chunk (median)")
+    for ax in (a, b):
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle("g1-reach: action tokens vs flow matching, same data and training time")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def video(run: Path, path: Path, tries: int = 10) -> None:
+    import imageio.v2 as imageio
+
+    from physiflow.envs import make
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+    from physiflow.vla.policy import load_vla, vla_actor
+
+    c = (
+        load_checkpoint(latest_checkpoint(run / "checkpoints"))
+        if (run / "checkpoints").is_dir()
+        else load_checkpoint(run)
+    )
+    model, language = load_vla(c)
+    for k in range(tries):  # the first successful episode
+        env = make("g1-reach", num_envs=1, seed=EVAL_SEED + k)
+        act = vla_actor(model, language, c.meta)(env)
+        obs = env.reset()
+        instruction = env.instructions[0]
+        frames = []
+        for _ in range(env.spec.max_episode_steps):
+            scene = env.render_scene(0, 192)
+            head = np.kron(env.render(0), np.ones((3, 3, 1), dtype=np.uint8))
+            frames.append(np.concatenate([scene, head], axis=1))
+            obs, _, term, trunc, info = env.step(act(obs))
+            if term[0] or trunc[0]:
+                break
+        env.close()
+        if info["success"][0]:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            imageio.mimwrite(str(path), frames, fps=25, macro_block_size=1)
+            print(
+                json.dumps({"video": str(path), "instruction": instruction, "frames": len(frames)})
+            )
+            return
+    raise SystemExit(f"no successful episode in {tries} tries")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("record")
+    r.add_argument("--episodes", type=int, default=1500)
+    t = sub.add_parser("train")
+    t.add_argument("--head", choices=HEADS, required=True)
+    t.add_argument("--minutes", type=float, required=True)
+    t.add_argument("--steps", type=int, default=10**9)
+    e = sub.add_parser("eval")
+    e.add_argument("--episodes", type=int, default=100)
+    v = sub.add_parser("video")
+    v.add_argument("--run", type=Path, default=WORK / "flow")
+    v.add_argument("--out", type=Path, default=ROOT / "docs" / "vla-g1-reach-flow.mp4")
+    args = ap.parse_args()
+    if args.cmd == "record":
+        record_demos(args.episodes)
+    elif args.cmd == "train":
+        train(args.head, args.minutes, args.steps)
+    elif args.cmd == "eval":
+        eval_all(args.episodes)
+    else:
+        video(args.run, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -84,6 +84,29 @@ def test_adam_matches_torch_adam(fused):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_adam_skips_parameters_without_gradients_like_torch(fused):
+    """A parameter that waits (the actor during the critic warm-up) and then joins takes the
+    steps torch's Adam takes: its own step count, no decayed moments."""
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    ours = Adam(a.parameters(), lr=1e-2)
+    ours.fused = fused and ours.fused
+    ref = torch.optim.Adam(b.parameters(), lr=1e-2)
+    for t in range(30):
+        x = torch.randn(8, 4)
+        for net, opt in ((a, ours), (b, ref)):
+            opt.zero_grad()
+            out = net(x) if t >= 20 else x @ net.weight.T  # the bias waits 20 steps
+            (out**2).mean().backward()
+            opt.step()
+        if t == 19:
+            torch.testing.assert_close(a.bias, b.bias)  # untouched so far
+    for p, q in zip(a.parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
 def test_clip_grad_norm_matches_torch():
     p = torch.nn.Parameter(torch.zeros(3))
     q = torch.nn.Parameter(torch.zeros(3))

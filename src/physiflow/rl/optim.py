@@ -20,6 +20,11 @@ from torch import Tensor, nn
 
 
 class Adam:
+    """Adam over a list of parameters. As in ``torch.optim.Adam``, a parameter without a
+    gradient is skipped entirely and each parameter counts its own steps, so a part of the
+    network that waits (the actor during PPO's critic warm-up) starts with correct bias
+    corrections; with one shared count its first steps would be several times ``lr``."""
+
     def __init__(
         self,
         params: Iterable[nn.Parameter],
@@ -31,37 +36,54 @@ class Adam:
         self.lr, self.betas, self.eps = lr, betas, eps
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        self.steps = 0
         self.fused = hasattr(torch, "_fused_adam_")
-        # One step counter shared by all parameters (the fused kernel wants one per tensor).
-        device = self.params[0].device if self.params else "cpu"
-        self._step_t = torch.zeros((), dtype=torch.float32, device=device)
+        # Per-parameter step counts, as 0-d tensors (the fused kernel reads them so).
+        self.step_counts = [
+            torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params
+        ]
+        self._counts = [0] * len(self.params)  # the same counts, read without a tensor sync
+
+    @property
+    def steps(self) -> int:
+        """Steps taken by the most-updated parameter."""
+        return max(self._counts, default=0)
 
     def zero_grad(self) -> None:
         for p in self.params:
             p.grad = None
 
     def grads(self) -> list[Tensor]:
-        """Every parameter's gradient, a zero one where backward left none."""
-        for p in self.params:
-            if p.grad is None:
-                p.grad = torch.zeros_like(p)
-        return [p.grad for p in self.params]
+        """The gradients that exist (parameters that took part in the loss)."""
+        return [p.grad for p in self.params if p.grad is not None]
 
     @torch.no_grad()
     def step(self) -> None:
+        live = [i for i, p in enumerate(self.params) if p.grad is not None]
+        if not live:
+            return
+        torch._foreach_add_([self.step_counts[i] for i in live], 1.0)
+        # Parameters with equal step counts share bias corrections: update them together.
+        groups: dict[int, list[int]] = {}
+        for i in live:
+            self._counts[i] += 1
+            groups.setdefault(self._counts[i], []).append(i)
+        for count, idx in groups.items():
+            self._update(idx, count)
+
+    def _update(self, idx: list[int], count: int) -> None:
         beta1, beta2 = self.betas
-        grads = self.grads()
-        self.steps += 1
+        params = [self.params[i] for i in idx]
+        grads = [p.grad for p in params]
+        exp_avg = [self.exp_avg[i] for i in idx]
+        exp_avg_sq = [self.exp_avg_sq[i] for i in idx]
         if self.fused:
-            self._step_t.fill_(self.steps)
             torch._fused_adam_(
-                self.params,
+                params,
                 grads,
-                self.exp_avg,
-                self.exp_avg_sq,
+                exp_avg,
+                exp_avg_sq,
                 [],
-                [self._step_t] * len(self.params),
+                [self.step_counts[i] for i in idx],
                 lr=self.lr,
                 beta1=beta1,
                 beta2=beta2,
@@ -71,21 +93,22 @@ class Adam:
                 maximize=False,
             )
             return
-        torch._foreach_lerp_(self.exp_avg, grads, 1.0 - beta1)
-        torch._foreach_mul_(self.exp_avg_sq, beta2)
-        torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1.0 - beta2)
-        bias1 = 1.0 - beta1**self.steps
-        bias2 = 1.0 - beta2**self.steps
-        denom = torch._foreach_sqrt(self.exp_avg_sq)
+        torch._foreach_lerp_(exp_avg, grads, 1.0 - beta1)
+        torch._foreach_mul_(exp_avg_sq, beta2)
+        torch._foreach_addcmul_(exp_avg_sq, grads, grads, 1.0 - beta2)
+        bias1 = 1.0 - beta1**count
+        bias2 = 1.0 - beta2**count
+        denom = torch._foreach_sqrt(exp_avg_sq)
         torch._foreach_div_(denom, math.sqrt(bias2))
         torch._foreach_add_(denom, self.eps)
-        torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / bias1)
+        torch._foreach_addcdiv_(params, exp_avg, denom, -self.lr / bias1)
 
     def state_tensors(self) -> dict[str, Tensor]:
         out = {"adam.steps": torch.tensor(self.steps)}
         for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True)):
             out[f"adam.exp_avg.{i}"] = m
             out[f"adam.exp_avg_sq.{i}"] = v
+            out[f"adam.step.{i}"] = self.step_counts[i].clone()
         return out
 
     def load_state_tensors(self, state: dict[str, Tensor]) -> None:
@@ -98,7 +121,10 @@ class Adam:
                         f"parameter has {tuple(p.shape)}"
                     )
                 buf.copy_(saved)
-        self.steps = int(state["adam.steps"])
+            # Checkpoints from before per-parameter counts hold one shared count.
+            count = int(state.get(f"adam.step.{i}", state["adam.steps"]))
+            self.step_counts[i].fill_(float(count))
+            self._counts[i] = count
 
 
 @torch.no_grad()

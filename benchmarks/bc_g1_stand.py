@@ -237,7 +237,9 @@ def distill(work: Path, teacher_steps: int, iterations: int) -> None:
         total_steps=teacher_steps,
         out=teacher,
         progress=False,
-        ppo=dataclasses.replace(base.ppo, actor_obs=("policy", "privileged")),
+        # A trained actor: a gentler first step size than training from scratch (the KL rule
+        # raises it again if the policy barely moves).
+        ppo=dataclasses.replace(base.ppo, actor_obs=("policy", "privileged"), lr=3e-4),
     )
     if not (teacher / "summary.json").exists():
         PPORunner(cfg, teacher, resume=(teacher / "checkpoints").is_dir()).train()

@@ -247,3 +247,20 @@ def test_onnx_export_matches_torch(tmp, env, capsys):
     (got,) = session.run(None, {"obs": obs})
     expected = model.policy({"policy": torch.from_numpy(obs)}).detach().numpy()
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_run_directory_takes_one_writer_at_a_time(tmp_path):
+    """A second runner on a directory in use (a --resume while the first still trains) is
+    refused before it touches metrics or checkpoints."""
+    import dataclasses
+
+    from physiflow.errors import UserError
+    from physiflow.rl.config import preset
+    from physiflow.rl.runner import PPORunner
+
+    cfg = dataclasses.replace(preset("debug", "CartPole-v1"), out=tmp_path, total_steps=64)
+    first = PPORunner(cfg, tmp_path)
+    with pytest.raises(UserError, match="being written by another process"):
+        PPORunner(cfg, tmp_path)
+    first.train()  # releases the directory when done
+    PPORunner(cfg, tmp_path, resume=True).close()

@@ -122,6 +122,7 @@ class PPORunner:
         self.term_count = 0
         self.success_sum = self.success_count = 0
         self.obs = self._to_torch(self.env.reset())
+        self.lock = ckpt.RunLock(self.out).acquire() if self.is_main else None
         if resume:
             self._load_latest()
 
@@ -274,7 +275,13 @@ class PPORunner:
             )
         if self.is_main:
             (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        self.close()
         return summary
+
+    def close(self) -> None:
+        """Release the run directory (training is over, or this runner is discarded)."""
+        if self.lock is not None:
+            self.lock.release()
 
     # -- checkpoints --------------------------------------------------------------------------
     def save(self, wall_s: float) -> Path:

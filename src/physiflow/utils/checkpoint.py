@@ -195,3 +195,43 @@ def load_into(module: torch.nn.Module, state: dict[str, Tensor], source: Path) -
                 f"{tuple(value.shape)}, the model expects {tuple(expected[key].shape)}"
             )
     module.load_state_dict(state)
+
+
+class RunLock:
+    """An exclusive lock on a run directory while one process trains into it. A second
+    process (say, a ``--resume`` started while the first still runs) would otherwise truncate
+    the first's metrics and interleave checkpoints; it gets a one-line error instead. The OS
+    drops the lock when the holder exits, however it exits."""
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / ".lock"
+        self._file = None
+
+    def acquire(self) -> RunLock:
+        try:
+            import fcntl
+        except ImportError:  # no flock (Windows): run unlocked
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(self.path, "a+")  # noqa: SIM115 - held for the run
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            f.close()
+            raise UserError(
+                f"{self.path.parent} is being written by another process (pid {holder}); "
+                "wait for it to finish or stop it first"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        self._file = f
+        return self
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the descriptor releases the flock
+            self._file = None

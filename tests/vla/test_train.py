@@ -132,3 +132,15 @@ def test_chunk_queue_blends_overlapping_chunks():
     assert q.action(0, 1)[0] == 0.0  # only the first chunk covers step 1
     assert q.action(0, 3)[0] == pytest.approx(0.5)  # both cover step 3: equal weights at m = 0
     assert q.action(0, 5)[0] == 1.0
+
+
+def test_cosine_schedule_warms_up_and_ends_at_a_tenth():
+    from physiflow.vla.train import VLATrainConfig, learning_rate
+
+    cfg = VLATrainConfig(lr=1e-3, steps=1000)
+    assert learning_rate(cfg, 0, 0.0) == pytest.approx(1e-3 / 200)
+    assert learning_rate(cfg, 199, 0.0) == pytest.approx(
+        1e-3 * (0.1 + 0.45 * (1 + np.cos(0.199 * np.pi)))
+    )
+    assert learning_rate(cfg, 1000, 0.0) == pytest.approx(1e-4)
+    assert learning_rate(cfg, 300, 1.0) == pytest.approx(1e-4)  # the time budget is spent

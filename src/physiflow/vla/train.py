@@ -40,6 +40,9 @@ class VLATrainConfig:
     """Also stop once this much training time has passed (summed over resumed sessions)."""
     batch_size: int = 32
     lr: float = 3e-4
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
+    """Cosine decay to 10 % of ``lr`` over the run (its steps, or its --minutes when that
+    ends it first), after a 200-step linear warm-up."""
     chunk: int = VLAConfig.chunk
     width: int = VLAConfig.width
     depth: int = VLAConfig.depth
@@ -108,6 +111,17 @@ def build(
     model = VLA(vcfg)
     words_module = WordEmbedding(vocabulary) if cfg.language == "learned" else None
     return model, words_module
+
+
+def learning_rate(cfg: VLATrainConfig, step: int, time_fraction: float) -> float:
+    """The step size at ``step``; ``time_fraction`` is the share of the time budget used."""
+    import math
+
+    warm = min(1.0, (step + 1) / 200)
+    if cfg.lr_schedule == "constant":
+        return cfg.lr * warm
+    progress = min(1.0, max(step / max(cfg.steps, 1), time_fraction))
+    return cfg.lr * warm * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def train_vla(cfg: VLATrainConfig) -> dict:
@@ -226,6 +240,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
         opt.zero_grad()
         out["loss"].backward()
         clip_grad_norm(opt.params, 1.0)
+        opt.lr = learning_rate(cfg, step, wall() / limit)
         opt.step()
         step += 1
         for k, v in out.items():
@@ -236,6 +251,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
                 {
                     "step": step,
                     "wall_s": round(wall(), 3),
+                    "lr": opt.lr,
                     **{f"loss/{k}": v / n for k, v in sums.items()},
                 }
             )

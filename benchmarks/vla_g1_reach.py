@@ -242,6 +242,29 @@ def video(run: Path, path: Path, tries: int = 10) -> None:
     raise SystemExit(f"no successful episode in {tries} tries")
 
 
+def ship(run: Path, dst: Path) -> None:
+    """The run's latest checkpoint, for inference: weights, config and meta in full; the
+    trainer state cut to its step and training time (Adam's moments would triple the size;
+    ``--resume`` the run directory itself to train on)."""
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+
+    c = load_checkpoint(latest_checkpoint(run / "checkpoints"))
+    trainer = {k: c.trainer[k] for k in ("step", "wall_s") if k in c.trainer}
+    meta = {**c.meta, "inference_only": True, "trained_in": str(run.relative_to(ROOT))}
+    save_checkpoint(
+        dst.parent,
+        dst.name,
+        config=c.config,
+        model=c.model,
+        trainer=trainer,
+        trainer_extra={},
+        meta=meta,
+        link_latest=False,
+    )
+    size = sum(f.stat().st_size for f in dst.iterdir()) / 1e6
+    print(json.dumps({"shipped": str(dst), "step": c.meta["step"], "megabytes": round(size, 2)}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -256,6 +279,9 @@ def main() -> None:
     v = sub.add_parser("video")
     v.add_argument("--run", type=Path, default=WORK / "flow")
     v.add_argument("--out", type=Path, default=ROOT / "docs" / "vla-g1-reach-flow.mp4")
+    sh = sub.add_parser("ship")
+    sh.add_argument("--run", type=Path, default=ROOT / "training" / "vla-g1-reach-flow")
+    sh.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "vla-g1-reach-flow")
     args = ap.parse_args()
     if args.cmd == "record":
         record_demos(args.episodes)
@@ -263,6 +289,8 @@ def main() -> None:
         train(args.head, args.minutes, args.steps)
     elif args.cmd == "eval":
         eval_all(args.episodes)
+    elif args.cmd == "ship":
+        ship(args.run, args.out)
     else:
         video(args.run, args.out)
 

@@ -65,8 +65,10 @@ def save_checkpoint(
     trainer_extra: dict[str, Any],
     meta: dict[str, Any],
     keep: int | None = None,
+    link_latest: bool = True,
 ) -> Path:
-    """Write ``root/name`` atomically, point ``root/latest`` at it, prune to ``keep``."""
+    """Write ``root/name`` atomically, point ``root/latest`` at it (unless not
+    ``link_latest``: a checkpoint shipped on its own), prune to ``keep``."""
     root.mkdir(parents=True, exist_ok=True)
     final = root / name
     tmp = root / f".tmp-{name}-{os.getpid()}"
@@ -92,11 +94,12 @@ def save_checkpoint(
         shutil.rmtree(trash)
     else:
         os.rename(tmp, final)
-    link_tmp = root / f".latest-{os.getpid()}"
-    if link_tmp.is_symlink() or link_tmp.exists():
-        link_tmp.unlink()
-    os.symlink(name, link_tmp)
-    os.replace(link_tmp, root / "latest")
+    if link_latest:
+        link_tmp = root / f".latest-{os.getpid()}"
+        if link_tmp.is_symlink() or link_tmp.exists():
+            link_tmp.unlink()
+        os.symlink(name, link_tmp)
+        os.replace(link_tmp, root / "latest")
     _fsync_dir(root)
     if keep is not None:
         prune(root, keep)

@@ -74,7 +74,10 @@ class PlotArgs:
     runs: tyro.conf.Positional[tuple[Path, ...]]
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("curve.png")
     """PNG file to write."""
-    metric: str = "episode_return"
+    metric: tuple[str, ...] = ("episode_return",)
+    """One panel per metric (any key of metrics.jsonl, e.g. episode_return_100,
+    reward/tracking_lin_vel)."""
+    title: str | None = None
 
 
 @dataclass(frozen=True)
@@ -342,7 +345,7 @@ def _plot(argv: list[str]) -> int:
     from physiflow.utils.plot import plot_runs
 
     args = tyro.cli(PlotArgs, args=argv, prog="physiflow plot")
-    plot_runs(list(args.runs), args.output, metric=args.metric)
+    plot_runs(list(args.runs), args.output, metric=args.metric, title=args.title)
     print(json.dumps({"plot": str(args.output)}))
     return 0
 

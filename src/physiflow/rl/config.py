@@ -47,7 +47,9 @@ class PPOConfig:
     entropy_coef: float = 0.0
     """Weight of the entropy bonus."""
     normalize_advantages: bool = True
-    """Normalise advantages over each rollout to zero mean and unit std."""
+    """Normalise advantages to zero mean and unit std (see advantage_norm)."""
+    advantage_norm: Literal["rollout", "minibatch"] = "rollout"
+    """Over the whole rollout once (rsl_rl's default) or over each minibatch (SB3, CleanRL)."""
 
     lr: float = 3e-4
     """Adam learning rate."""

@@ -55,7 +55,7 @@ class PPO:
         else:
             last_values = self.model.value(last_obs)
             self.storage.compute_gae(last_values, self.cfg.gamma, self.cfg.gae_lambda)
-            if self.cfg.normalize_advantages:
+            if self.cfg.normalize_advantages and self.cfg.advantage_norm == "rollout":
                 self.storage.normalize_advantages()
 
     # -- learning -----------------------------------------------------------------------------
@@ -86,6 +86,8 @@ class PPO:
                     advantages = mb.returns - values.detach()
                 else:
                     advantages = mb.advantages  # normalised over the rollout, if at all
+                    if cfg.normalize_advantages and cfg.advantage_norm == "minibatch":
+                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 
                 ratio = importance_ratio(log_probs, mb.log_probs)
                 policy_obj = clipped_surrogate(ratio, advantages, clip_eps)

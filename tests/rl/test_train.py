@@ -264,3 +264,24 @@ def test_a_run_directory_takes_one_writer_at_a_time(tmp_path):
         PPORunner(cfg, tmp_path)
     first.train()  # releases the directory when done
     PPORunner(cfg, tmp_path, resume=True).close()
+
+
+@pytest.mark.parametrize("mode", ["rollout", "minibatch"])
+def test_advantage_normalisation_per_rollout_or_per_minibatch(tmp_path, mode):
+    """``rollout`` normalises the stored advantages once; ``minibatch`` leaves them raw in the
+    storage (each minibatch is normalised inside the update instead)."""
+    import dataclasses
+
+    from physiflow.rl.config import preset
+
+    base = preset("debug", "CartPole-v1")
+    cfg = dataclasses.replace(
+        base, out=tmp_path, ppo=dataclasses.replace(base.ppo, advantage_norm=mode)
+    )
+    runner = PPORunner(cfg, tmp_path)
+    runner._rollout()
+    adv = runner.storage.advantages
+    normalised = abs(float(adv.mean())) < 1e-4 and abs(float(adv.std()) - 1.0) < 1e-2
+    assert normalised == (mode == "rollout")
+    runner.algo.update()  # and the update runs in both modes
+    runner.close()

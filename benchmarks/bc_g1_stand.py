@@ -30,6 +30,7 @@ import numpy as np
 from physiflow.envs import make
 from physiflow.il.record import record
 from physiflow.il.train_bc import BCConfig, bc_actor, load_bc, train_bc
+from physiflow.rl.config import preset
 from physiflow.rl.evaluate import evaluate, evaluate_policy, load_policy, policy_actor, zero_action
 from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
 from physiflow.utils.logging import read_metrics
@@ -40,6 +41,7 @@ RESULT = Path(__file__).parent / "results" / "bc_g1_stand.json"
 ENV = "g1-stand"
 EVAL_EPISODES, EVAL_SEED = 100, 10_000
 DEMOS = (5, 10, 25, 50)
+ACTOR = preset(ENV, ENV).ppo  # the g1 PPO preset (its hidden sizes and activation)
 THRESHOLD = 500.0
 """Training return (mean of the last 100 episodes) that ``init`` times both runs to."""
 
@@ -87,8 +89,9 @@ def demos(work: Path) -> None:
                     env=ENV,
                     out=run,
                     max_episodes=n,
-                    hidden_sizes=(256, 128, 128),  # the g1 PPO preset's actor, for ``init``
-                    activation="elu",
+                    # The g1 PPO preset's actor, so ``init`` can start PPO from it.
+                    hidden_sizes=ACTOR.hidden_sizes,
+                    activation=ACTOR.activation,
                 )
             )
         summary = json.loads((run / "summary.json").read_text())
@@ -150,7 +153,6 @@ def first_step_at(run: Path, threshold: float) -> int | None:
 
 
 def init(work: Path, seeds: tuple[int, ...], budget: int, warmup: int) -> None:
-    from physiflow.rl.config import preset
     from physiflow.rl.runner import PPORunner
 
     bc = work / "bc-50"
@@ -226,7 +228,6 @@ def plot_init(work: Path, seeds: tuple[int, ...], path: Path) -> None:
 def distill(work: Path, teacher_steps: int, iterations: int) -> None:
     from physiflow.il.distill import DistillConfig, student_actor
     from physiflow.il.distill import distill as run_distill
-    from physiflow.rl.config import preset
     from physiflow.rl.runner import PPORunner
 
     teacher = work / "teacher"
@@ -254,7 +255,7 @@ def distill(work: Path, teacher_steps: int, iterations: int) -> None:
                 env=ENV,
                 out=student,
                 iterations=iterations,
-                hidden_sizes=(256, 128, 128),
+                hidden_sizes=ACTOR.hidden_sizes,
             )
         )
     c = load_checkpoint(latest_checkpoint(student / "checkpoints"))

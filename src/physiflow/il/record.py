@@ -32,7 +32,7 @@ def scripted_expert(name: str):
 
 
 def record(
-    act: Callable[[dict[str, np.ndarray]], np.ndarray] | Callable,
+    act: Callable,
     env_name: str,
     episodes: int,
     out: Path,

@@ -403,7 +403,7 @@ def init_actor(model: ActorCritic, path: Path) -> None:
 
     c = ckpt.load_checkpoint(resolve_checkpoint(path))
     if c.meta.get("kind") == "bc":
-        init_actor_from_bc(model, path)
+        init_actor_from_bc(model, c)
     elif "model_spec" in c.meta:
         init_from_ppo(model, c)
     else:
@@ -480,23 +480,19 @@ def init_from_ppo(model: ActorCritic, c: ckpt.Checkpoint, adapt_count: float = 1
             norm.count.fill_(min(float(state[f"obs_norm.{g}.count"]), adapt_count))
 
 
-def init_actor_from_bc(model: ActorCritic, bc_dir: Path) -> None:
-    """Copy a behaviour-cloning policy into the PPO actor exactly: the BC network's layers
-    become the actor's, its action de-normalisation is folded into the last layer, and its
-    observation statistics become the actor's observation normaliser."""
+def init_actor_from_bc(model: ActorCritic, c: ckpt.Checkpoint) -> None:
+    """Copy a behaviour-cloning policy (its loaded checkpoint) into the PPO actor exactly: the
+    BC network's layers become the actor's, its action de-normalisation is folded into the
+    last layer, and its observation statistics become the actor's observation normaliser."""
     from physiflow.il.train_bc import load_bc
-    from physiflow.rl.evaluate import resolve_checkpoint
 
-    c = ckpt.load_checkpoint(resolve_checkpoint(bc_dir))
-    if c.meta.get("kind") != "bc":
-        raise UserError(f"--init-actor {bc_dir} is not a behaviour-cloning run")
     bc = load_bc(c)
     s, m = bc.spec, model.spec
     want = (m.in_dim(m.actor_obs), m.action_space.dim, m.hidden_sizes, m.activation)
     got = (s.obs_dim, s.action_dim, tuple(s.hidden_sizes), s.activation)
     if m.layout != "separate" or s.chunk != 1 or want != got:
         raise UserError(
-            f"--init-actor {bc_dir}: BC policy (obs, action, hidden, activation) = {got}, "
+            f"--init-actor {c.path}: BC policy (obs, action, hidden, activation) = {got}, "
             f"chunk {s.chunk}; the PPO actor needs {want}, chunk 1, separate layout"
         )
     with torch.no_grad():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,8 +116,6 @@ def build(
 
 def learning_rate(cfg: VLATrainConfig, step: int, time_fraction: float) -> float:
     """The step size at ``step``; ``time_fraction`` is the share of the time budget used."""
-    import math
-
     warm = min(1.0, (step + 1) / 200)
     if cfg.lr_schedule == "constant":
         return cfg.lr * warm

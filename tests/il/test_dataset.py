@@ -64,7 +64,17 @@ def test_stats_match_numpy(tmp_path):
     np.testing.assert_allclose(s["std"], actions.std(0), rtol=1e-6)
     np.testing.assert_allclose(s["q50"], np.quantile(actions, 0.5, axis=0), rtol=1e-6)
     assert {"min", "max", "q01", "q10", "q90", "q99", "count"} <= set(s)
-    assert np.asarray(d.stats["observation.images.head"]["mean"]).shape == (3, 1, 1)
+    pixels = np.concatenate([e["observation.images.head"].reshape(-1, 3) for e in written]) / 255
+    img = d.stats["observation.images.head"]
+    assert np.asarray(img["mean"]).shape == (3, 1, 1) and img["count"] == [18]
+    for key, ref in (
+        ("mean", pixels.mean(0)),
+        ("std", pixels.std(0)),
+        ("min", pixels.min(0)),
+        ("max", pixels.max(0)),
+        *((f"q{int(p * 100):02d}", np.quantile(pixels, p, axis=0)) for p in (0.01, 0.1, 0.5, 0.99)),
+    ):  # exact over every pixel, though the writer keeps only histograms
+        np.testing.assert_allclose(np.asarray(img[key]).reshape(3), ref, rtol=1e-9, err_msg=key)
 
 
 def test_windows_pad_at_episode_edges(tmp_path):

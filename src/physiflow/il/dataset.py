@@ -116,12 +116,31 @@ def _stats(values: np.ndarray) -> dict[str, list]:
     return out
 
 
-def _image_stats(images: list[np.ndarray], max_images: int = 256) -> dict[str, list]:
-    step = max(1, len(images) // max_images)
-    pixels = np.concatenate([im.reshape(-1, im.shape[-1]) for im in images[::step]]) / 255.0
-    s = _stats(pixels)
-    shaped = {k: [[[x]] for x in v] for k, v in s.items() if k != "count"}
-    shaped["count"] = [len(images)]
+def _histogram_stats(counts: np.ndarray, images: int) -> dict[str, list]:
+    """Per-channel statistics of uint8 pixels from their histograms ``counts`` [C, 256], scaled
+    to [0, 1] and shaped [C, 1, 1] as LeRobot stores image stats. Exact over every pixel seen
+    (quantiles interpolate linearly, as ``np.quantile``), at O(256) cost however many frames
+    the dataset holds."""
+    levels = np.arange(256) / 255.0
+    out: dict[str, list] = {k: [] for k in ("min", "max", "mean", "std")}
+    out.update({f"q{int(round(p * 100)):02d}": [] for p in QUANTILES})
+    for c in counts:
+        n = c.sum()
+        cum = np.cumsum(c)
+        present = np.flatnonzero(c)
+        mean = (c * levels).sum() / n
+        out["min"].append(levels[present[0]])
+        out["max"].append(levels[present[-1]])
+        out["mean"].append(mean)
+        out["std"].append(np.sqrt(max((c * (levels - mean) ** 2).sum() / n, 0.0)))
+        for p in QUANTILES:
+            pos = p * (n - 1)  # position in the sorted pixels
+            lo, frac = int(np.floor(pos)), pos - np.floor(pos)
+            v_lo = levels[np.searchsorted(cum, lo, side="right")]
+            v_hi = levels[np.searchsorted(cum, min(lo + 1, n - 1), side="right")]
+            out[f"q{int(round(p * 100)):02d}"].append(v_lo + frac * (v_hi - v_lo))
+    shaped = {k: [[[float(x)]] for x in v] for k, v in out.items()}
+    shaped["count"] = [int(images)]
     return shaped
 
 
@@ -146,8 +165,11 @@ class DatasetWriter:
         self._vectors: dict[str, list[np.ndarray]] = {
             k: [] for k, f in features.items() if f.dtype != "image"
         }
-        self._images: dict[str, list[np.ndarray]] = {
-            k: [] for k, f in features.items() if f.dtype == "image"
+        # Images are not kept: their stats come from per-channel pixel histograms.
+        self._histograms: dict[str, np.ndarray] = {
+            k: np.zeros((f.shape[-1], 256), dtype=np.int64)
+            for k, f in features.items()
+            if f.dtype == "image"
         }
         self.total_frames = 0
 
@@ -179,7 +201,9 @@ class DatasetWriter:
             arr = np.asarray(frames[name])
             if feat.dtype == "image":
                 images = [np.asarray(im, dtype=np.uint8) for im in arr]
-                self._images[name].extend(images)
+                pixels = np.asarray(images).reshape(-1, feat.shape[-1])
+                for ch in range(feat.shape[-1]):
+                    self._histograms[name][ch] += np.bincount(pixels[:, ch], minlength=256)
                 columns[name] = pa.array(
                     [{"bytes": encode_png(im), "path": None} for im in images],
                     type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
@@ -241,7 +265,7 @@ class DatasetWriter:
             "features": features,
         }
         stats = {k: _stats(np.concatenate(v)) for k, v in self._vectors.items()}
-        stats.update({k: _image_stats(v) for k, v in self._images.items()})
+        stats.update({k: _histogram_stats(h, self.total_frames) for k, h in self._histograms.items()})
         idx = np.arange(self.total_frames)
         for k in ("frame_index", "index"):
             stats[k] = _stats(idx[:, None].astype(np.float64))

@@ -1,6 +1,6 @@
 """``g1-reach``: language-conditioned reaching with the G1's arms.
 
-2-4 coloured balls float at random reachable positions in front of the robot; an instruction
+2-4 coloured balls lie at random reachable positions on a table in front of the robot; an instruction
 from templates names a hand and a ball ("touch the red ball with your left hand", "point at
 the blue ball with your right hand", "raise your right arm"). Success: the named palm within
 ``success_radius`` of the named ball (touch), within 15 degrees of the ball's direction from
@@ -12,7 +12,9 @@ the home pose. The PD loop alone cannot keep the G1 upright (``g1-stand``'s base
 about 1.3 s), so until the ``g1-balance`` controller is shipped the pelvis is welded to the
 world. A head camera renders only simple geometry (the floor, the balls, spheres on the
 palms): the full meshes are what makes software rendering slow, and the balls and hands are
-what the model must see.
+what the model must see. The balls lie on the table rather than float: from one camera a
+floating ball's distance is only told by its apparent size (a pixel or two at 64x64), while on
+a table its place in the image fixes its position.
 """
 
 from __future__ import annotations
@@ -83,14 +85,17 @@ class ReachConfig:
     episode_s: float = 4.0
     num_balls: tuple[int, int] = (2, 4)
     ball_radius: float = 0.04
-    workspace_low: tuple[float, float, float] = (0.18, -0.15, 0.90)
-    workspace_high: tuple[float, float, float] = (0.30, 0.15, 1.12)
+    workspace_low: tuple[float, float] = (0.18, -0.14)
+    workspace_high: tuple[float, float] = (0.32, 0.14)
+    """Where ball centres lie on the table (x forward, y left, metres from the pelvis axis)."""
+    table_top: float = 0.90
     min_separation: float = 0.1
     success_radius: float = 0.05
     task_weights: tuple[float, float, float] = (0.7, 0.15, 0.15)
     """Probabilities of touch, point and raise instructions."""
     image_size: int = 64
-    camera_pitch_deg: float = 40.0
+    camera_pitch_deg: float = 65.0
+    camera_fovy_deg: float = 60.0
 
     @property
     def substeps(self) -> int:
@@ -121,7 +126,7 @@ def _edit_scene(cfg: ReachConfig):
                 type=mujoco.mjtGeom.mjGEOM_SPHERE,
                 size=[0.035, 0, 0],
                 pos=palm.pos,
-                rgba=[0.95, 0.95, 0.95, 1],
+                rgba=[0.1, 0.1, 0.1, 1],
                 contype=0,
                 conaffinity=0,
                 group=1,
@@ -132,12 +137,21 @@ def _edit_scene(cfg: ReachConfig):
                 objtype=mujoco.mjtObj.mjOBJ_SITE,
                 objname=f"{side}_palm",
             )
+        world.add_geom(  # the table top (visual only: the arms pass through it)
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.16, 0.32, 0.01],
+            pos=[0.26, 0.0, cfg.table_top - 0.01],
+            rgba=[0.45, 0.38, 0.3, 1],
+            contype=0,
+            conaffinity=0,
+            group=1,
+        )
         phi = np.deg2rad(cfg.camera_pitch_deg)
         spec.body("torso_link").add_camera(
             name="head",
             pos=[0.08, 0.0, 0.42],
             xyaxes=[0, -1, 0, np.sin(phi), 0, np.cos(phi)],
-            fovy=75,
+            fovy=cfg.camera_fovy_deg,
         )
         # Pelvis welded in place: the legs cannot stand by PD alone (see the docstring).
         spec.add_equality(
@@ -230,7 +244,7 @@ class G1Reach:
                     self.ball_pos[i, b] = (0.0, 0.0, -5.0)
                     continue
                 for _ in range(100):
-                    p = self.rng.uniform(lo, hi)
+                    p = np.append(self.rng.uniform(lo, hi), cfg.table_top + cfg.ball_radius)
                     if all(np.linalg.norm(p - q) > cfg.min_separation for q in placed):
                         break
                 placed.append(p)
@@ -348,7 +362,9 @@ class G1Reach:
             self._renderer = mujoco.Renderer(m, s, s)
             self._render_data = mujoco.MjData(m)
             self._vopt = mujoco.MjvOption()
-            self._vopt.geomgroup[:] = [1, 1, 0, 0, 0, 0]  # floor and proxies, no meshes
+            # The table, balls and hand proxies only: no meshes, no floor (its texture alone
+            # costs two thirds of the frame time in software rendering).
+            self._vopt.geomgroup[:] = [0, 1, 0, 0, 0, 0]
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         out = np.zeros((len(idx), s, s, 3), dtype=np.uint8)
         d = self._render_data

@@ -53,10 +53,18 @@ class BatchedSim:
         return self.state[:, self._qvel0 : self._qvel0 + self.model.nv]
 
     def set_state(self, idx: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        """Reset the envs ``idx`` to (qpos, qvel), time 0, no actuator state."""
+        """Reset the envs ``idx`` to (qpos, qvel), time 0, no actuator state; their sensor
+        readings are recomputed (``mj_forward``), so observations taken right after a reset see
+        the new state, not the last episode's."""
+        idx = np.atleast_1d(np.arange(self.num_envs)[idx])
         self.state[idx] = 0.0
         self.state[idx, self._qpos0 : self._qpos0 + self.model.nq] = qpos
         self.state[idx, self._qvel0 : self._qvel0 + self.model.nv] = qvel
+        d = self._datas[0]
+        for i in idx:
+            mujoco.mj_setState(self.models[i], d, self.state[i], FULL)
+            mujoco.mj_forward(self.models[i], d)
+            self.sensordata[i] = d.sensordata
 
     def step(self, ctrl: np.ndarray, xfrc: np.ndarray | None = None) -> None:
         """Hold ``ctrl`` (PD targets) for ``substeps`` physics steps in every env."""

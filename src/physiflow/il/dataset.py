@@ -265,7 +265,8 @@ class DatasetWriter:
             "features": features,
         }
         stats = {k: _stats(np.concatenate(v)) for k, v in self._vectors.items()}
-        stats.update({k: _histogram_stats(h, self.total_frames) for k, h in self._histograms.items()})
+        for k, h in self._histograms.items():
+            stats[k] = _histogram_stats(h, self.total_frames)
         idx = np.arange(self.total_frames)
         for k in ("frame_index", "index"):
             stats[k] = _stats(idx[:, None].astype(np.float64))

@@ -2,10 +2,10 @@
 
 2-4 coloured balls lie at random reachable positions on a table in front of the robot; an
 instruction from templates names a hand and a ball ("touch the red ball with your left hand",
-"point at the blue ball with your right hand", "raise your right arm"). Success: the named palm within
-``success_radius`` of the named ball (touch), within 15 degrees of the ball's direction from
-the shoulder and at least 0.2 m out (point), or 0.25 m above the shoulder (raise); episodes
-end on success or after ``episode_s``.
+"point at the blue ball with your right hand", "raise your right arm"). Success: the named palm
+within ``success_radius`` of the named ball (touch), within 15 degrees of the ball's direction
+from the shoulder and at least 0.2 m out (point), or 0.25 m above the shoulder (raise);
+episodes end on success or after ``episode_s``.
 
 The policy moves the 14 arm joints (targets around the default pose); the legs and waist hold
 the home pose. The PD loop alone cannot keep the G1 upright (``g1-stand``'s baseline falls in

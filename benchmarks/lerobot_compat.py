@@ -51,6 +51,7 @@ def write(root: Path) -> None:
         task = ["touch the red ball", "raise your right arm"][e % 2]
         writer.add_episode(ep, task=task)
         expected.append({k: v.tolist() for k, v in ep.items()} | {"task": task})
+    writer.close()
     (root / "expected.json").write_text(json.dumps(expected))
 
 

@@ -77,6 +77,28 @@ def test_stats_match_numpy(tmp_path):
         np.testing.assert_allclose(np.asarray(img[key]).reshape(3), ref, rtol=1e-9, err_msg=key)
 
 
+def test_close_makes_lazily_refreshed_stats_exact(tmp_path):
+    rng = np.random.default_rng(1)
+    w = DatasetWriter(tmp_path / "ds", fps=50, features=FEATURES)
+    actions = []
+    for _ in range(120):  # past 50 frames one more frame is < 2 % growth: quantiles lag
+        ep = {
+            "observation.state": rng.normal(size=(1, 4)).astype(np.float32),
+            "action": rng.normal(size=(1, 2)).astype(np.float32),
+            "observation.images.head": rng.integers(0, 256, size=(1, 8, 8, 3), dtype=np.uint8),
+        }
+        w.add_episode(ep, task="t")
+        actions.append(ep["action"])
+    a = np.concatenate(actions).astype(np.float64)
+    lagging = Dataset(tmp_path / "ds").stats["action"]
+    assert 0.98 * 120 <= lagging["count"][0] < 120
+    w.close()
+    s = Dataset(tmp_path / "ds").stats
+    assert s["action"]["count"] == [120] and s["frame_index"]["max"] == [0.0]
+    np.testing.assert_allclose(s["action"]["q99"], np.quantile(a, 0.99, axis=0), rtol=1e-6)
+    np.testing.assert_allclose(s["action"]["mean"], a.mean(0), rtol=1e-6)
+
+
 def test_windows_pad_at_episode_edges(tmp_path):
     _write(tmp_path / "ds")
     d = Dataset(tmp_path / "ds")

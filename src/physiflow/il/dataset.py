@@ -172,6 +172,7 @@ class DatasetWriter:
             if f.dtype == "image"
         }
         self.total_frames = 0
+        self._stats_frames, self._stats_cache = 0, {}
 
     def add_episode(self, frames: dict[str, np.ndarray], task: str) -> int:
         """Write one episode: ``frames[name]`` is [T, *shape] for every feature."""
@@ -242,10 +243,27 @@ class DatasetWriter:
                 "meta/episodes/file_index": 0,
             }
         )
-        self._write_meta()
+        self._write_meta(exact=False)
         return ep
 
-    def _write_meta(self) -> None:
+    def close(self) -> None:
+        """Rewrite ``meta/`` with exact statistics (``add_episode`` refreshes the vector
+        quantiles only when the frame count has grown by 2 %, so that recording stays linear
+        in the number of frames; a recording killed before ``close`` keeps stats over at least
+        98 % of its frames)."""
+        if self.episodes:
+            self._write_meta(exact=True)
+
+    def _vector_stats(self, exact: bool) -> dict[str, dict]:
+        if exact or self.total_frames >= 1.02 * self._stats_frames:
+            self._stats_cache = {k: _stats(np.concatenate(v)) for k, v in self._vectors.items()}
+            frame_index = np.concatenate([np.arange(e["length"]) for e in self.episodes])
+            self._stats_cache["frame_index"] = _stats(frame_index[:, None].astype(np.float64))
+            self._stats_cache["index"] = _stats(np.arange(self.total_frames)[:, None] * 1.0)
+            self._stats_frames = self.total_frames
+        return dict(self._stats_cache)
+
+    def _write_meta(self, exact: bool) -> None:
         features = {k: f.to_json() for k, f in self.features.items()}
         features.update(INDEX_FEATURES)
         n = len(self.episodes)
@@ -264,12 +282,9 @@ class DatasetWriter:
             "video_path": None,
             "features": features,
         }
-        stats = {k: _stats(np.concatenate(v)) for k, v in self._vectors.items()}
+        stats = self._vector_stats(exact)
         for k, h in self._histograms.items():
             stats[k] = _histogram_stats(h, self.total_frames)
-        idx = np.arange(self.total_frames)
-        for k in ("frame_index", "index"):
-            stats[k] = _stats(idx[:, None].astype(np.float64))
         tasks = pa.table(
             {
                 "task_index": pa.array(list(self.tasks.values()), type=pa.int64()),

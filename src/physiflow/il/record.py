@@ -110,6 +110,7 @@ def record(
                     tasks[i] = env.instructions[i]  # the instruction of the next episode
                 bar.update(1)
     finally:
+        writer.close()
         bar.close()
         env.close()
     result = {

@@ -32,14 +32,16 @@ class VLAConfig:
     chunk: int = 50
     image_size: int = 64
     patch: int = 8
-    width: int = 128
+    width: int = 96
     heads: int = 4
     depth: int = 3
-    """Backbone layers; the flow expert has as many. 3 keeps a 50-step chunk under 15 ms
-    on a 2-core laptop CPU (13 ms measured; 16 ms with 4 layers)."""
+    """Backbone layers; the flow expert has as many. Width 96 and 3 layers keep a 50-step
+    chunk under 15 ms on a 2-core laptop CPU with a margin for its drift (10.8 ms measured;
+    13-18 ms at width 128)."""
     vit_depth: int = 2
-    lang_dim: int = 384
-    """Width of the language features fed in (MiniLM token embeddings are 384-wide)."""
+    lang_dim: int = 768
+    """Width of the language features fed in (MiniLM: layer-0 and layer-6 token features,
+    384 each)."""
     head: str = "flow"
     """``flow``, ``tokens`` or ``both``."""
     bins: int = 256

@@ -12,7 +12,7 @@ import torch
 from physiflow.envs.g1.reach import TEMPLATES
 from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
-from physiflow.vla.language import MiniLM, WordEmbedding
+from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding
 from physiflow.vla.model import VLA, VLAConfig
 from physiflow.vla.tokenizer import ActionTokenizer
 
@@ -28,6 +28,11 @@ def load_vla(c: ckpt.Checkpoint):
         )
         language = words
     else:
+        if cfg.lang_dim != MINILM_DIM:
+            raise UserError(
+                f"{c.path}: trained on {cfg.lang_dim}-wide language features, this physiflow's "
+                f"MiniLM gives {MINILM_DIM}; retrain it (physiflow train vla)"
+            )
         language = MiniLM()
     return model.eval(), language
 

@@ -78,3 +78,21 @@ def test_composition_splits_and_bad_pairs():
     assert parse_compositions(("red:left", "green:right")) == {("red", "left"), ("green", "right")}
     with pytest.raises(UserError, match="expected COLOR:HAND"):
         parse_compositions(("purple:left",))
+
+
+def test_balls_lie_on_the_table_in_the_workspace_and_the_first_state_is_fresh():
+    env = G1Reach(num_envs=16, seed=2)
+    obs = env.reset()
+    cfg = env.cfg
+    on = env.ball_pos[env.ball_active]
+    np.testing.assert_allclose(on[:, 2], cfg.table_top + cfg.ball_radius)
+    assert (on[:, :2] >= np.array(cfg.workspace_low)).all()
+    assert (on[:, :2] <= np.array(cfg.workspace_high)).all()
+    # The palms in the first observation are where the default pose puts them (sensors are
+    # recomputed at reset), and an env reset after a step reads the same again.
+    first = obs["policy"][:, 28:].copy()
+    assert np.abs(first).min() > 0 and np.allclose(first, first[0])
+    for _ in range(5):
+        obs, *_ = env.step(np.full((16, 14), 0.3))
+    env._reset(np.array([3]))
+    np.testing.assert_allclose(env._obs()["policy"][3, 28:], first[3], atol=1e-9)

@@ -96,3 +96,19 @@ def test_balls_lie_on_the_table_in_the_workspace_and_the_first_state_is_fresh():
         obs, *_ = env.step(np.full((16, 14), 0.3))
     env._reset(np.array([3]))
     np.testing.assert_allclose(env._obs()["policy"][3, 28:], first[3], atol=1e-9)
+
+
+def test_episode_ends_hold_s_after_the_goal_is_first_reached():
+    env = G1Reach(num_envs=1, seed=4)
+    obs = env.reset()
+    expert = ReachExpert(env)
+    first = None
+    for t in range(1, env.cfg.max_steps + 1):
+        obs, _, term, trunc, info = env.step(expert(obs))
+        if first is None and env.reached[0] >= 0:
+            first = t
+        if term[0] or trunc[0]:
+            break
+    assert first is not None and t - first == env.cfg.hold_steps == 10
+    assert term[0] and info["success"][0]
+    assert env.reached[0] == -1 and env.elapsed[0] == 0  # auto-reset

@@ -5,7 +5,8 @@ instruction from templates names a hand and a ball ("touch the red ball with you
 "point at the blue ball with your right hand", "raise your right arm"). Success: the named palm
 within ``success_radius`` of the named ball (touch), within 15 degrees of the ball's direction
 from the shoulder and at least 0.2 m out (point), or 0.25 m above the shoulder (raise);
-episodes end on success or after ``episode_s``.
+an episode ends ``hold_s`` after that first holds (a success if it still holds) or after
+``episode_s``.
 
 The policy moves the 14 arm joints (targets around the default pose); the legs and waist hold
 the home pose. The PD loop alone cannot keep the G1 upright (``g1-stand``'s baseline falls in
@@ -91,6 +92,11 @@ class ReachConfig:
     table_top: float = 0.90
     min_separation: float = 0.1
     success_radius: float = 0.05
+    hold_s: float = 0.2
+    """An episode ends this long after the success test first holds, and succeeds if it still
+    holds then: the hand must arrive and stay, and the expert's demonstrations go on to the
+    ball's centre instead of stopping at the edge of the 5 cm ball (which taught a policy to
+    stop right at the threshold)."""
     task_weights: tuple[float, float, float] = (0.7, 0.15, 0.15)
     """Probabilities of touch, point and raise instructions."""
     image_size: int = 64
@@ -100,6 +106,10 @@ class ReachConfig:
     @property
     def substeps(self) -> int:
         return int(round(self.ctrl_dt / self.sim_dt))
+
+    @property
+    def hold_steps(self) -> int:
+        return int(round(self.hold_s / self.ctrl_dt))
 
     @property
     def max_steps(self) -> int:
@@ -203,6 +213,8 @@ class G1Reach:
             extras={"image_shape": (cfg.image_size, cfg.image_size, 3)},
         )
         self.elapsed = np.zeros(n, dtype=np.int64)
+        self.reached = np.full(n, -1, dtype=np.int64)
+        """The step at which each env's success test first held (-1: not yet)."""
         self.ball_pos = np.zeros((n, len(COLORS), 3))
         self.ball_active = np.zeros((n, len(COLORS)), dtype=bool)
         self.kind = np.array(["touch"] * n, dtype=object)
@@ -222,6 +234,7 @@ class G1Reach:
         r, cfg = self.robot, self.cfg
         self.sim.set_state(idx, r.default_qpos, np.zeros(r.model.nv))
         self.elapsed[idx] = 0
+        self.reached[idx] = -1
         colors = list(COLORS)
         lo, hi = np.array(cfg.workspace_low), np.array(cfg.workspace_high)
         for i in idx:
@@ -272,11 +285,15 @@ class G1Reach:
         targets = np.clip(targets, r.joint_low, r.joint_high)
         self.sim.step(targets)
         self.elapsed += 1
-        success = self.success()
-        truncated = (self.elapsed >= self.cfg.max_steps) & ~success
-        terminated = success.copy()  # the task is done (not a failure; success says which)
+        at_goal = self.success()
+        self.reached[at_goal & (self.reached < 0)] = self.elapsed[at_goal & (self.reached < 0)]
+        # Done once the hold time has passed since the goal was first reached (not a failure;
+        # ``success`` says which); out of time otherwise.
+        terminated = (self.reached >= 0) & (self.elapsed - self.reached >= self.cfg.hold_steps)
+        success = terminated & at_goal
+        truncated = (self.elapsed >= self.cfg.max_steps) & ~terminated
         dist = self._target_distance()
-        reward = (-dist + 1.0 * success).astype(np.float32)
+        reward = (-dist + 1.0 * at_goal).astype(np.float32)
         info: dict[str, Any] = {
             "success": success.copy(),
             "metrics": {"target_distance_m": dist},

@@ -1,20 +1,23 @@
 """VLA heads side by side on g1-reach: OpenVLA-style action tokens, the pi0.5-style flow
 expert, and both (L = CE + 10 L_flow), trained on the same data with the same time budget.
 
-Sub-commands (each resumable; results in ``benchmarks/results/vla_g1_reach.json``):
+Sub-commands (results in ``benchmarks/results/vla_g1_reach.json``):
 
 - ``record``: scripted-expert demonstrations of the ``train`` split (every colour x hand pair
   but red:left and blue:right) into ``runs/bench/vla/reach``.
 - ``train --head H --minutes M``: ``physiflow train vla`` on that dataset for M minutes of
-  this machine (``--resume`` continues a run cut short).
-- ``eval``: for every trained head, closed-loop success over 100 held-out scenes (new seeds,
-  training compositions) and 100 episodes of the held-out compositions; chunk latency
-  (median, p95, batch of one); action smoothness (mean squared jerk of the executed joint
-  targets, rad^2/s^6). Writes the table and ``docs/vla_heads.png``.
-- ``video --run DIR``: a successful episode of a run, scene view beside the head camera.
+  this machine into ``runs/bench/vla/H`` (run again to resume a run cut short).
+- ``eval [--only NAME ...]``: for every trained head and the shipped flow run
+  (``training/vla-g1-reach-flow``, named ``flow-shipped``), closed-loop success over 100
+  held-out scenes (new seeds, training compositions) and 100 episodes of the held-out
+  compositions; chunk latency (median, p95, batch of one); action smoothness (mean squared
+  jerk of the executed joint targets, rad^2/s^6). Writes the table and ``docs/vla_heads.png``.
+- ``video``: a successful episode of the shipped run, scene view beside the head camera.
+- ``ship``: the shipped run's latest checkpoint, inference-only, to
+  ``checkpoints/vla-g1-reach-flow``.
 
-    python benchmarks/vla_g1_reach.py record --episodes 1500
-    python benchmarks/vla_g1_reach.py train --head flow --minutes 20
+    python benchmarks/vla_g1_reach.py record --episodes 4000
+    OMP_NUM_THREADS=1 python benchmarks/vla_g1_reach.py train --head tokens --minutes 10
     python benchmarks/vla_g1_reach.py eval
 """
 
@@ -35,6 +38,8 @@ WORK = ROOT / "runs" / "bench" / "vla"
 DATA = WORK / "reach"
 RESULT = Path(__file__).parent / "results" / "vla_g1_reach.json"
 HEADS = ("tokens", "flow", "both")
+SHIPPED_RUN = ROOT / "training" / "vla-g1-reach-flow"
+SHIPPED_NAME = "flow-shipped"
 EVAL_SEED = 10_000
 
 
@@ -151,13 +156,14 @@ def evaluate_run(run: Path, episodes: int) -> dict:
     return out
 
 
-def eval_all(episodes: int) -> None:
+def eval_all(episodes: int, only: list[str] | None = None) -> None:
+    """Every trained comparison run (runs/bench/vla/HEAD) and the shipped 60-minute flow run."""
     results = json.loads(RESULT.read_text()) if RESULT.exists() else {}
-    for head in HEADS:
-        run = WORK / head
-        if (run / "checkpoints").is_dir():
-            results[head] = evaluate_run(run, episodes)
-            print(json.dumps(results[head]), flush=True)
+    runs = {h: WORK / h for h in HEADS} | {SHIPPED_NAME: SHIPPED_RUN}
+    for name, run in runs.items():
+        if (run / "checkpoints").is_dir() and (not only or name in only):
+            results[name] = evaluate_run(run, episodes)
+            print(json.dumps({name: results[name]}), flush=True)
     RESULT.parent.mkdir(parents=True, exist_ok=True)
     RESULT.write_text(json.dumps(results, indent=2) + "\n")
     plot(results, ROOT / "docs" / "vla_heads.png")
@@ -169,7 +175,7 @@ def plot(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    heads = [h for h in HEADS if h in results]
+    heads = [h for h in (*HEADS, SHIPPED_NAME) if h in results]
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=120)
     x = np.arange(len(heads))
     a.bar(
@@ -189,7 +195,7 @@ def plot(results: dict, path: Path) -> None:
     a.set_ylabel("success rate (100 episodes)")
     a.legend(fontsize=8)
     lat = [
-        results[h]["latency"]["flow" if h == "both" else h]["chunk_latency_ms_median"]
+        results[h]["latency"]["tokens" if h == "tokens" else "flow"]["chunk_latency_ms_median"]
         for h in heads
     ]
     b.bar(x, lat, 0.5, color="tab:gray")
@@ -276,11 +282,12 @@ def main() -> None:
     t.add_argument("--steps", type=int, default=10**9)
     e = sub.add_parser("eval")
     e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--only", nargs="*", help=f"runs to (re-)evaluate: {HEADS}, {SHIPPED_NAME}")
     v = sub.add_parser("video")
-    v.add_argument("--run", type=Path, default=WORK / "flow")
+    v.add_argument("--run", type=Path, default=SHIPPED_RUN)
     v.add_argument("--out", type=Path, default=ROOT / "docs" / "vla-g1-reach-flow.mp4")
     sh = sub.add_parser("ship")
-    sh.add_argument("--run", type=Path, default=ROOT / "training" / "vla-g1-reach-flow")
+    sh.add_argument("--run", type=Path, default=SHIPPED_RUN)
     sh.add_argument("--out", type=Path, default=ROOT / "checkpoints" / "vla-g1-reach-flow")
     args = ap.parse_args()
     if args.cmd == "record":
@@ -288,7 +295,7 @@ def main() -> None:
     elif args.cmd == "train":
         train(args.head, args.minutes, args.steps)
     elif args.cmd == "eval":
-        eval_all(args.episodes)
+        eval_all(args.episodes, args.only)
     elif args.cmd == "ship":
         ship(args.run, args.out)
     else:

@@ -129,6 +129,12 @@ def test_losses_and_knowledge_insulation():
         *leaky.encode_prefix(b["image"], b["lang"], b["lang_mask"], b["state"]), b["actions"]
     ).backward()
     assert leaky.patch_embed.weight.grad.abs().sum() > 0
+    # The flow head alone: nothing else trains the backbone, so the expert's gradient reaches
+    # it whatever ``insulate`` says (with it cut, the ViT stayed at its random init).
+    alone = _tiny(head="flow", insulate=True).train()
+    alone.loss(b)["loss"].backward()
+    assert alone.patch_embed.weight.grad.abs().sum() > 0
+    assert alone.lang_proj.weight.grad.abs().sum() > 0
 
 
 def test_flow_sampling_returns_a_chunk():

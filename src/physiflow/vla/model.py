@@ -7,8 +7,9 @@ bidirectionally to itself and never to actions, so its per-layer keys and values
 once per observation and cached. Action tokens (discrete, in the token head) attend to the
 whole prefix and causally to each other, through the backbone's own layers. The flow expert
 has its own layers of the same depth; at layer l its action tokens attend to the prefix's
-layer-l keys/values and bidirectionally to each other. With ``insulate`` the expert's
-gradient does not flow into the prefix (knowledge insulation, pi0.5).
+layer-l keys/values and bidirectionally to each other. With ``insulate`` and the ``both``
+head the expert's gradient does not flow into the prefix (knowledge insulation, pi0.5: the
+token loss trains the backbone); with the flow head alone it must, and does.
 """
 
 from __future__ import annotations
@@ -140,8 +141,11 @@ class VLA(nn.Module):
         h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
         if mask is None:
             mask = self._mask(keep, h.shape[1], causal=False)
+        # Knowledge insulation needs the token loss to train the backbone: with the flow head
+        # alone, the expert's gradient is the only thing that trains the prefix.
+        insulate = self.cfg.insulate and self.cfg.head == "both"
         for blk, (k, v) in zip(self.expert, kvs, strict=True):
-            if self.cfg.insulate:
+            if insulate:
                 k, v = k.detach(), v.detach()
             h, _ = blk(h, mask, (k, v))
         return self.action_out(h)

@@ -54,7 +54,8 @@ class VLATrainConfig:
     token_pretrain_steps: int = 0
     """The text's hybrid schedule (head ``both``): token loss alone for these steps first."""
     insulate: bool = True
-    """Stop the flow expert's gradient at the prefix (knowledge insulation)."""
+    """Stop the flow expert's gradient at the prefix (knowledge insulation; head ``both``
+    only: with the flow head alone the expert is what trains the backbone)."""
     save_every: int = 500
     log_every: int = 50
     progress: bool = True

@@ -50,6 +50,11 @@ class VLAConfig:
     alpha: float = 10.0
     """L = CE + alpha * L_flow."""
     insulate: bool = True
+    film: bool = True
+    """Condition the ViT's patch tokens on the instruction (FiLM, as RT-1 conditions its image
+    encoder): the mean language feature scales and shifts every patch embedding, so "is this
+    patch the named ball?" is a per-token question from the first layer on, instead of a
+    binding the fusion layers must learn across tokens. Starts as the identity."""
 
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):
@@ -70,6 +75,10 @@ class VLA(nn.Module):
         self.patch_embed = nn.Conv2d(3, w, c.patch, stride=c.patch)  # ViT patchify + project
         self.vit = nn.ModuleList(Block(w, c.heads) for _ in range(c.vit_depth))
         self.lang_proj = nn.Linear(c.lang_dim, w)
+        if c.film:
+            self.film = nn.Linear(c.lang_dim, 2 * w)
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
         self.state_mlp = nn.Sequential(nn.Linear(c.state_dim, w), nn.ReLU(), nn.Linear(w, w))
         self.modality = nn.Embedding(4, w)
         self.backbone = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
@@ -91,6 +100,11 @@ class VLA(nn.Module):
         b = image.shape[0]
         x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)  # [B, N, W]
         x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
+        if self.cfg.film:
+            m = lang_mask.to(lang.dtype)[..., None]
+            pooled = (lang * m).sum(1) / m.sum(1).clamp(min=1.0)
+            gamma, beta = self.film(pooled)[:, None].chunk(2, dim=-1)
+            x = x * (1.0 + gamma) + beta
         for blk in self.vit:
             x, _ = blk(x)
         tokens = torch.cat(

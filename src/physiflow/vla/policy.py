@@ -18,7 +18,7 @@ from physiflow.vla.tokenizer import ActionTokenizer
 
 
 def load_vla(c: ckpt.Checkpoint):
-    cfg = VLAConfig(**c.meta["vla_config"])
+    cfg = VLAConfig(**{"film": False, **c.meta["vla_config"]})  # older runs had no FiLM
     model = VLA(cfg)
     ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)
     if c.meta["language"] == "learned":

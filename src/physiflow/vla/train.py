@@ -56,6 +56,8 @@ class VLATrainConfig:
     insulate: bool = True
     """Stop the flow expert's gradient at the prefix (knowledge insulation; head ``both``
     only: with the flow head alone the expert is what trains the backbone)."""
+    film: bool = VLAConfig.film
+    """FiLM-condition the ViT's patches on the instruction (see ``VLAConfig.film``)."""
     save_every: int = 500
     log_every: int = 50
     progress: bool = True
@@ -108,6 +110,7 @@ def build(
         vit_depth=cfg.vit_depth,
         head=cfg.head,
         insulate=cfg.insulate,
+        film=cfg.film,
         lang_dim=MINILM_DIM,
     )
     model = VLA(vcfg)
@@ -128,6 +131,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
     resume = cfg.resume is not None
     if resume:
         saved = json.loads((cfg.resume / "config.json").read_text())
+        saved.setdefault("film", False)  # runs from before FiLM conditioning
         saved.update(
             steps=cfg.steps, minutes=cfg.minutes, resume=str(cfg.resume), out=str(cfg.resume)
         )

@@ -135,6 +135,7 @@ def test_losses_and_knowledge_insulation():
     alone.loss(b)["loss"].backward()
     assert alone.patch_embed.weight.grad.abs().sum() > 0
     assert alone.lang_proj.weight.grad.abs().sum() > 0
+    assert alone.film.weight.grad.abs().sum() > 0  # FiLM starts as the identity, then learns
 
 
 def test_flow_sampling_returns_a_chunk():

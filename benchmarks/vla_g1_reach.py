@@ -157,7 +157,7 @@ def evaluate_run(run: Path, episodes: int) -> dict:
 
 
 def eval_all(episodes: int, only: list[str] | None = None) -> None:
-    """Every trained comparison run (runs/bench/vla/HEAD) and the shipped 60-minute flow run."""
+    """Every trained comparison run (runs/bench/vla/HEAD) and the shipped flow run."""
     results = json.loads(RESULT.read_text()) if RESULT.exists() else {}
     runs = {h: WORK / h for h in HEADS} | {SHIPPED_NAME: SHIPPED_RUN}
     for name, run in runs.items():
@@ -190,7 +190,8 @@ def plot(results: dict, path: Path) -> None:
         0.4,
         label="held-out compositions",
     )
-    a.set_xticks(x, heads)
+    labels = [f"{h}\n{results[h].get('train_minutes', '?')} min" for h in heads]
+    a.set_xticks(x, labels)
     a.set_ylim(0, 1)
     a.set_ylabel("success rate (100 episodes)")
     a.legend(fontsize=8)
@@ -200,11 +201,11 @@ def plot(results: dict, path: Path) -> None:
     ]
     b.bar(x, lat, 0.5, color="tab:gray")
     b.set_yscale("log")
-    b.set_xticks(x, heads)
+    b.set_xticks(x, labels)
     b.set_ylabel("ms per 50-step chunk (median)")
     for ax in (a, b):
         ax.grid(alpha=0.3, axis="y")
-    fig.suptitle("g1-reach: action tokens vs flow matching, same data and training time")
+    fig.suptitle("g1-reach: action tokens vs flow matching, same data (training minutes below)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)

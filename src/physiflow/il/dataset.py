@@ -201,8 +201,8 @@ class DatasetWriter:
         for name, feat in self.features.items():
             arr = np.asarray(frames[name])
             if feat.dtype == "image":
-                images = [np.asarray(im, dtype=np.uint8) for im in arr]
-                pixels = np.asarray(images).reshape(-1, feat.shape[-1])
+                images = np.asarray(arr, dtype=np.uint8)
+                pixels = images.reshape(-1, feat.shape[-1])
                 for ch in range(feat.shape[-1]):
                     self._histograms[name][ch] += np.bincount(pixels[:, ch], minlength=256)
                 columns[name] = pa.array(

@@ -37,7 +37,7 @@ class VLAConfig:
     heads: int = 4
     depth: int = 3
     """Backbone layers; the flow expert has as many. Width 96 and 3 layers keep a 50-step
-    chunk under 15 ms on a 2-core laptop CPU with a margin for its drift (10.8 ms measured;
+    chunk under 15 ms on a 2-core laptop CPU (10.8-13.0 ms measured over two sessions;
     13-18 ms at width 128)."""
     vit_depth: int = 2
     lang_dim: int = 768

@@ -11,11 +11,11 @@ an episode ends ``hold_s`` after that first holds (a success if it still holds) 
 The policy moves the 14 arm joints (targets around the default pose); the legs and waist hold
 the home pose. The PD loop alone cannot keep the G1 upright (``g1-stand``'s baseline falls in
 about 1.3 s), so until the ``g1-balance`` controller is shipped the pelvis is welded to the
-world. A head camera renders only simple geometry (the floor, the balls, spheres on the
-palms): the full meshes are what makes software rendering slow, and the balls and hands are
-what the model must see. The balls lie on the table rather than float: from one camera a
-floating ball's distance is only told by its apparent size (a pixel or two at 64x64), while on
-a table its place in the image fixes its position.
+world. A head camera renders only simple geometry (the table, the balls, dark spheres on the
+palms): the full meshes and the floor's texture are what makes software rendering slow, and the
+balls and hands are what the model must see. The balls lie on the table rather than float: from
+one camera a floating ball's distance is only told by its apparent size (a pixel or two at
+64x64), while on a table its place in the image fixes its position.
 """
 
 from __future__ import annotations
@@ -286,7 +286,8 @@ class G1Reach:
         self.sim.step(targets)
         self.elapsed += 1
         at_goal = self.success()
-        self.reached[at_goal & (self.reached < 0)] = self.elapsed[at_goal & (self.reached < 0)]
+        first = at_goal & (self.reached < 0)
+        self.reached[first] = self.elapsed[first]
         # Done once the hold time has passed since the goal was first reached (not a failure;
         # ``success`` says which); out of time otherwise.
         terminated = (self.reached >= 0) & (self.elapsed - self.reached >= self.cfg.hold_steps)

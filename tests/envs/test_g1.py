@@ -56,6 +56,32 @@ def test_observation_groups_and_reward_terms():
     np.testing.assert_allclose(sum(terms.values()), reward, rtol=1e-5)
 
 
+def test_velocity_group_is_the_true_base_velocity_plus_estimator_noise():
+    import dataclasses
+
+    calm = G1Stand(num_envs=2, seed=0, config=CALM)
+    calm.reset()
+    obs, *_ = calm.step(np.zeros((2, 15)))
+    # Without randomisation it is exactly the critic's body-frame linear velocity.
+    np.testing.assert_array_equal(obs["velocity"], obs["privileged"][:, :3])
+    quiet = Randomization(
+        obs_noise=0.0,
+        velocity_noise=0.1,
+        friction=(1, 1),
+        mass_scale=(1, 1),
+        motor_strength=(1, 1),
+        action_delay_steps=(0, 0),
+    )
+    noisy = G1Stand(num_envs=8, seed=0, config=dataclasses.replace(CALM, randomization=quiet))
+    obs = noisy.reset()
+    errors = []
+    for _ in range(40):
+        errors.append(obs["velocity"] - obs["privileged"][:, :3])
+        obs, *_ = noisy.step(np.zeros((8, 15)))
+    err = np.concatenate(errors)
+    assert abs(err.std() - 0.1) < 0.01 and abs(err.mean()) < 0.01
+
+
 def test_pd_only_falls_and_terminates_without_success():
     env = G1Stand(num_envs=2, seed=0, config=CALM)
     env.reset()

@@ -279,6 +279,9 @@ def _g1_stand() -> TrainConfig:
             init_log_std=-0.7,
             normalize_obs=True,
             critic_obs=("policy", "privileged"),
+            # The estimated base velocity: without it the actor cannot see that a push has set
+            # the robot drifting (checkpoints/g1-stand predates it and reads ``policy`` only).
+            actor_obs=("policy", "velocity"),
         ),
     )
 

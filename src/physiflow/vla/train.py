@@ -231,7 +231,15 @@ def train_vla(cfg: VLATrainConfig) -> dict:
 
     limit = float("inf") if cfg.minutes is None else cfg.minutes * 60.0
     sums: dict[str, float] = {}
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"vla {cfg.head}", disable=not cfg.progress)
+    # With a time budget the bar counts training seconds (the step limit may be far away).
+    timed = cfg.minutes is not None
+    bar = tqdm(
+        total=round(limit) if timed else cfg.steps,
+        initial=round(wall()) if timed else step,
+        unit="s" if timed else "it",
+        desc=f"vla {cfg.head}",
+        disable=not cfg.progress,
+    )
     while step < cfg.steps and wall() < limit:
         idx = torch.randint(0, len(ds), (cfg.batch_size,), generator=gen).numpy()
         b = data.batch(idx)
@@ -259,11 +267,11 @@ def train_vla(cfg: VLATrainConfig) -> dict:
                     **{f"loss/{k}": v / n for k, v in sums.items()},
                 }
             )
-            bar.set_postfix(loss=f"{sums['loss'] / n:.3f}")
+            bar.set_postfix(step=step, loss=f"{sums['loss'] / n:.3f}")
             sums = {}
         if step % cfg.save_every == 0 or step == cfg.steps:
             save()
-        bar.update(1)
+        bar.update(min(round(wall()), bar.total) - bar.n if timed else 1)
     if saved["step"] != step:
         save()  # stopped by the time limit between saves
     bar.close()

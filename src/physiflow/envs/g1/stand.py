@@ -44,6 +44,8 @@ class Randomization:
     """Std of Gaussian noise on the policy observation (after scaling)."""
     action_delay_steps: tuple[int, int] = (0, 1)
     """Control steps by which an action is delayed, drawn per episode."""
+    velocity_noise: float = 0.1
+    """Std of Gaussian noise on the ``velocity`` observation, m/s (a state estimator's)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,9 @@ class G1Stand:
             m, n, cfg.substeps, nthread=nthread, per_env_models=cfg.randomization.enabled
         )
         self.rng = np.random.default_rng(seed)
+        # A stream of its own, so that adding the velocity observation left the pushes and
+        # noise that evaluations of earlier policies draw unchanged.
+        self.velocity_rng = np.random.default_rng([seed, 1])
         if cfg.actuated not in ("all", "lower"):
             raise UserError(f"actuated must be 'all' or 'lower', got {cfg.actuated!r}")
         self.act_idx = (
@@ -130,7 +135,11 @@ class G1Stand:
         self._weight = float(m.body_mass.sum() * 9.81)
         self.spec = EnvSpec(
             name=self.name,
-            obs_shapes={"policy": (self._policy_dim(na),), "privileged": (self._privileged_dim(),)},
+            obs_shapes={
+                "policy": (self._policy_dim(na),),
+                "velocity": (3,),
+                "privileged": (self._privileged_dim(),),
+            },
             action_space=ActionSpace(
                 "continuous", shape=(na,), low=(-np.inf,) * na, high=(np.inf,) * na
             ),
@@ -181,6 +190,7 @@ class G1Stand:
     def reset(self, seed: int | None = None) -> Obs:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
+            self.velocity_rng = np.random.default_rng([seed, 1])
         self._reset(np.arange(self.num_envs))
         return self._obs()
 
@@ -281,10 +291,18 @@ class G1Stand:
         policy = np.concatenate(
             [gravity, gyro * 0.25, joint_pos, joint_vel, self.last_action, self._task_obs()], 1
         )
-        noise = self.cfg.randomization.obs_noise if self.cfg.randomization.enabled else 0.0
-        if noise > 0:
-            policy = policy + self.rng.normal(0.0, noise, size=policy.shape)
+        dr = self.cfg.randomization
+        if dr.enabled and dr.obs_noise > 0:
+            policy = policy + self.rng.normal(0.0, dr.obs_noise, size=policy.shape)
         lin_vel = rotate_inverse(quat, qvel[:, :3])
+        # What a state estimator (IMU + leg kinematics) gives a real robot: the base's linear
+        # velocity in its own frame, noisy. Actors may read it; a single frame of the
+        # ``policy`` group cannot tell a robot drifting after a push from one standing still.
+        velocity = lin_vel
+        if dr.enabled and dr.velocity_noise > 0:
+            velocity = lin_vel + self.velocity_rng.normal(
+                0.0, dr.velocity_noise, size=lin_vel.shape
+            )
         sd = self.sim.sensordata
         # Contact force on each foot, in units of body weight.
         forces = (
@@ -302,7 +320,11 @@ class G1Stand:
             [lin_vel, qpos[:, 2:3], forces, self.push_force / 100.0, params], 1
         )
         assert privileged.shape == (n, self._privileged_dim())
-        return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}
+        return {
+            "policy": policy.astype(np.float32),
+            "velocity": velocity.astype(np.float32),
+            "privileged": privileged.astype(np.float32),
+        }
 
     def _common_terms(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Unscaled terms every G1 task uses, and which envs have fallen."""

@@ -26,7 +26,8 @@ from physiflow.rl.config import PPOConfig, preset  # noqa: E402
 from physiflow.rl.runner import PPORunner  # noqa: E402
 
 
-def solve(ppo: dict, total_steps: int, seed: int, max_steps: int) -> float:
+def solve(ppo: dict, total_steps: int, seed: int, max_steps: int) -> tuple[float, int | None]:
+    """Seconds and environment steps to solve (inf and None when not within max_steps)."""
     import tempfile
 
     clock = Clock()
@@ -42,7 +43,7 @@ def solve(ppo: dict, total_steps: int, seed: int, max_steps: int) -> float:
         ppo=dataclasses.replace(base.ppo, **ppo),
     )
     runner = PPORunner(cfg, cfg.out)
-    solved = [float("inf")]
+    solved: list = [float("inf"), None]
     next_eval = [EVAL_EVERY]
 
     def act(obs):
@@ -56,12 +57,12 @@ def solve(ppo: dict, total_steps: int, seed: int, max_steps: int) -> float:
         with clock.pause():
             score = batched_eval(act)
         if score >= THRESHOLD:
-            solved[0] = clock.elapsed()
+            solved[:] = [clock.elapsed(), r.global_step]
             return True
         return r.global_step >= max_steps
 
     runner.train(callback)
-    return solved[0]
+    return solved[0], solved[1]
 
 
 def sample(rng: np.random.Generator) -> tuple[dict, int]:
@@ -91,8 +92,38 @@ def sample(rng: np.random.Generator) -> tuple[dict, int]:
     return ppo, total
 
 
+LOCAL = {  # one change at a time from the default preset
+    "epochs": [2, 6, 8],
+    "lr": [2e-3, 5e-3, 8e-3],
+    "num_envs": [4, 16],
+    "num_steps": [16, 64],
+    "minibatch_size": [32, 128, 256],
+    "hidden_sizes": [(32,), (64,), (32, 32)],
+    "activation": ["relu"],
+    "gae_lambda": [0.9, 0.95],
+    "gamma": [0.99],
+    "advantage_norm": ["minibatch"],
+    "max_grad_norm": [1.0, 5.0],
+    "anneal_clip": [False],
+}
+
+
+def local_trials() -> list[tuple[dict, int]]:
+    total = preset("default").total_steps
+    out = [({}, total), ({}, 30_000), ({}, 15_000)]
+    for key, values in LOCAL.items():
+        for v in values:
+            try:
+                PPOConfig(**{**dataclasses.asdict(preset("default").ppo), key: v})
+            except Exception:  # noqa: BLE001 - an invalid combination is skipped
+                continue
+            out.append(({key: v}, total))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--mode", choices=("random", "local"), default="random")
     ap.add_argument("--trials", type=int, default=60)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--max-steps", type=int, default=30_000)
@@ -101,13 +132,22 @@ def main() -> None:
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    trials = [({}, preset("default").total_steps)]  # the current default first
-    trials += [sample(rng) for _ in range(args.trials)]
+    if args.mode == "local":
+        trials = local_trials()
+    else:
+        trials = [({}, preset("default").total_steps)]  # the current default first
+        trials += [sample(rng) for _ in range(args.trials)]
     with args.out.open("a") as f:
         for ppo, total in trials:
-            times = [solve(ppo, total, s, args.max_steps) for s in range(args.seeds)]
-            row = {"ppo": ppo, "total_steps": total, "times": times,
-                   "median_s": statistics.median(times)}
+            runs = [solve(ppo, total, s, args.max_steps) for s in range(args.seeds)]
+            times = [t for t, _ in runs]
+            row = {
+                "ppo": ppo,
+                "total_steps": total,
+                "times": [round(t, 3) for t in times],
+                "steps": [n for _, n in runs],
+                "median_s": round(statistics.median(times), 3),
+            }
             f.write(json.dumps(row) + "\n")
             f.flush()
             print(json.dumps(row), flush=True)

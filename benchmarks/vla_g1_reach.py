@@ -176,36 +176,38 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     heads = [h for h in (*HEADS, SHIPPED_NAME) if h in results]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=120)
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(12, 3.8), dpi=120)
     x = np.arange(len(heads))
-    a.bar(
-        x - 0.2,
-        [results[h]["success_held_out_scenes"] for h in heads],
-        0.4,
-        label="held-out scenes",
-    )
-    a.bar(
-        x + 0.2,
-        [results[h]["success_held_out_compositions"] for h in heads],
-        0.4,
-        label="held-out compositions",
-    )
-    labels = [f"{h}\n{results[h].get('train_minutes', '?')} min" for h in heads]
-    a.set_xticks(x, labels)
-    a.set_ylim(0, 1)
+    for offset, key, label in (
+        (-0.2, "success_held_out_scenes", "held-out scenes"),
+        (0.2, "success_held_out_compositions", "held-out compositions"),
+    ):
+        a.bar(x + offset, [results[h][key] for h in heads], 0.4, label=label)
+    labels = [
+        f"{h}\n{results[h].get('train_minutes', '?')} min\n{results[h]['step']} steps"
+        for h in heads
+    ]
+    a.set_ylim(0, 1.15)
     a.set_ylabel("success rate (100 episodes)")
-    a.legend(fontsize=8)
+    a.legend(fontsize=8, loc="upper left", ncol=2)
+    a.set_title("closed-loop success", fontsize=10)
+    # Each run's actions come from its flow expert unless it has only the token head.
     lat = [
         results[h]["latency"]["tokens" if h == "tokens" else "flow"]["chunk_latency_ms_median"]
         for h in heads
     ]
     b.bar(x, lat, 0.5, color="tab:gray")
-    b.set_yscale("log")
-    b.set_xticks(x, labels)
-    b.set_ylabel("ms per 50-step chunk (median)")
-    for ax in (a, b):
+    b.set_ylabel("ms per 50-step chunk (median, log)")
+    b.set_title("chunk latency, batch of one", fontsize=10)
+    c.bar(x, [results[h]["mean_squared_jerk"] for h in heads], 0.5, color="tab:green")
+    c.set_ylabel("mean squared jerk, rad²/s⁶ (log)")
+    c.set_title("smoothness of executed actions", fontsize=10)
+    for ax in (a, b, c):
+        ax.set_xticks(x, labels, fontsize=7)
         ax.grid(alpha=0.3, axis="y")
-    fig.suptitle("g1-reach: action tokens vs flow matching, same data (training minutes below)")
+    for ax in (b, c):
+        ax.set_yscale("log")
+    fig.suptitle("g1-reach: action tokens vs flow matching vs both, same data and training minutes")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -284,6 +286,7 @@ def main() -> None:
     e = sub.add_parser("eval")
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--only", nargs="*", help=f"runs to (re-)evaluate: {HEADS}, {SHIPPED_NAME}")
+    sub.add_parser("plot", help="redraw docs/vla_heads.png from the result file")
     v = sub.add_parser("video")
     v.add_argument("--run", type=Path, default=SHIPPED_RUN)
     v.add_argument("--out", type=Path, default=ROOT / "docs" / "vla-g1-reach-flow.mp4")
@@ -297,6 +300,8 @@ def main() -> None:
         train(args.head, args.minutes, args.steps)
     elif args.cmd == "eval":
         eval_all(args.episodes, args.only)
+    elif args.cmd == "plot":
+        plot(json.loads(RESULT.read_text()), ROOT / "docs" / "vla_heads.png")
     elif args.cmd == "ship":
         ship(args.run, args.out)
     else:

@@ -18,6 +18,13 @@ FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 CONTROL = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED
 
 
+def usable_cpus() -> int:
+    """The cores this process may run on (taskset, cgroups), not all the machine has."""
+    if hasattr(os, "sched_getaffinity"):  # Linux
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 class BatchedSim:
     def __init__(
         self,
@@ -28,7 +35,7 @@ class BatchedSim:
         per_env_models: bool = False,
     ):
         self.model, self.num_envs, self.substeps = model, num_envs, substeps
-        self.nthread = nthread or min(os.cpu_count() or 1, num_envs)
+        self.nthread = nthread or min(usable_cpus(), num_envs)
         self.nstate = mujoco.mj_stateSize(model, FULL)
         self._qpos0 = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
         self._qvel0 = self._qpos0 + model.nq

@@ -66,6 +66,8 @@ def run_sb3(seed: int, steps: int) -> dict:
     from stable_baselines3.common.vec_env import VecNormalize
 
     p = preset("Humanoid-v5").ppo
+    if p.normalize_advantages and p.advantage_norm != "minibatch":
+        raise SystemExit("SB3 normalises advantages per minibatch; the preset must too")
     start = time.perf_counter()
     env = VecNormalize(make_vec_env("Humanoid-v5", n_envs=p.num_envs, seed=seed), gamma=p.gamma)
     model = PPO(
@@ -78,9 +80,15 @@ def run_sb3(seed: int, steps: int) -> dict:
         gae_lambda=p.gae_lambda,
         learning_rate=lambda f: f * p.lr,
         clip_range=p.clip_eps,
+        clip_range_vf=p.clip_eps if p.clip_value else None,
         ent_coef=p.entropy_coef,
+        vf_coef=p.value_coef,
         max_grad_norm=p.max_grad_norm,
-        policy_kwargs={"net_arch": list(p.hidden_sizes), "activation_fn": torch.nn.Tanh},
+        policy_kwargs={
+            "net_arch": list(p.hidden_sizes),
+            "activation_fn": torch.nn.Tanh,
+            "log_std_init": p.init_log_std,
+        },
         seed=seed,
         device="cpu",
         verbose=0,

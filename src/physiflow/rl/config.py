@@ -293,8 +293,8 @@ def _g1_balance() -> TrainConfig:
 
 def _humanoid_v5() -> TrainConfig:
     # CleanRL's ppo_continuous_action settings (2048 steps per update, 10 epochs, 32
-    # minibatches, lr 3e-4 annealed, observation normalisation, return-based reward scaling),
-    # spread over 8 envs.
+    # minibatches, lr 3e-4 annealed, advantages normalised per minibatch, clipped value loss,
+    # observation normalisation, return-based reward scaling), spread over 8 envs.
     return TrainConfig(
         env="Humanoid-v5",
         total_steps=1_000_000,
@@ -309,6 +309,8 @@ def _humanoid_v5() -> TrainConfig:
             epochs=10,
             minibatch_size=64,
             clip_eps=0.2,
+            clip_value=True,
+            advantage_norm="minibatch",
             entropy_coef=0.0,
             max_grad_norm=0.5,
             hidden_sizes=(64, 64),

@@ -1,11 +1,13 @@
 """Humanoid-v5 at 1M steps: physiflow's PPO against Stable-Baselines3's, same settings.
 
-Both use CleanRL's continuous-control PPO settings (physiflow's ``Humanoid-v5`` preset:
-2048 transitions per update from 8 envs, 10 epochs of 64-sample minibatches, lr 3e-4
-annealed, observation normalisation and reward scaling, 64x64 tanh networks), one torch
-thread each, run one after the other in this process for each seed. Reported per learner:
-the mean return of 10 deterministic evaluation episodes at 1M steps and the wall-clock
-training time. For reference, CleanRL's published PPO reaches 716 +- 49 on Humanoid-v4.
+Both use physiflow's ``Humanoid-v5`` preset — CleanRL's continuous-control PPO settings
+(2048 transitions per update from 8 envs, 10 epochs of 64-sample minibatches, lr 3e-4
+annealed, advantages normalised per minibatch, clipped value loss, observation
+normalisation and reward scaling, 64x64 tanh networks) with an initial action std of 0.37
+(log-std -1; SB3 gets it as ``log_std_init``) — one torch thread each, run one after the
+other in this process for each seed. Reported per learner: the mean return of 10
+deterministic evaluation episodes at 1M steps and the wall-clock training time. For
+reference, CleanRL's published PPO reaches 716 +- 49 on Humanoid-v4.
 
     pip install -e '.[bench]' && python benchmarks/ppo_humanoid_v5.py [--seeds 1] [--steps 1000000]
 """

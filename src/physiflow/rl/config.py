@@ -294,7 +294,8 @@ def _g1_balance() -> TrainConfig:
 def _humanoid_v5() -> TrainConfig:
     # CleanRL's ppo_continuous_action settings (2048 steps per update, 10 epochs, 32
     # minibatches, lr 3e-4 annealed, advantages normalised per minibatch, clipped value loss,
-    # observation normalisation, return-based reward scaling), spread over 8 envs.
+    # observation normalisation, return-based reward scaling), spread over 8 envs, with a
+    # smaller initial action std.
     return TrainConfig(
         env="Humanoid-v5",
         total_steps=1_000_000,
@@ -315,6 +316,10 @@ def _humanoid_v5() -> TrainConfig:
             max_grad_norm=0.5,
             hidden_sizes=(64, 64),
             activation="tanh",
+            # Initial action std 0.37 rather than 1 (Andrychowicz et al. 2021, "What matters in
+            # on-policy RL": the initial std is among the most important choices); Humanoid's
+            # actions lie in [-0.4, 0.4], so std 1 clips most early actions.
+            init_log_std=-1.0,
             normalize_obs=True,
             scale_rewards=True,
         ),

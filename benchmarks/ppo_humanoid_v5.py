@@ -167,7 +167,7 @@ def plot(runs: dict[str, list], path: Path) -> None:
     ax.axhline(716, color="k", ls="--", lw=1, label="CleanRL PPO, Humanoid-v4 (716)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("training return (last 100 episodes)")
-    ax.set_title("Humanoid-v5, PPO with CleanRL's settings")
+    ax.set_title("Humanoid-v5, PPO, same settings (CleanRL's, initial std 0.37)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

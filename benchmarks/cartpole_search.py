@@ -20,49 +20,19 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from ppo_cartpole import EVAL_EVERY, THRESHOLD, Clock, batched_eval  # noqa: E402
+from ppo_cartpole import solve_physiflow  # noqa: E402
 
 from physiflow.rl.config import PPOConfig, preset  # noqa: E402
-from physiflow.rl.runner import PPORunner  # noqa: E402
 
 
 def solve(ppo: dict, total_steps: int, seed: int, max_steps: int) -> tuple[float, int | None]:
     """Seconds and environment steps to solve (inf and None when not within max_steps)."""
-    import tempfile
-
-    clock = Clock()
     base = preset("default")
     cfg = dataclasses.replace(
-        base,
-        seed=seed,
-        total_steps=total_steps,
-        progress=False,
-        tensorboard=False,
-        save_interval=10**9,
-        out=Path(tempfile.mkdtemp()),
-        ppo=dataclasses.replace(base.ppo, **ppo),
+        base, total_steps=total_steps, ppo=dataclasses.replace(base.ppo, **ppo)
     )
-    runner = PPORunner(cfg, cfg.out)
-    solved: list = [float("inf"), None]
-    next_eval = [EVAL_EVERY]
-
-    def act(obs):
-        with torch.no_grad():
-            return runner.model.policy({"policy": torch.from_numpy(obs)}).numpy()
-
-    def callback(r):
-        if r.global_step < next_eval[0]:
-            return False
-        next_eval[0] += EVAL_EVERY
-        with clock.pause():
-            score = batched_eval(act)
-        if score >= THRESHOLD:
-            solved[:] = [clock.elapsed(), r.global_step]
-            return True
-        return r.global_step >= max_steps
-
-    runner.train(callback)
-    return solved[0], solved[1]
+    r = solve_physiflow(seed, cfg, max_steps)
+    return (r["solved_s"] or float("inf")), r["solved_steps"]
 
 
 def sample(rng: np.random.Generator) -> tuple[dict, int]:

@@ -76,9 +76,10 @@ class _Pause:
         self.clock.paused += time.perf_counter() - self.t
 
 
-def solve_physiflow(seed: int) -> dict:
+def solve_physiflow(seed: int, base=None, max_steps: int | None = None) -> dict:
+    """Train ``base`` (the default preset unless given) until solved, or until ``max_steps``."""
     clock = Clock()
-    base = preset("default")
+    base = base or preset("default")
     cfg = dataclasses.replace(
         base,
         seed=seed,
@@ -104,7 +105,7 @@ def solve_physiflow(seed: int) -> dict:
         if score >= THRESHOLD:
             result.update(solved_s=clock.elapsed(), solved_steps=r.global_step)
             return True
-        return False
+        return max_steps is not None and r.global_step >= max_steps
 
     runner.train(callback)
     return result

@@ -285,3 +285,39 @@ def test_advantage_normalisation_per_rollout_or_per_minibatch(tmp_path, mode):
     assert normalised == (mode == "rollout")
     runner.algo.update()  # and the update runs in both modes
     runner.close()
+
+
+@pytest.mark.parametrize("mode", ["rollout", "step"])
+def test_observation_statistics_per_rollout_or_per_step(tmp_path, mode):
+    """``step`` folds each step's observations into the statistics at once, ``rollout`` only
+    after the update; either way the stored (normalised) observations reproduce the rollout's
+    log-probabilities exactly, so PPO's ratio starts at 1."""
+    import dataclasses
+
+    import torch
+
+    from physiflow.rl.config import preset
+
+    base = preset("debug", "CartPole-v1")
+    ppo = dataclasses.replace(base.ppo, normalize_obs=True, obs_norm_update=mode)
+    cfg = dataclasses.replace(base, out=tmp_path, ppo=ppo)
+    runner = PPORunner(cfg, tmp_path)
+    runner._rollout()
+    norm = runner.model.obs_norm["policy"]
+    committed = float(norm.count)
+    assert committed == (ppo.num_steps * ppo.num_envs if mode == "step" else 0.0)
+    s = runner.storage
+    with torch.no_grad():
+        log_prob, _, _ = runner.model.evaluate(
+            {g: x.flatten(0, 1) for g, x in s.obs.items()}, s.actions.flatten(0, 1)
+        )
+    torch.testing.assert_close(log_prob, s.log_probs.flatten(), rtol=0, atol=1e-6)
+    runner.close()
+
+
+def test_per_step_statistics_need_fixed_length_rollouts():
+    from physiflow.errors import UserError
+    from physiflow.rl.config import PPOConfig
+
+    with pytest.raises(UserError, match="--obs-norm-update step needs --rollout steps"):
+        PPOConfig(num_envs=1, rollout="episode", obs_norm_update="step")

@@ -78,6 +78,10 @@ class PPOConfig:
     """Initial log-std of the Gaussian policy (continuous actions)."""
     normalize_obs: bool = False
     """Running mean/std observation normalisation (stored in the model)."""
+    obs_norm_update: Literal["rollout", "step"] = "rollout"
+    """When the observation statistics absorb new observations: once per rollout (rsl_rl; the
+    whole rollout is normalised alike) or after every env step (SB3's VecNormalize). Stored
+    observations are the normalised ones either way, so PPO's ratio still starts at 1."""
     scale_rewards: bool = False
     """Divide rewards by the running std of the discounted return."""
     critic_obs: tuple[str, ...] = ("policy",)
@@ -107,6 +111,12 @@ class PPOConfig:
             _check(self.max_grad_norm > 0, f"--max-grad-norm must be > 0, got {self.max_grad_norm}")
         if self.rollout == "episode":
             _check(self.num_envs == 1, f"--rollout episode needs --num-envs 1, got {self.num_envs}")
+            # Episodes end at different steps on different ranks; per-step statistics would
+            # all-reduce a different number of times on each.
+            _check(
+                self.obs_norm_update == "rollout",
+                "--obs-norm-update step needs --rollout steps",
+            )
         if self.minibatch_size is not None:
             _check(
                 self.minibatch_size >= 1,
@@ -321,6 +331,10 @@ def _humanoid_v5() -> TrainConfig:
             # actions lie in [-0.4, 0.4], so std 1 clips most early actions.
             init_log_std=-1.0,
             normalize_obs=True,
+            # Statistics after every step, as SB3's VecNormalize: early in training the
+            # observation scale drifts fast, and per-rollout statistics lag by 256 steps
+            # (one-seed pilot: 886 against 787 at 1M steps).
+            obs_norm_update="step",
             scale_rewards=True,
         ),
     )

@@ -169,6 +169,8 @@ class PPORunner:
             self.global_step += p.num_envs * self.world
             self.obs = self._to_torch(next_obs)
             self.model.observe(self.obs, skip=self.frozen_norms)
+            if p.obs_norm_update == "step":
+                self.model.commit_normalizers()
             if done.any():
                 if truncated.any():
                     final = self.model.normalize(self._to_torch(info["final_obs"]))

@@ -37,6 +37,25 @@ def test_robot_model_and_joint_groups():
     assert (g.joint_low < g.default_joints).all() and (g.default_joints < g.joint_high).all()
 
 
+def test_left_and_right_are_mirror_images():
+    """Mirroring the robot through its sagittal plane swaps left and right and negates roll and
+    yaw angles, so each right joint's range (and PD target range) is its left twin's, negated
+    for roll and yaw; the home pose is symmetric the same way."""
+    g = G1Model.build(0.002)
+    m = g.model
+    for i, name in enumerate(g.joint_names):
+        if not name.startswith("left_"):
+            continue
+        j = g.joint_names.index(name.replace("left_", "right_"))
+        if "roll" in name or "yaw" in name:
+            expect = (-g.joint_high[i], -g.joint_low[i], -g.default_joints[i])
+        else:
+            expect = (g.joint_low[i], g.joint_high[i], g.default_joints[i])
+        got = (g.joint_low[j], g.joint_high[j], g.default_joints[j])
+        np.testing.assert_allclose(got, expect, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(m.actuator_ctrlrange[j], expect[:2], atol=1e-6, err_msg=name)
+
+
 def test_one_khz_physics_is_selectable():
     env = G1Stand(num_envs=1, config=StandConfig(sim_dt=0.001, actuated="all"))
     assert env.spec.action_space.shape == (29,)

@@ -109,6 +109,11 @@ def g1_spec(sim_dt: float = 0.002, gains: PDGains | None = None) -> mujoco.MjSpe
             objtype=mujoco.mjtObj.mjOBJ_SITE,
             objname=f"{side}_foot",
         )
+    # The feet-only G1 gives both hip-roll joints the left one's range (-0.52, 2.97) through a
+    # shared default class; Unitree's description (and Menagerie's g1.xml) mirrors it for the
+    # right leg. Left as is, the right leg cannot abduct past 30 degrees, and a policy learns
+    # to recover from pushes to its left but falls after pushes to its right.
+    spec.joint("right_hip_roll_joint").range = [-2.9671, 0.5236]
     gains = gains or PDGains()
     for act in spec.actuators:
         kp, kd = gains.for_joint(act.name)

@@ -37,6 +37,8 @@ def trained(tmp_path_factory) -> Path:
         (["--minibatch-size", "100"], "--minibatch-size 100 must divide the batch"),
         (["--epochs", "0"], "--epochs must be >= 1"),
         (["--preset", "nope"], "unknown preset 'nope'"),
+        (["--symmetry-coef", "-1"], "--symmetry-coef must be >= 0"),
+        (["--symmetry-coef", "1"], "--symmetry-coef needs an env with a left-right mirror"),
     ],
 )
 def test_bad_training_flags(capsys, tmp_path, flags, expected):

@@ -5,6 +5,7 @@ import pytest
 
 from physiflow.envs import make
 from physiflow.envs.bench import bench_env
+from physiflow.envs.g1.balance import ARM_JOINTS
 from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
 from physiflow.envs.g1.robot import JOINT_GROUPS, G1Model
 from physiflow.envs.g1.stand import G1Stand, PushConfig, Randomization, StandConfig
@@ -176,6 +177,46 @@ def test_balance_arms_follow_references_the_policy_can_see():
         _, _, _, _, info = env.step(np.zeros((4, 15)))
     err = info["metrics"]["arm_tracking_error_rad"]
     assert err.shape == (4,) and (err < 0.2).all()
+
+
+def test_mirrored_state_gives_mirrored_observation():
+    """Reflect a generic g1-balance state through the world's xz-plane (base y and velocity
+    flipped, quaternion (w, -x, y, -z), body angular velocity (-wx, wy, -wz), joints by
+    ``joint_reflection``) along with the last action and the arms' reference motion: the
+    observation the env then builds is the spec's mirror of the original one."""
+    from physiflow.envs.g1.balance import BalanceConfig, G1Balance
+    from physiflow.envs.g1.robot import joint_reflection
+
+    calm = BalanceConfig(
+        push=PushConfig(enabled=False), randomization=Randomization(enabled=False), gesture_prob=0
+    )
+    env = G1Balance(num_envs=2, seed=3, config=calm)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # a generic state: leaning, moving, arms under way
+        env.step(rng.normal(0.0, 0.2, (2, 15)))
+    assert (env.elapsed == 40).all()  # nobody fell and reset
+    r, m = env.robot, env.spec.mirror
+    joints, arms = joint_reflection(r.joint_names), joint_reflection(ARM_JOINTS)
+    q, v = env.sim.qpos[0].copy(), env.sim.qvel[0].copy()
+    mq, mv = q.copy(), v.copy()
+    mq[1], mq[3:7] = -q[1], q[3:7] * [1, -1, 1, -1]
+    mq[r.qpos_adr] = joints(q[r.qpos_adr])
+    mv[1], mv[3:6] = -v[1], v[3:6] * [-1, 1, -1]
+    mv[r.qvel_adr] = joints(v[r.qvel_adr])
+    env.sim.set_state(np.array([1]), mq, mv)
+    env.last_action[1] = m.action(env.last_action[0])
+    env.amp[1] = arms(env.amp[0])  # reference(t) is linear in amp; freq and phase just move
+    env.freq[1] = env.freq[0][:, list(arms.perm)]
+    env.phase[1] = env.phase[0][:, list(arms.perm)]
+    obs = env._obs()
+    for group in ("policy", "velocity"):
+        np.testing.assert_allclose(obs[group][1], m.obs[group](obs[group][0]), atol=1e-5)
+    assert np.abs(obs["policy"][0] - obs["policy"][1]).max() > 0.1  # the two really differ
+
+
+def test_walk_declares_no_mirror():
+    assert make("g1-walk", num_envs=1).spec.mirror is None  # its gait clock has no mirror yet
 
 
 def test_eval_reports_task_metrics():

@@ -167,3 +167,55 @@ def test_init_from_ppo_widens_the_actor_exactly(tmp_path):
     with pytest.raises(Exception, match="the body must match"):
         bad = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, hidden_sizes=(32,)))
         PPORunner(bad, tmp_path)
+
+
+def test_mirror_loss_makes_the_deployed_policy_symmetric():
+    """Minimising the mirror loss alone (on normalised observations, with statistics that are
+    themselves not symmetric) gives a policy for which pi(M_s x) = M_a pi(x) on raw inputs,
+    the path deployment takes; before, it was far from that."""
+    from physiflow.envs.base import Mirror, Reflection
+    from physiflow.rl.models import _orthogonal
+    from physiflow.rl.ppo import mirror_loss
+
+    torch.manual_seed(0)
+    spec = ModelSpec(
+        obs_shapes={"policy": (4,)},
+        action_space=ActionSpace("continuous", shape=(2,)),
+        normalize_obs=True,
+    )
+    model = ActorCritic(spec)
+    _orthogonal(model.actor._linears[-1], 1.0)  # outputs of order 1, so asymmetry shows
+    scale, shift = torch.tensor([1.0, 2.0, 3.0, 0.5]), torch.tensor([1.0, -1.0, 0.5, 2.0])
+    model.obs_norm["policy"].observe(torch.randn(4096, 4) * scale + shift)
+    model.obs_norm["policy"].commit()
+    # dims 0 and 1 swap, dim 2 changes sign; the two actions swap, the second negated
+    mirror = Mirror(
+        obs={"policy": Reflection((1, 0, 2, 3), (1.0, 1.0, -1.0, 1.0))},
+        action=Reflection((1, 0), (-1.0, -1.0)),
+    )
+    m_obs, m_act = mirror.obs["policy"], mirror.action
+
+    def asymmetry(x):
+        with torch.no_grad():
+            return model.policy({"policy": m_obs(x)}) - m_act(model.policy({"policy": x}))
+
+    test_x = torch.randn(512, 4) * scale + shift
+    before = asymmetry(test_x).abs().mean()
+    opt = Adam(model.actor.parameters(), lr=3e-3)
+    for _ in range(400):
+        raw = torch.randn(256, 4) * scale + shift
+        loss = mirror_loss(model, model.normalize({"policy": raw}), mirror)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = asymmetry(test_x).abs().mean()
+    assert before > 0.3 and after < 0.05 * before, (float(before), float(after))
+
+
+def test_running_norm_inverse_undoes_forward():
+    norm = RunningNorm((3,))
+    x = torch.randn(100, 3, dtype=torch.float64) * 3 + 1
+    torch.testing.assert_close(norm.inverse(norm(x)), x)  # identity before any statistics
+    norm.observe(x)
+    norm.commit()
+    torch.testing.assert_close(norm.inverse(norm(x)), x)

@@ -321,3 +321,22 @@ def test_per_step_statistics_need_fixed_length_rollouts():
 
     with pytest.raises(UserError, match="--obs-norm-update step needs --rollout steps"):
         PPOConfig(num_envs=1, rollout="episode", obs_norm_update="step")
+
+
+def test_symmetry_loss_trains_on_g1_balance(tmp_path):
+    """The mirror loss runs through the runner on a task that declares a mirror, and is logged."""
+    import dataclasses
+
+    from physiflow.rl.config import preset
+    from physiflow.utils.logging import read_metrics
+
+    base = preset("g1-balance")
+    ppo = dataclasses.replace(
+        base.ppo, num_envs=4, num_steps=16, minibatch_size=32, epochs=1, symmetry_coef=1.0
+    )
+    cfg = dataclasses.replace(
+        base, out=tmp_path, total_steps=64, progress=False, tensorboard=False, ppo=ppo
+    )
+    PPORunner(cfg, tmp_path).train()
+    row = read_metrics(tmp_path / "metrics.jsonl")[-1]
+    assert row["loss/symmetry"] > 0.0

@@ -39,6 +39,52 @@ class ActionSpace:
 
 
 @dataclass(frozen=True)
+class Reflection:
+    """A left-right mirror of one vector as a signed permutation:
+    ``mirrored[..., i] = sign[i] * x[..., perm[i]]``. It is an involution (applied twice it
+    is the identity), which the constructor checks."""
+
+    perm: tuple[int, ...]
+    sign: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        perm, sign = np.asarray(self.perm, dtype=np.int64), np.asarray(self.sign)
+        n = len(perm)
+        if len(sign) != n or sorted(perm.tolist()) != list(range(n)):
+            raise ValueError("a reflection needs a permutation of range(n) and n signs")
+        if not (perm[perm] == np.arange(n)).all() or not (sign * sign[perm] == 1).all():
+            raise ValueError("a reflection must be its own inverse")
+
+    def __call__(self, x):
+        """Mirror the last axis of a NumPy array or torch tensor."""
+        if isinstance(x, np.ndarray):
+            return x[..., list(self.perm)] * np.asarray(self.sign, dtype=x.dtype)
+        import torch
+
+        perm = torch.as_tensor(self.perm, device=x.device)
+        return x.index_select(-1, perm) * torch.as_tensor(self.sign, dtype=x.dtype, device=x.device)
+
+    @staticmethod
+    def concat(*parts: Reflection) -> Reflection:
+        """The reflection of concatenated vectors, each mirrored by its own part."""
+        perm: list[int] = []
+        sign: list[float] = []
+        for part in parts:
+            perm += [len(sign) + i for i in part.perm]
+            sign += list(part.sign)
+        return Reflection(tuple(perm), tuple(sign))
+
+
+@dataclass(frozen=True)
+class Mirror:
+    """How observations and actions map under the task's left-right symmetry (for symmetry
+    losses): a reflection per observation group that has one, and one for the action."""
+
+    obs: dict[str, Reflection]
+    action: Reflection
+
+
+@dataclass(frozen=True)
 class EnvSpec:
     """What a learner must know about an env before it sees a step."""
 
@@ -49,6 +95,8 @@ class EnvSpec:
     control_dt: float = 0.02
     has_success: bool = False
     extras: dict[str, Any] = field(default_factory=dict)
+    mirror: Mirror | None = None
+    """The left-right symmetry of observations and actions, where the task has one."""
 
 
 @runtime_checkable

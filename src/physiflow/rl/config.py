@@ -89,6 +89,11 @@ class PPOConfig:
     critic_warmup_iterations: int = 0
     """Updates that train only the critic (used with --init-actor, so that the first policy
     updates do not destroy a cloned skill on the advice of an untrained critic)."""
+    symmetry_coef: float = 0.0
+    """Weight of a mirror loss on the actor, ||mu(M_s s) - M_a mu(s)||^2, with the env's
+    left-right reflections M_s, M_a (Mittal et al. 2024, "Symmetry Considerations for Learning
+    Task Symmetric Robot Policies", https://arxiv.org/abs/2403.04359): what the policy learns
+    for a push from one side it also learns for the mirrored push. 0 disables it."""
     actor_obs: tuple[str, ...] = ("policy",)
     """Observation groups the actor reads; a privileged *teacher* for distillation adds
     ``privileged`` here."""
@@ -105,6 +110,7 @@ class PPOConfig:
         _check(self.epochs >= 1, f"--epochs must be >= 1, got {self.epochs}")
         _check(self.value_coef >= 0.0, f"--value-coef must be >= 0, got {self.value_coef}")
         _check(self.entropy_coef >= 0.0, f"--entropy-coef must be >= 0, got {self.entropy_coef}")
+        _check(self.symmetry_coef >= 0.0, f"--symmetry-coef must be >= 0, got {self.symmetry_coef}")
         _check(self.desired_kl > 0.0, f"--desired-kl must be > 0, got {self.desired_kl}")
         _check(len(self.hidden_sizes) >= 1, "--hidden-sizes needs at least one layer")
         if self.max_grad_norm is not None:

@@ -209,13 +209,28 @@ class ActorCritic(nn.Module):
             value,
         )
 
+    def actor_output(self, obs: dict[str, Tensor]) -> Tensor:
+        """The actor head alone (logits or the Gaussian mean) for normalised observations."""
+        if self.trunk is not None:
+            return self.actor(self.trunk(self._cat(obs, self.spec.actor_obs)))
+        return self.actor(self._cat(obs, self.spec.actor_obs))
+
     def act_inference(self, obs: dict[str, Tensor]) -> Tensor:
         """The deterministic action (argmax or mean) for normalised observations."""
-        if self.trunk is not None:
-            out = self.actor(self.trunk(self._cat(obs, self.spec.actor_obs)))
-        else:
-            out = self.actor(self._cat(obs, self.spec.actor_obs))
+        out = self.actor_output(obs)
         return Categorical.mode(out) if self.discrete else DiagGaussian.mode(out)
+
+    def mirror_obs(self, obs: dict[str, Tensor], mirror) -> dict[str, Tensor]:
+        """The actor's normalised observations of the mirrored state: each group is
+        de-normalised, reflected and normalised again (the running statistics are not
+        themselves symmetric)."""
+        out = {}
+        for g in self.spec.actor_obs:
+            norm = self.obs_norm[g] if g in self.obs_norm else None  # noqa: SIM401 (ModuleDict)
+            raw = norm.inverse(obs[g]) if norm is not None else obs[g]
+            reflected = mirror.obs[g](raw)
+            out[g] = norm(reflected) if norm is not None else reflected
+        return out
 
     def policy(self, obs: dict[str, Tensor]) -> Tensor:
         """Raw observations in, deterministic action out: what deployment and export call."""

@@ -33,6 +33,11 @@ class RunningNorm(nn.Module):
         # Identity until the first statistics arrive; branch-free so it exports to ONNX.
         return torch.where(self.count > 0, normalized, x)
 
+    def inverse(self, y: Tensor) -> Tensor:
+        """Undo ``forward`` (exactly, wherever the clip did not act)."""
+        std = torch.sqrt(self.var + self.eps).to(y.dtype)
+        return torch.where(self.count > 0, y * std + self.mean.to(y.dtype), y)
+
     @torch.no_grad()
     def observe(self, x: Tensor) -> None:
         x = x.reshape(-1, *self.mean.shape).to(torch.float64)

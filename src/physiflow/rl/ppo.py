@@ -17,6 +17,14 @@ from physiflow.rl.optim import Adam, clip_grad_norm
 from physiflow.rl.storage import RolloutStorage
 
 
+def mirror_loss(model: ActorCritic, obs: dict[str, Tensor], mirror) -> Tensor:
+    """||mu(M_s s) - M_a mu(s)||^2, averaged over samples and action dimensions, for
+    normalised observations ``obs``; gradients flow through both actor passes."""
+    out = model.actor_output(obs)
+    mirrored = model.actor_output(model.mirror_obs(obs, mirror))
+    return ((mirrored - mirror.action(out)) ** 2).mean()
+
+
 class PPO:
     def __init__(
         self,
@@ -25,8 +33,10 @@ class PPO:
         storage: RolloutStorage,
         num_updates: int,
         generator: torch.Generator,
+        mirror=None,
     ):
         self.model, self.cfg, self.storage = model, cfg, storage
+        self.mirror = mirror  # the env's left-right symmetry, for the mirror loss
         self.optimizer = Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
         self.num_updates = max(num_updates, 1)
         self.generator = generator
@@ -73,8 +83,9 @@ class PPO:
         self._schedule()
         clip_eps = max(self.clip_eps, 1e-8)
         device = self.storage.values.device
-        # policy objective, value loss, entropy, approx KL, clip fraction, minibatches
-        stats = torch.zeros(6, device=device)
+        # policy objective, value loss, entropy, approx KL, clip fraction, minibatches, mirror
+        stats = torch.zeros(7, device=device)
+        zero = torch.zeros((), device=device)
         epochs_run = 0
         warming_up = self.updates_done < cfg.critic_warmup_iterations  # the critic alone
         for _ in range(cfg.epochs):
@@ -95,10 +106,14 @@ class PPO:
                     values, mb.returns, mb.values if cfg.clip_value else None, clip_eps
                 )
                 ent = entropy.mean()
+                sym = zero
                 if warming_up:
                     loss = cfg.value_coef * v_loss  # the actor waits for a useful critic
                 else:
                     loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
+                    if cfg.symmetry_coef > 0:
+                        sym = mirror_loss(self.model, mb.obs, self.mirror)
+                        loss = loss + cfg.symmetry_coef * sym
 
                 self.optimizer.zero_grad()
                 loss.backward()
@@ -111,9 +126,8 @@ class PPO:
                     log_ratio = log_probs - mb.log_probs
                     kl = ((log_ratio.exp() - 1.0) - log_ratio).mean()
                     clip_frac = ((ratio - 1.0).abs() > clip_eps).float().mean()
-                    stats += torch.stack(
-                        [policy_obj, v_loss, ent, kl, clip_frac, torch.ones((), device=device)]
-                    ).detach()
+                    one = torch.ones((), device=device)
+                    stats += torch.stack([policy_obj, v_loss, ent, kl, clip_frac, one, sym])
                     epoch_kl = epoch_kl + kl
                     epoch_n += 1
             epochs_run += 1
@@ -133,7 +147,8 @@ class PPO:
                 break
         self.updates_done += 1
         n = max(float(stats[5]), 1.0)
-        return {
+        extra = {"loss/symmetry": float(stats[6]) / n} if cfg.symmetry_coef > 0 else {}
+        return extra | {
             "loss/policy": -float(stats[0]) / n,
             "loss/value": float(stats[1]) / n,
             "entropy": float(stats[2]) / n,

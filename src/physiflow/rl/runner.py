@@ -103,7 +103,21 @@ class PPORunner:
         )
         self.steps_per_iter = p.batch_size * self.world
         self.num_iterations = max(1, math.ceil(cfg.total_steps / self.steps_per_iter))
-        self.algo = PPO(self.model, p, self.storage, self.num_iterations, self.generator)
+        mirror = spec.mirror
+        if p.symmetry_coef > 0:
+            if mirror is None:
+                raise UserError(
+                    f"--symmetry-coef needs an env with a left-right mirror; {cfg.env} has none"
+                )
+            missing = [g for g in p.actor_obs if g not in mirror.obs]
+            if missing:
+                raise UserError(
+                    f"--symmetry-coef: {cfg.env} has no mirror for actor groups {missing}; "
+                    f"mirrored groups are {sorted(mirror.obs)}"
+                )
+        self.algo = PPO(
+            self.model, p, self.storage, self.num_iterations, self.generator, mirror=mirror
+        )
         self.algo.world = self.world
         for norm in self.model.obs_norm.values():
             norm.world = self.world

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM
+from physiflow.envs.base import Reflection
+from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM, joint_reflection
 from physiflow.envs.g1.stand import G1Stand, StandConfig
 
 ARM_JOINTS = LEFT_ARM + RIGHT_ARM
@@ -57,6 +58,10 @@ class G1Balance(G1Stand):
 
     def _task_obs_dim(self) -> int:
         return 2 * len(ARM_JOINTS)
+
+    def _task_obs_mirror(self) -> Reflection:
+        arms = joint_reflection(ARM_JOINTS)
+        return Reflection.concat(arms, arms)  # the reference now and lookahead_s ahead
 
     def _task_reset(self, idx: np.ndarray) -> None:
         cfg, k, j = self.cfg, len(idx), len(ARM_JOINTS)

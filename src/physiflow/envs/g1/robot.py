@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from physiflow.envs.base import Reflection
 from physiflow.errors import UserError
 
 SCENE = (
@@ -42,6 +43,20 @@ LEFT_ARM = tuple(
 RIGHT_ARM = tuple(n.replace("left_", "right_") for n in LEFT_ARM)
 JOINT_GROUPS = {"legs": LEGS, "waist": WAIST, "left_arm": LEFT_ARM, "right_arm": RIGHT_ARM}
 """The text's split: legs + waist (15 DoF) is Psi_0's System 0; the arms belong to System 1."""
+
+
+def joint_reflection(names: tuple[str, ...]) -> Reflection:
+    """The sagittal-plane mirror of joint-space vectors ordered as ``names``: left and right
+    twins swap, and roll and yaw angles change sign (pitch axes are parallel to the mirror's
+    normal, roll and yaw axes lie in the plane). Every twin must be in ``names``."""
+    perm, sign = [], []
+    for name in names:
+        twin = name.replace("left_", "@").replace("right_", "left_").replace("@", "right_")
+        if twin not in names:
+            raise ValueError(f"{name}'s mirror twin {twin} is not among the joints")
+        perm.append(names.index(twin))
+        sign.append(-1.0 if ("roll" in name or "yaw" in name) else 1.0)
+    return Reflection(tuple(perm), tuple(sign))
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from physiflow.envs.base import ActionSpace, EnvSpec, Obs
+from physiflow.envs.base import ActionSpace, EnvSpec, Mirror, Obs, Reflection
 from physiflow.envs.g1 import rewards as rw
 from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
-from physiflow.envs.g1.robot import G1Model, PDGains
+from physiflow.envs.g1.robot import G1Model, PDGains, joint_reflection
 from physiflow.envs.g1.sim import BatchedSim
 from physiflow.errors import UserError
 
@@ -146,6 +146,7 @@ class G1Stand:
             max_episode_steps=cfg.max_steps,
             control_dt=cfg.ctrl_dt,
             has_success=True,
+            mirror=self._mirror(),
         )
         self.elapsed = np.zeros(n, dtype=np.int64)
         self.last_action = np.zeros((n, na))
@@ -165,9 +166,27 @@ class G1Stand:
         # gravity, gyro, joint pos, joint vel, last action, and whatever a task adds
         return 3 + 3 + 29 + 29 + na + self._task_obs_dim()
 
+    def _mirror(self) -> Mirror | None:
+        """The robot's left-right symmetry in the ``policy`` and ``velocity`` groups (the
+        ``privileged`` push force is in the world frame, so it has none). Body-frame vectors
+        flip y; angular velocity, a pseudo-vector, flips x and z."""
+        task = self._task_obs_mirror()
+        if task is None:
+            return None
+        joints = joint_reflection(self.robot.joint_names)
+        actuated = joint_reflection(tuple(self.robot.joint_names[i] for i in self.act_idx))
+        vector = Reflection((0, 1, 2), (1.0, -1.0, 1.0))
+        pseudo = Reflection((0, 1, 2), (-1.0, 1.0, -1.0))
+        policy = Reflection.concat(vector, pseudo, joints, joints, actuated, task)
+        return Mirror(obs={"policy": policy, "velocity": vector}, action=actuated)
+
     # -- hooks for tasks built on this one ----------------------------------------------------
     def _task_obs_dim(self) -> int:
         return 0
+
+    def _task_obs_mirror(self) -> Reflection | None:
+        """How the task's part of ``policy`` mirrors; None where a task does not say."""
+        return Reflection((), ()) if self._task_obs_dim() == 0 else None
 
     def _task_obs(self) -> np.ndarray:
         return np.zeros((self.num_envs, 0))

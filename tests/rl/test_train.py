@@ -78,6 +78,18 @@ def test_resume_continues_exactly(tmp):
     assert _rows(tmp / "part") == _rows(tmp / "full")
 
 
+def test_resume_with_an_override_records_it(tmp):
+    """A flag given with --resume applies from there on, and config.json says so (a second
+    resume keeps it)."""
+    cfg = dataclasses.replace(PRESETS["debug"](), out=tmp / "run")
+    PPORunner(cfg, tmp / "run").train(callback=lambda runner: runner.iteration == 4)
+    assert json.loads((tmp / "run" / "config.json").read_text())["ppo"]["lr"] == 3e-4
+    assert main(["train", "ppo", "--resume", str(tmp / "run"), "--lr", "1e-4"]) == 0
+    saved = json.loads((tmp / "run" / "config.json").read_text())
+    assert saved["ppo"]["lr"] == 1e-4 and saved["resume"] is None
+    assert read_metrics(tmp / "run" / "metrics.jsonl")[-1]["step"] == 2048
+
+
 def test_sigkill_midway_then_resume_reaches_the_same_step(tmp):
     run = tmp / "killed"
     flags = ["train", "ppo", "--preset", "debug", "--total-steps", "40000", "--save-interval", "3"]

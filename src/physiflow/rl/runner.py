@@ -223,9 +223,12 @@ class PPORunner:
         logger = None
         if self.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+            # A resume may override flags (a smaller lr, a new loss term): the file always
+            # says what the run continues with, so a second resume keeps the overrides.
             config_path = self.out / "config.json"
-            if not config_path.exists() or self.iteration == 0:
-                config_path.write_text(json.dumps(to_dict(cfg), indent=2, sort_keys=True))
+            config = json.loads(json.dumps({**to_dict(cfg), "resume": None}))
+            if not config_path.exists() or json.loads(config_path.read_text()) != config:
+                ckpt.write_json_atomic(config_path, config)
             logger = MetricsLogger(self.out, tensorboard=cfg.tensorboard)
         bar = _progress(cfg, self.global_step, enabled=cfg.progress and self.is_main)
         start = time.perf_counter()

@@ -11,13 +11,14 @@ import torch
 from torch import Tensor
 
 from physiflow.core import clipped_surrogate, importance_ratio, value_loss
+from physiflow.envs.base import Mirror
 from physiflow.rl.config import PPOConfig
 from physiflow.rl.models import ActorCritic
 from physiflow.rl.optim import Adam, clip_grad_norm
 from physiflow.rl.storage import RolloutStorage
 
 
-def mirror_loss(model: ActorCritic, obs: dict[str, Tensor], mirror) -> Tensor:
+def mirror_loss(model: ActorCritic, obs: dict[str, Tensor], mirror: Mirror) -> Tensor:
     """||mu(M_s s) - M_a mu(s)||^2, averaged over samples and action dimensions, for
     normalised observations ``obs``; gradients flow through both actor passes."""
     out = model.actor_output(obs)
@@ -33,7 +34,7 @@ class PPO:
         storage: RolloutStorage,
         num_updates: int,
         generator: torch.Generator,
-        mirror=None,
+        mirror: Mirror | None = None,
     ):
         self.model, self.cfg, self.storage = model, cfg, storage
         self.mirror = mirror  # the env's left-right symmetry, for the mirror loss
@@ -85,7 +86,7 @@ class PPO:
         device = self.storage.values.device
         # policy objective, value loss, entropy, approx KL, clip fraction, minibatches, mirror
         stats = torch.zeros(7, device=device)
-        zero = torch.zeros((), device=device)
+        zero, one = torch.zeros((), device=device), torch.ones((), device=device)
         epochs_run = 0
         warming_up = self.updates_done < cfg.critic_warmup_iterations  # the critic alone
         for _ in range(cfg.epochs):
@@ -126,7 +127,6 @@ class PPO:
                     log_ratio = log_probs - mb.log_probs
                     kl = ((log_ratio.exp() - 1.0) - log_ratio).mean()
                     clip_frac = ((ratio - 1.0).abs() > clip_eps).float().mean()
-                    one = torch.ones((), device=device)
                     stats += torch.stack([policy_obj, v_loss, ent, kl, clip_frac, one, sym])
                     epoch_kl = epoch_kl + kl
                     epoch_n += 1

@@ -90,6 +90,28 @@ def test_resume_with_an_override_records_it(tmp):
     assert read_metrics(tmp / "run" / "metrics.jsonl")[-1]["step"] == 2048
 
 
+@pytest.mark.parametrize("schedule", ["constant", "kl"])
+def test_resume_with_a_new_lr_uses_it(tmp, schedule):
+    """--lr on resume takes effect for every schedule (the KL schedule restarts from it);
+    without it, the KL schedule's adapted step size carries on."""
+    flags = ["--lr-schedule", schedule, "--lr", "1e-3", "--save-interval", "1"]
+    cfg = dataclasses.replace(PRESETS["debug"](), out=tmp / "run")
+    cfg = dataclasses.replace(
+        cfg, ppo=dataclasses.replace(cfg.ppo, lr_schedule=schedule, lr=1e-3), save_interval=1
+    )
+    PPORunner(cfg, tmp / "run").train(callback=lambda runner: runner.iteration == 4)
+    adapted = read_metrics(tmp / "run" / "metrics.jsonl")[-1]["lr"]
+    resumed = PPORunner(cfg, tmp / "run", resume=True)
+    assert resumed.algo.lr == adapted
+    resumed.close()
+    assert main(["train", "ppo", "--resume", str(tmp / "run"), *flags[:2], "--lr", "2e-4"]) == 0
+    rows = read_metrics(tmp / "run" / "metrics.jsonl")
+    if schedule == "constant":
+        assert rows[4]["lr"] == 2e-4
+    else:  # restarted from 2e-4, then adapted once per epoch (2 epochs) at most
+        assert any(abs(rows[4]["lr"] - 2e-4 * 1.5**k) < 1e-12 for k in range(-2, 3))
+
+
 def test_sigkill_midway_then_resume_reaches_the_same_step(tmp):
     run = tmp / "killed"
     flags = ["train", "ppo", "--preset", "debug", "--total-steps", "40000", "--save-interval", "3"]

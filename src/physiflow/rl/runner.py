@@ -377,8 +377,12 @@ class PPORunner:
                 self.ep_length = t["ep_length"].numpy().copy()
         except (KeyError, ValueError, RuntimeError) as e:
             raise UserError(f"checkpoint {path} does not match this run ({e})") from None
-        self.algo.lr = extra["lr"]
-        self.algo.clip_eps = extra["clip_eps"]
+        # The KL schedule's step size is state and carries on, unless the resume names a new
+        # --lr; the other schedules derive it from --lr, so an override takes effect.
+        saved_lr = c.config.get("ppo", {}).get("lr")
+        if self.cfg.ppo.lr_schedule == "kl" and saved_lr == self.cfg.ppo.lr:
+            self.algo.lr = extra["lr"]
+        self.algo.optimizer.lr = self.algo.lr  # (clip_eps is --clip-eps or its annealed value)
         self.algo.updates_done = extra["updates_done"]
         self.wall_offset = extra["wall_s"]
         self.episodes = extra["episodes"]

@@ -31,6 +31,7 @@ from physiflow.rl.runner import PPORunner
 from physiflow.utils.logging import read_metrics
 
 RESULT = Path(__file__).parent / "results" / "ppo_humanoid_v5.json"
+PARTIAL = RESULT.with_suffix(".partial.json")
 PLOT = Path(__file__).resolve().parents[1] / "docs" / "ppo_humanoid_v5.png"
 
 
@@ -128,11 +129,22 @@ def main() -> None:
     learners = [(n, f) for n, f in (("physiflow", run_physiflow), ("sb3", run_sb3))]
     learners = [(n, f) for n, f in learners if args.only in (None, n)]
     runs: dict[str, list] = {n: [] for n, _ in learners}
+    # Finished runs are kept in PARTIAL as they end, so an interrupted benchmark goes on
+    # where it stopped (same step count) instead of starting the hour-long comparison over.
+    if PARTIAL.exists():
+        done = json.loads(PARTIAL.read_text())
+        if done.get("steps") == args.steps:
+            runs = {n: [r for r in done["runs"].get(n, []) if r["seed"] < args.seeds] for n in runs}
     for seed in range(args.seeds):
         for name, fn in learners:
+            if any(r["seed"] == seed for r in runs[name]):
+                continue
             r = fn(seed, args.steps)
             runs[name].append(r)
             print(name, {k: v for k, v in r.items() if k != "curve"}, flush=True)
+            if args.only is None:
+                PARTIAL.parent.mkdir(parents=True, exist_ok=True)
+                PARTIAL.write_text(json.dumps({"steps": args.steps, "runs": runs}))
     summary = {
         "steps": args.steps,
         "runs": runs,
@@ -148,6 +160,7 @@ def main() -> None:
         return  # a pilot: the result file holds full comparisons only
     RESULT.parent.mkdir(parents=True, exist_ok=True)
     RESULT.write_text(json.dumps(summary, indent=2))
+    PARTIAL.unlink(missing_ok=True)
     plot(runs, PLOT)
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
 

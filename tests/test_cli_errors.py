@@ -39,6 +39,9 @@ def trained(tmp_path_factory) -> Path:
         (["--preset", "nope"], "unknown preset 'nope'"),
         (["--symmetry-coef", "-1"], "--symmetry-coef must be >= 0"),
         (["--symmetry-coef", "1"], "--symmetry-coef needs an env with a left-right mirror"),
+        (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+        (["--env", "g1-stand", "--env-option", "push.force_n=-1,5"], "push.force_n must be"),
+        (["--env-option", "push.enabled=false"], "'CartPole-v1' has no task options"),
     ],
 )
 def test_bad_training_flags(capsys, tmp_path, flags, expected):

@@ -50,6 +50,9 @@ class EvalArgs:
     the default pose (needs --env)."""
     env: str | None = None
     """Env to evaluate on; defaults to the env the policy was trained on."""
+    env_option: tuple[str, ...] = ()
+    """Task options PATH=VALUE for the g1-* envs (as for training); default: the task's
+    own settings, whatever the policy was trained with."""
     seed: int = 10_000
     stochastic: bool = False
     """Sample actions instead of taking the most likely one."""
@@ -273,16 +276,19 @@ def _eval(argv: list[str]) -> int:
     from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
 
     args = tyro.cli(EvalArgs, args=argv, prog="physiflow eval")
+    options = {"options": args.env_option} if args.env_option else {}
     if args.baseline is not None:
         from physiflow.envs import make
         from physiflow.rl.evaluate import evaluate, zero_action
 
         if args.env is None or args.path is not None:
             raise UserError("--baseline needs --env NAME and no policy directory")
-        probe = make(args.env, num_envs=1)
+        probe = make(args.env, num_envs=1, **options)
         spec = probe.spec
         probe.close()
-        result = evaluate(zero_action(spec), args.env, args.episodes, seed=args.seed)
+        result = evaluate(
+            zero_action(spec), args.env, args.episodes, seed=args.seed, env_kwargs=options
+        )
         result["baseline"] = args.baseline
         print(json.dumps(result))
         return 0
@@ -297,7 +303,7 @@ def _eval(argv: list[str]) -> int:
         from physiflow.vla.policy import load_vla, read_templates, vla_actor
 
         model, language = load_vla(probe)
-        kwargs = _reach_kwargs(env, args.compositions) or {}
+        kwargs = {**(_reach_kwargs(env, args.compositions) or {}), **options}
         if args.instructions is not None:
             kwargs["templates"] = read_templates(args.instructions)
         result = evaluate(
@@ -324,19 +330,26 @@ def _eval(argv: list[str]) -> int:
                 return student_actor(bc, c.meta["history"])
             return bc_actor(bc, 1)
 
-        result = evaluate(fresh_actor, env, args.episodes, seed=args.seed, bind_to_env=True)
+        result = evaluate(
+            fresh_actor, env, args.episodes, seed=args.seed, bind_to_env=True, env_kwargs=options
+        )
         result.update(checkpoint=str(c.path), step=c.meta.get("step"))
         print(json.dumps(result))
         return 0
     model, c = load_policy(args.path, device=args.device)
     result = evaluate_policy(
-        model, env, args.episodes, seed=args.seed, deterministic=not args.stochastic
+        model,
+        env,
+        args.episodes,
+        seed=args.seed,
+        deterministic=not args.stochastic,
+        env_kwargs=options,
     )
     result["checkpoint"] = str(c.path)
     result["step"] = c.meta.get("step")
     if args.video is not None:
         result["video"] = str(args.video)
-        result["video_frames"] = record_video(model, env, args.video, seed=args.seed)
+        result["video_frames"] = record_video(model, env, args.video, args.seed, options)
     print(json.dumps(result))
     return 0
 

@@ -1,5 +1,6 @@
 """The G1 model, batched physics and the g1-stand task."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -253,3 +254,63 @@ def test_reward_terms_and_scales_must_agree():
 
     with pytest.raises(KeyError, match="disagree"):
         scaled(RewardScales(), {"upright": np.ones(2)})
+
+
+@pytest.mark.parametrize(
+    ("options", "expected"),
+    [
+        (("push.force_n=-5,100",), r"push.force_n must be \(low, high\) with 0.0 <= low"),
+        (("push.interval_s=0,3",), r"push.interval_s must be \(low, high\) with 0.0 < low"),
+        (("push.force_n=100,30",), "push.force_n must be"),
+        (("randomization.friction=0,1",), "randomization.friction must be"),
+        (("randomization.action_delay_steps=0,3",), r"within \[0, 1\] control steps"),
+        (("sim_dt=-0.002",), "sim_dt must be > 0, got -0.002"),
+        (("push.nope=1",), "PushConfig has no option 'nope'; expected one of enabled,"),
+        (("push.force_n=1",), "expected 2 comma-separated values"),
+        (("push.enabled=maybe",), "'maybe' is not a bool"),
+        (("push",), "expected PATH=VALUE"),
+    ],
+)
+def test_task_options_out_of_range_are_one_line_errors(options, expected):
+    with pytest.raises(UserError, match=expected) as e:
+        make("g1-stand", num_envs=1, options=options)
+    assert "\n" not in str(e.value)
+
+
+def test_task_options_set_nested_fields():
+    env = make("g1-balance", options=("push.force_n=40,120", "randomization.enabled=false"))
+    assert env.cfg.push.force_n == (40.0, 120.0) and not env.cfg.randomization.enabled
+    assert env.cfg.gesture_prob == 0.3  # the rest stays the task's default
+    with pytest.raises(UserError, match="has no task options"):
+        make("CartPole-v1", options=("push.enabled=false",))
+
+
+def test_zero_envs_is_a_user_error():
+    with pytest.raises(UserError, match="num_envs must be >= 1, got 0"):
+        make("g1-stand", num_envs=0)
+
+
+def test_a_scene_that_fails_to_compile_is_a_one_line_error():
+    def broken(spec):
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="no_such_mesh")
+
+    with pytest.raises(UserError, match="G1 scene failed to compile: .*no_such_mesh") as e:
+        G1Model.build(edit=broken)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("name", ["g1-stand", "g1-reach"])
+def test_nan_actions_name_the_env_and_step_and_leave_the_state(name):
+    env = make(name, num_envs=3, seed=0)
+    env.reset()
+    dim = env.spec.action_space.shape[0]
+    for _ in range(4):
+        env.step(np.zeros((3, dim)))
+    before = env.sim.state.copy()
+    action = np.zeros((3, dim))
+    action[2, 1] = np.nan
+    with pytest.raises(UserError, match="action for env 2 at episode step 4 is nan"):
+        env.step(action)
+    np.testing.assert_array_equal(env.sim.state, before)  # nothing was stepped
+    with pytest.raises(UserError, match=r"action has shape \(3, 2\), expected \(3, "):
+        env.step(np.zeros((3, 2)))

@@ -374,3 +374,14 @@ def test_symmetry_loss_trains_on_g1_balance(tmp_path):
     PPORunner(cfg, tmp_path).train()
     row = read_metrics(tmp_path / "metrics.jsonl")[-1]
     assert row["loss/symmetry"] > 0.0
+
+
+def test_task_options_are_recorded_in_the_run_config(tmp_path):
+    from physiflow.rl.config import from_dict, to_dict
+
+    cfg = dataclasses.replace(PRESETS["debug"](), env_option=("push.force_n=30,120",))
+    back = from_dict(json.loads(json.dumps(to_dict(cfg))))
+    assert back == cfg and back.env_option == ("push.force_n=30,120",)
+    old = to_dict(cfg)
+    del old["env_option"]  # a config.json written before task options existed
+    assert from_dict(old).env_option == ()

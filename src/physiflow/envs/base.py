@@ -14,6 +14,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from physiflow.errors import UserError
+
 Obs = dict[str, np.ndarray]
 """Named observation groups: ``policy`` always; ``privileged`` where a task has one."""
 
@@ -97,6 +99,23 @@ class EnvSpec:
     extras: dict[str, Any] = field(default_factory=dict)
     mirror: Mirror | None = None
     """The left-right symmetry of observations and actions, where the task has one."""
+
+
+def checked_actions(action, num_envs: int, dim: int, episode_step: np.ndarray) -> np.ndarray:
+    """``action`` as float64 ``[num_envs, dim]``, or a one-line error: a wrong shape, or a NaN
+    or infinite entry (named by env index and episode step), which would otherwise reach the
+    PD targets and corrupt the simulation without a trace."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (num_envs, dim):
+        raise UserError(f"action has shape {a.shape}, expected ({num_envs}, {dim})")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        env, j = (int(i) for i in np.argwhere(bad)[0])
+        raise UserError(
+            f"action for env {env} at episode step {int(episode_step[env])} is {a[env, j]} "
+            f"(component {j}); expected finite values"
+        )
+    return a
 
 
 @runtime_checkable

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from physiflow.envs.base import BatchedEnv
@@ -23,9 +23,17 @@ def registered() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make(name: str, num_envs: int = 1, seed: int = 0, **kwargs: Any) -> BatchedEnv:
+def make(
+    name: str, num_envs: int = 1, seed: int = 0, options: Sequence[str] = (), **kwargs: Any
+) -> BatchedEnv:
+    """``options``: task options ``PATH=VALUE`` (see ``physiflow.envs.options``), for the
+    physiflow envs that have a task config."""
     if num_envs < 1:
         raise UserError(f"num_envs must be >= 1, got {num_envs}")
+    if options:
+        if name not in _REGISTRY or name == "CartPole-v1":
+            raise UserError(f"env {name!r} has no task options; --env-option is for the g1-* envs")
+        kwargs["options"] = tuple(options)
     if name in _REGISTRY:
         kwargs.pop("render_mode", None)  # physiflow envs always render on request
         return _REGISTRY[name](num_envs=num_envs, seed=seed, **kwargs)
@@ -48,31 +56,28 @@ def _register_builtin() -> None:
 
     register("CartPole-v1", CartPole)
 
-    def g1_stand(num_envs: int = 1, seed: int = 0, **kwargs):
-        from physiflow.envs.g1.stand import G1Stand
+    for name, module, cls, config in (
+        ("g1-stand", "stand", "G1Stand", "StandConfig"),
+        ("g1-balance", "balance", "G1Balance", "BalanceConfig"),
+        ("g1-walk", "walk", "G1Walk", "WalkConfig"),
+        ("g1-reach", "reach", "G1Reach", "ReachConfig"),
+    ):
+        register(name, _g1_factory(module, cls, config))
 
-        return G1Stand(num_envs=num_envs, seed=seed, **kwargs)
 
-    def g1_balance(num_envs: int = 1, seed: int = 0, **kwargs):
-        from physiflow.envs.g1.balance import G1Balance
+def _g1_factory(module: str, cls: str, config_cls: str) -> Callable[..., BatchedEnv]:
+    """Imports MuJoCo only when a G1 env is made; ``options`` edit the task's default config."""
 
-        return G1Balance(num_envs=num_envs, seed=seed, **kwargs)
+    def factory(num_envs: int = 1, seed: int = 0, options=(), config=None, **kwargs):
+        import importlib
 
-    def g1_walk(num_envs: int = 1, seed: int = 0, **kwargs):
-        from physiflow.envs.g1.walk import G1Walk
+        from physiflow.envs.options import apply_options
 
-        return G1Walk(num_envs=num_envs, seed=seed, **kwargs)
+        mod = importlib.import_module(f"physiflow.envs.g1.{module}")
+        config = apply_options(config or getattr(mod, config_cls)(), options)
+        return getattr(mod, cls)(num_envs=num_envs, seed=seed, config=config, **kwargs)
 
-    register("g1-stand", g1_stand)
-    register("g1-balance", g1_balance)
-
-    def g1_reach(num_envs: int = 1, seed: int = 0, **kwargs):
-        from physiflow.envs.g1.reach import G1Reach
-
-        return G1Reach(num_envs=num_envs, seed=seed, **kwargs)
-
-    register("g1-walk", g1_walk)
-    register("g1-reach", g1_reach)
+    return factory
 
 
 _register_builtin()

@@ -147,6 +147,9 @@ class TrainConfig:
 
     env: str = "CartPole-v1"
     """Env id: a physiflow env or any Gymnasium id."""
+    env_option: tuple[str, ...] = ()
+    """Task options PATH=VALUE for the g1-* envs, e.g. ``push.force_n=30,120
+    randomization.enabled=false`` (fields of the task's config; dots descend)."""
     seed: int = 0
     total_steps: int = 100_000
     """Environment steps to train for (summed over envs and ranks)."""
@@ -202,6 +205,7 @@ def from_dict(d: dict) -> TrainConfig:
         raise ConfigError(f"config has unknown PPO fields {sorted(unknown)}")
     for key in ("out", "resume", "init_actor"):
         d[key] = None if d.get(key) is None else Path(d[key])
+    d["env_option"] = tuple(d.get("env_option", ()))
     return TrainConfig(**d, ppo=PPOConfig(**ppo))
 
 

@@ -50,6 +50,7 @@ def evaluate_policy(
     seed: int = 10_000,
     deterministic: bool = True,
     max_parallel: int = 128,
+    env_kwargs: dict | None = None,
 ) -> dict:
     """Run ``episodes`` full episodes of a trained policy (batched); see ``evaluate``."""
     act = policy_actor(model, deterministic)
@@ -57,7 +58,7 @@ def evaluate_policy(
     def check(env_spec) -> None:
         _check_spec(model.spec, env_spec, env_name)
 
-    return evaluate(act, env_name, episodes, seed, max_parallel, check)
+    return evaluate(act, env_name, episodes, seed, max_parallel, check, env_kwargs=env_kwargs)
 
 
 def policy_actor(model: ActorCritic, deterministic: bool = True):
@@ -163,11 +164,17 @@ def _check_spec(spec: ModelSpec, env_spec, env_name: str) -> None:
 
 
 @torch.no_grad()
-def record_video(model: ActorCritic, env_name: str, path: Path, seed: int = 10_000) -> int:
+def record_video(
+    model: ActorCritic,
+    env_name: str,
+    path: Path,
+    seed: int = 10_000,
+    env_kwargs: dict | None = None,
+) -> int:
     """Render one deterministic episode to ``path`` (mp4 or gif); returns the frame count."""
     import imageio.v2 as imageio
 
-    env = make(env_name, num_envs=1, seed=seed, render_mode="rgb_array")
+    env = make(env_name, num_envs=1, seed=seed, render_mode="rgb_array", **(env_kwargs or {}))
     if not hasattr(env, "render"):
         raise UserError(f"env {env_name} cannot render; --video needs an env with render()")
     device = next(model.parameters()).device

@@ -71,7 +71,9 @@ class PPORunner:
         self.device = resolve_device(cfg.device, self.rank)
         self.generator = seed_everything(cfg.seed)
 
-        self.env = make(cfg.env, num_envs=p.num_envs, seed=cfg.seed + 1000 * self.rank)
+        self.env = make(
+            cfg.env, num_envs=p.num_envs, seed=cfg.seed + 1000 * self.rank, options=cfg.env_option
+        )
         spec = self.env.spec
         missing = [g for g in (*p.critic_obs, *p.actor_obs) if g not in spec.obs_shapes]
         if missing:

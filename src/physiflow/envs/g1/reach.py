@@ -26,7 +26,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from physiflow.envs.base import ActionSpace, EnvSpec, Obs
+from physiflow.envs.base import ActionSpace, EnvSpec, Obs, checked_actions
 from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM, G1Model
 from physiflow.envs.g1.sim import BatchedSim
 
@@ -279,7 +279,8 @@ class G1Reach:
     # -- step ---------------------------------------------------------------------------------
     def step(self, action: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict]:
         r = self.robot
-        action = np.clip(np.asarray(action, dtype=np.float64), -3.0, 3.0)
+        action = checked_actions(action, self.num_envs, len(self.act_idx), self.elapsed)
+        action = np.clip(action, -3.0, 3.0)
         targets = np.tile(r.default_joints, (self.num_envs, 1))
         targets[:, self.act_idx] += action
         targets = np.clip(targets, r.joint_low, r.joint_high)

@@ -160,7 +160,11 @@ class G1Model:
         spec = g1_spec(sim_dt, gains)
         if edit is not None:
             edit(spec)
-        m = spec.compile()
+        try:
+            m = spec.compile()
+        except ValueError as e:  # MuJoCo's compiler error, e.g. a missing mesh or a bad size
+            detail = " ".join(str(e).split())
+            raise UserError(f"the G1 scene failed to compile: {detail}") from None
         names = tuple(m.actuator(i).name for i in range(m.nu))
         joints = [m.joint(n) for n in names]
         key = m.key("home")

@@ -12,12 +12,27 @@ from typing import Any
 
 import numpy as np
 
-from physiflow.envs.base import ActionSpace, EnvSpec, Mirror, Obs, Reflection
+from physiflow.envs.base import ActionSpace, EnvSpec, Mirror, Obs, Reflection, checked_actions
 from physiflow.envs.g1 import rewards as rw
 from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
 from physiflow.envs.g1.robot import G1Model, PDGains, joint_reflection
 from physiflow.envs.g1.sim import BatchedSim
 from physiflow.errors import UserError
+
+
+def check_range(name: str, pair: tuple, minimum: float, strict: bool = False) -> None:
+    """A one-line error unless ``pair`` is ``(low, high)`` with ``minimum <= low <= high``
+    (``minimum < low`` when ``strict``)."""
+    above = len(pair) == 2 and (pair[0] > minimum if strict else pair[0] >= minimum)
+    ok = above and pair[0] <= pair[1]
+    if not ok:
+        bound = f"{minimum} < low" if strict else f"{minimum} <= low"
+        raise UserError(f"{name} must be (low, high) with {bound} <= high, got {tuple(pair)}")
+
+
+def check_positive(name: str, value: float, allow_zero: bool = False) -> None:
+    if not (value >= 0 if allow_zero else value > 0):
+        raise UserError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value}")
 
 
 @dataclass(frozen=True)
@@ -29,6 +44,11 @@ class PushConfig:
     """Horizontal force on the torso, newtons, drawn uniformly (100 N for 0.2 s changes the
     35 kg robot's momentum by 20 N s, about 0.6 m/s)."""
     duration_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        check_range("push.interval_s", self.interval_s, 0.0, strict=True)
+        check_range("push.force_n", self.force_n, 0.0)
+        check_positive("push.duration_s", self.duration_s)
 
 
 @dataclass(frozen=True)
@@ -46,6 +66,18 @@ class Randomization:
     """Control steps by which an action is delayed, drawn per episode."""
     velocity_noise: float = 0.1
     """Std of Gaussian noise on the ``velocity`` observation, m/s (a state estimator's)."""
+
+    def __post_init__(self) -> None:
+        for name in ("friction", "mass_scale", "motor_strength"):
+            check_range(f"randomization.{name}", getattr(self, name), 0.0, strict=True)
+        lo, hi = self.action_delay_steps
+        if not 0 <= lo <= hi <= 1:  # the step holds one previous action, no longer queue
+            raise UserError(
+                f"randomization.action_delay_steps must be (low, high) within [0, 1] control "
+                f"steps, got {tuple(self.action_delay_steps)}"
+            )
+        check_positive("randomization.obs_noise", self.obs_noise, allow_zero=True)
+        check_positive("randomization.velocity_noise", self.velocity_noise, allow_zero=True)
 
 
 @dataclass(frozen=True)
@@ -84,6 +116,10 @@ class StandConfig:
     the exploration."""
 
     def __post_init__(self) -> None:
+        for name in ("sim_dt", "ctrl_dt", "episode_s", "action_scale"):
+            check_positive(name, getattr(self, name))
+        if self.actuated not in ("lower", "all"):
+            raise UserError(f"actuated must be 'lower' or 'all', got {self.actuated!r}")
         ratio = self.ctrl_dt / self.sim_dt
         if abs(ratio - round(ratio)) > 1e-6 or ratio < 1:
             raise UserError(f"ctrl_dt {self.ctrl_dt} must be a multiple of sim_dt {self.sim_dt}")
@@ -245,7 +281,8 @@ class G1Stand:
     # -- step ---------------------------------------------------------------------------------
     def step(self, action: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict]:
         cfg, r = self.cfg, self.robot
-        action = np.clip(np.asarray(action, dtype=np.float64), -10.0, 10.0)
+        action = checked_actions(action, self.num_envs, len(self.act_idx), self.elapsed)
+        action = np.clip(action, -10.0, 10.0)
         # An action delayed by one control step acts with the previous action.
         applied = np.where(self.delay[:, None] > 0, self.last_action, action)
         targets = self._passive_targets()

@@ -175,7 +175,8 @@ def plot(runs: dict[str, list], path: Path) -> None:
     for (name, rs), color in zip(runs.items(), ("tab:blue", "tab:orange"), strict=False):
         for i, r in enumerate(rs):
             steps, ret = zip(*r["curve"], strict=True) if r["curve"] else ((), ())
-            label = f"{name} (eval at 1M: {np.mean([x['eval_return'] for x in rs]):.0f})"
+            evals = [x["eval_return"] for x in rs]
+            label = f"{name} (eval at 1M: median {np.median(evals):.0f}, {len(rs)} seeds)"
             ax.plot(steps, ret, color=color, lw=1.2, label=label if i == 0 else None)
     ax.axhline(716, color="k", ls="--", lw=1, label="CleanRL PPO, Humanoid-v4 (716)")
     ax.set_xlabel("environment steps")

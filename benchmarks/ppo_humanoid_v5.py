@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physiflow.rl.config import preset
+from physiflow.rl.config import preset, to_dict
 from physiflow.rl.evaluate import evaluate_policy
 from physiflow.rl.runner import PPORunner
 from physiflow.utils.logging import read_metrics
@@ -130,11 +131,12 @@ def main() -> None:
     learners = [(n, f) for n, f in learners if args.only in (None, n)]
     runs: dict[str, list] = {n: [] for n, _ in learners}
     # Finished runs are kept in PARTIAL as they end, so an interrupted benchmark goes on
-    # where it stopped (same step count) instead of starting the hour-long comparison over.
-    if PARTIAL.exists():
-        done = json.loads(PARTIAL.read_text())
-        if done.get("steps") == args.steps:
-            runs = {n: [r for r in done["runs"].get(n, []) if r["seed"] < args.seeds] for n in runs}
+    # where it stopped instead of starting the hour-long comparison over. Pilots (--only)
+    # neither read nor write it; runs of another step count or preset are not reused.
+    key = json.loads(json.dumps({"steps": args.steps, "preset": to_dict(preset("Humanoid-v5"))}))
+    if args.only is None:
+        done = _read_partial(key)
+        runs = {n: [r for r in done.get(n, []) if r["seed"] < args.seeds] for n in runs}
     for seed in range(args.seeds):
         for name, fn in learners:
             if any(r["seed"] == seed for r in runs[name]):
@@ -143,8 +145,7 @@ def main() -> None:
             runs[name].append(r)
             print(name, {k: v for k, v in r.items() if k != "curve"}, flush=True)
             if args.only is None:
-                PARTIAL.parent.mkdir(parents=True, exist_ok=True)
-                PARTIAL.write_text(json.dumps({"steps": args.steps, "runs": runs}))
+                _write_atomic(PARTIAL, json.dumps({**key, "runs": runs}))
     summary = {
         "steps": args.steps,
         "runs": runs,
@@ -158,11 +159,32 @@ def main() -> None:
     if args.only is not None:
         print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
         return  # a pilot: the result file holds full comparisons only
-    RESULT.parent.mkdir(parents=True, exist_ok=True)
-    RESULT.write_text(json.dumps(summary, indent=2))
+    _write_atomic(RESULT, json.dumps(summary, indent=2))
     PARTIAL.unlink(missing_ok=True)
     plot(runs, PLOT)
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=2))
+
+
+def _read_partial(key: dict) -> dict[str, list]:
+    try:
+        done = json.loads(PARTIAL.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, json.JSONDecodeError) as e:
+        print(f"ignoring {PARTIAL} ({e})", flush=True)
+        return {}
+    if {k: done.get(k) for k in key} != key:
+        print(f"ignoring {PARTIAL}: another step count or preset", flush=True)
+        return {}
+    print(f"continuing from {PARTIAL}", flush=True)
+    return done.get("runs", {})
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def plot(runs: dict[str, list], path: Path) -> None:

@@ -1,5 +1,6 @@
 """Bad input: one line on stderr naming the problem, exit status 2, no traceback."""
 
+import json
 import shutil
 from pathlib import Path
 
@@ -40,6 +41,10 @@ def trained(tmp_path_factory) -> Path:
         (["--symmetry-coef", "-1"], "--symmetry-coef must be >= 0"),
         (["--symmetry-coef", "1"], "--symmetry-coef needs an env with a left-right mirror"),
         (["--num-envs", "0"], "--num-envs must be >= 1, got 0"),
+        (
+            ["--symmetry-coef", "0.1", "--obs-norm-update", "step", "--rollout", "steps"],
+            "--symmetry-coef needs --obs-norm-update rollout",
+        ),
         (["--env", "g1-stand", "--env-option", "push.force_n=-1,5"], "push.force_n must be"),
         (["--env-option", "push.enabled=false"], "'CartPole-v1' has no task options"),
     ],
@@ -49,6 +54,14 @@ def test_bad_training_flags(capsys, tmp_path, flags, expected):
         capsys, ["train", "ppo", "--preset", "debug", "--out", str(tmp_path / "r"), *flags]
     )
     assert expected in err
+
+
+def test_eval_takes_task_options(capsys):
+    pd = ["eval", "--baseline", "pd", "--env", "g1-stand", "--episodes", "2"]
+    assert main([*pd, "--env-option", "push.enabled=false", "randomization.enabled=false"]) == 0
+    calm = json.loads(capsys.readouterr().out)
+    assert calm["episodes"] == 2 and calm["success_rate"] == 0.0
+    assert "push.force_n must be" in _error(capsys, [*pd, "--env-option", "push.force_n=-1,5"])
 
 
 def test_missing_checkpoint(capsys, tmp_path):

@@ -259,22 +259,50 @@ def test_reward_terms_and_scales_must_agree():
 @pytest.mark.parametrize(
     ("options", "expected"),
     [
-        (("push.force_n=-5,100",), r"push.force_n must be \(low, high\) with 0.0 <= low"),
-        (("push.interval_s=0,3",), r"push.interval_s must be \(low, high\) with 0.0 < low"),
+        (("push.force_n=-5,100",), r"push.force_n must be finite \(low, high\) with 0.0 <= low"),
+        (("push.interval_s=0,3",), r"push.interval_s must be finite \(low, high\) with 0.0 < low"),
         (("push.force_n=100,30",), "push.force_n must be"),
         (("randomization.friction=0,1",), "randomization.friction must be"),
         (("randomization.action_delay_steps=0,3",), r"within \[0, 1\] control steps"),
-        (("sim_dt=-0.002",), "sim_dt must be > 0, got -0.002"),
+        (("sim_dt=-0.002",), "sim_dt must be finite and > 0, got -0.002"),
         (("push.nope=1",), "PushConfig has no option 'nope'; expected one of enabled,"),
         (("push.force_n=1",), "expected 2 comma-separated values"),
         (("push.enabled=maybe",), "'maybe' is not a bool"),
         (("push",), "expected PATH=VALUE"),
+        (("episode_s=inf",), "episode_s must be finite and > 0, got inf"),
+        (("push.interval_s=inf,inf",), "push.interval_s must be finite"),
+        (("episode_s=0.001",), "episode_s 0.001 must be at least one control step"),
     ],
 )
 def test_task_options_out_of_range_are_one_line_errors(options, expected):
     with pytest.raises(UserError, match=expected) as e:
         make("g1-stand", num_envs=1, options=options)
     assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("env", "option", "expected"),
+    [
+        ("g1-walk", "command_vx=1,-1", r"command_vx must be finite \(low, high\)"),
+        ("g1-walk", "resample_s=0", "resample_s must be finite and > 0"),
+        ("g1-reach", "ctrl_dt=0", "ctrl_dt must be finite and > 0"),
+        ("g1-reach", "num_balls=0,0", r"num_balls must be \(low, high\) with 1 <= low"),
+        ("g1-reach", "num_balls=5,9", "<= high <= 4"),
+        ("g1-reach", "task_weights=0,0,0", "task_weights must be >= 0 with a positive sum"),
+        ("g1-reach", "hold_s=-1", "hold_s must be finite and >= 0"),
+    ],
+)
+def test_walk_and_reach_options_are_checked(env, option, expected):
+    with pytest.raises(UserError, match=expected):
+        make(env, num_envs=1, options=(option,))
+
+
+def test_envs_without_a_task_config_refuse_options(monkeypatch):
+    from physiflow.envs import registry
+
+    monkeypatch.setitem(registry._REGISTRY, "plain-env", lambda num_envs=1, seed=0: None)
+    with pytest.raises(UserError, match="env 'plain-env' has no task options"):
+        make("plain-env", options=("push.enabled=false",))
 
 
 def test_task_options_set_nested_fields():

@@ -385,3 +385,8 @@ def test_task_options_are_recorded_in_the_run_config(tmp_path):
     old = to_dict(cfg)
     del old["env_option"]  # a config.json written before task options existed
     assert from_dict(old).env_option == ()
+    g1 = dataclasses.replace(PRESETS["g1-stand"](), env_option=("push.force_n=40,50",))
+    g1 = dataclasses.replace(g1, ppo=dataclasses.replace(g1.ppo, num_envs=2, minibatch_size=64))
+    runner = PPORunner(g1, tmp_path / "run")  # the env the runner trains on has them
+    assert runner.env.cfg.push.force_n == (40.0, 50.0)
+    runner.env.close()

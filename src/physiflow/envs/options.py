@@ -10,6 +10,7 @@ one-line error as in Python.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from collections.abc import Sequence
 from typing import Any
@@ -79,3 +80,34 @@ def _parse(text: str, kind: Any, option: str) -> Any:
     except ValueError:
         raise UserError(f"--env-option {option!r}: {text!r} is not a {kind.__name__}") from None
     raise UserError(f"--env-option {option!r}: options of type {kind} cannot be set here")
+
+
+# -- checks the task configs run on themselves -----------------------------------------------
+
+
+def check_positive(name: str, value: float, allow_zero: bool = False) -> None:
+    """A one-line error unless ``value`` is finite and > 0 (>= 0 with ``allow_zero``)."""
+    if not (math.isfinite(value) and (value >= 0 if allow_zero else value > 0)):
+        raise UserError(f"{name} must be finite and {'>= 0' if allow_zero else '> 0'}, got {value}")
+
+
+def check_range(name: str, pair: tuple, minimum: float, strict: bool = False) -> None:
+    """A one-line error unless ``pair`` is a finite ``(low, high)`` with
+    ``minimum <= low <= high`` (``minimum < low`` when ``strict``)."""
+    ok = len(pair) == 2 and all(math.isfinite(x) for x in pair) and pair[0] <= pair[1]
+    if not (ok and (pair[0] > minimum if strict else pair[0] >= minimum)):
+        bound = f"{minimum} < low" if strict else f"{minimum} <= low"
+        raise UserError(
+            f"{name} must be finite (low, high) with {bound} <= high, got {tuple(pair)}"
+        )
+
+
+def check_timing(sim_dt: float, ctrl_dt: float, episode_s: float) -> None:
+    """Physics step, policy step and episode length of a control task."""
+    for name, value in (("sim_dt", sim_dt), ("ctrl_dt", ctrl_dt), ("episode_s", episode_s)):
+        check_positive(name, value)
+    ratio = ctrl_dt / sim_dt
+    if abs(ratio - round(ratio)) > 1e-6 or ratio < 1:
+        raise UserError(f"ctrl_dt {ctrl_dt} must be a multiple of sim_dt {sim_dt}")
+    if round(episode_s / ctrl_dt) < 1:
+        raise UserError(f"episode_s {episode_s} must be at least one control step ({ctrl_dt} s)")

@@ -12,7 +12,9 @@ _REGISTRY: dict[str, Callable[..., BatchedEnv]] = {}
 
 
 def register(name: str, factory: Callable[..., BatchedEnv]) -> None:
-    """Register ``factory(num_envs=, seed=, **kwargs) -> BatchedEnv`` under ``name``."""
+    """Register ``factory(num_envs=, seed=, **kwargs) -> BatchedEnv`` under ``name``. A
+    factory that sets ``factory.takes_options = True`` also receives ``options=`` (the
+    ``--env-option`` strings; ``physiflow.envs.options.apply_options`` applies them)."""
     if name in _REGISTRY:
         raise ValueError(f"env {name!r} is already registered")
     _REGISTRY[name] = factory
@@ -31,7 +33,7 @@ def make(
     if num_envs < 1:
         raise UserError(f"num_envs must be >= 1, got {num_envs}")
     if options:
-        if name not in _REGISTRY or name == "CartPole-v1":
+        if not getattr(_REGISTRY.get(name), "takes_options", False):
             raise UserError(f"env {name!r} has no task options; --env-option is for the g1-* envs")
         kwargs["options"] = tuple(options)
     if name in _REGISTRY:
@@ -77,6 +79,7 @@ def _g1_factory(module: str, cls: str, config_cls: str) -> Callable[..., Batched
         config = apply_options(config or getattr(mod, config_cls)(), options)
         return getattr(mod, cls)(num_envs=num_envs, seed=seed, config=config, **kwargs)
 
+    factory.takes_options = True  # type: ignore[attr-defined]
     return factory
 
 

@@ -111,6 +111,13 @@ class PPOConfig:
         _check(self.value_coef >= 0.0, f"--value-coef must be >= 0, got {self.value_coef}")
         _check(self.entropy_coef >= 0.0, f"--entropy-coef must be >= 0, got {self.entropy_coef}")
         _check(self.symmetry_coef >= 0.0, f"--symmetry-coef must be >= 0, got {self.symmetry_coef}")
+        # The mirror loss rebuilds raw observations with the normaliser's statistics at update
+        # time; per-step statistics normalised each stored observation differently.
+        _check(
+            self.symmetry_coef == 0.0 or self.obs_norm_update == "rollout",
+            "--symmetry-coef needs --obs-norm-update rollout (the mirror loss un-normalises "
+            "stored observations with one set of statistics)",
+        )
         _check(self.desired_kl > 0.0, f"--desired-kl must be > 0, got {self.desired_kl}")
         _check(len(self.hidden_sizes) >= 1, "--hidden-sizes needs at least one layer")
         if self.max_grad_norm is not None:

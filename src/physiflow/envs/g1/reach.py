@@ -20,6 +20,7 @@ one camera a floating ball's distance is only told by its apparent size (a pixel
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,8 @@ import numpy as np
 from physiflow.envs.base import ActionSpace, EnvSpec, Obs, checked_actions
 from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM, G1Model
 from physiflow.envs.g1.sim import BatchedSim
+from physiflow.envs.options import check_positive, check_range, check_timing
+from physiflow.errors import UserError
 
 COLORS = {
     "red": (0.9, 0.1, 0.1, 1.0),
@@ -60,8 +63,6 @@ SPLITS = {
 def parse_compositions(items: tuple[str, ...] | list[str]) -> frozenset[tuple[str, str]] | None:
     """``("train",)``, ``("held-out",)`` or pairs like ``("red:left", "blue:right")`` -> a set of
     (colour, hand) pairs; empty -> None (every pair)."""
-    from physiflow.errors import UserError
-
     if not items:
         return None
     if len(items) == 1 and items[0] in SPLITS:
@@ -102,6 +103,28 @@ class ReachConfig:
     image_size: int = 64
     camera_pitch_deg: float = 65.0
     camera_fovy_deg: float = 60.0
+
+    def __post_init__(self) -> None:
+        check_timing(self.sim_dt, self.ctrl_dt, self.episode_s)
+        lo, hi = self.num_balls
+        if not 1 <= lo <= hi <= len(COLORS):
+            raise UserError(
+                f"num_balls must be (low, high) with 1 <= low <= high <= {len(COLORS)}, "
+                f"got {tuple(self.num_balls)}"
+            )
+        for name in ("ball_radius", "success_radius", "image_size", "camera_fovy_deg"):
+            check_positive(name, getattr(self, name))
+        check_positive("hold_s", self.hold_s, allow_zero=True)
+        check_positive("min_separation", self.min_separation, allow_zero=True)
+        for axis in range(2):
+            check_range(
+                f"workspace_low/high[{axis}]",
+                (self.workspace_low[axis], self.workspace_high[axis]),
+                -math.inf,
+            )
+        w = self.task_weights
+        if not all(math.isfinite(x) and x >= 0 for x in w) or sum(w) <= 0:
+            raise UserError(f"task_weights must be >= 0 with a positive sum, got {tuple(w)}")
 
     @property
     def substeps(self) -> int:

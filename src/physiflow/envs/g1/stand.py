@@ -17,22 +17,8 @@ from physiflow.envs.g1 import rewards as rw
 from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
 from physiflow.envs.g1.robot import G1Model, PDGains, joint_reflection
 from physiflow.envs.g1.sim import BatchedSim
+from physiflow.envs.options import check_positive, check_range, check_timing
 from physiflow.errors import UserError
-
-
-def check_range(name: str, pair: tuple, minimum: float, strict: bool = False) -> None:
-    """A one-line error unless ``pair`` is ``(low, high)`` with ``minimum <= low <= high``
-    (``minimum < low`` when ``strict``)."""
-    above = len(pair) == 2 and (pair[0] > minimum if strict else pair[0] >= minimum)
-    ok = above and pair[0] <= pair[1]
-    if not ok:
-        bound = f"{minimum} < low" if strict else f"{minimum} <= low"
-        raise UserError(f"{name} must be (low, high) with {bound} <= high, got {tuple(pair)}")
-
-
-def check_positive(name: str, value: float, allow_zero: bool = False) -> None:
-    if not (value >= 0 if allow_zero else value > 0):
-        raise UserError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value}")
 
 
 @dataclass(frozen=True)
@@ -116,13 +102,10 @@ class StandConfig:
     the exploration."""
 
     def __post_init__(self) -> None:
-        for name in ("sim_dt", "ctrl_dt", "episode_s", "action_scale"):
-            check_positive(name, getattr(self, name))
+        check_timing(self.sim_dt, self.ctrl_dt, self.episode_s)
+        check_positive("action_scale", self.action_scale)
         if self.actuated not in ("lower", "all"):
             raise UserError(f"actuated must be 'lower' or 'all', got {self.actuated!r}")
-        ratio = self.ctrl_dt / self.sim_dt
-        if abs(ratio - round(ratio)) > 1e-6 or ratio < 1:
-            raise UserError(f"ctrl_dt {self.ctrl_dt} must be a multiple of sim_dt {self.sim_dt}")
 
     @property
     def substeps(self) -> int:

@@ -9,6 +9,7 @@ moving; pushes are weaker by default.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,8 @@ import numpy as np
 from physiflow.envs.g1 import rewards as rw
 from physiflow.envs.g1.math import rotate_inverse
 from physiflow.envs.g1.stand import G1Stand, PushConfig, StandConfig
+from physiflow.envs.options import check_positive, check_range
+from physiflow.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,15 @@ class WalkConfig(StandConfig):
     swing_height: float = 0.08
     walk_rewards: WalkRewards = field(default_factory=WalkRewards)
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(20.0, 60.0)))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("command_vx", "command_vy", "command_yaw"):
+            check_range(name, getattr(self, name), -math.inf)
+        if not 0.0 <= self.zero_command_prob <= 1.0:
+            raise UserError(f"zero_command_prob must lie in [0, 1], got {self.zero_command_prob}")
+        for name in ("resample_s", "gait_hz", "swing_height"):
+            check_positive(name, getattr(self, name))
 
 
 class G1Walk(G1Stand):

@@ -89,6 +89,17 @@ def test_gymnasium_adapter_continuous_and_truncation():
     assert info["final_obs"]["policy"].shape == (2, 3)
 
 
+def test_gymnasium_adapter_refuses_nan_actions():
+    env = make("Pendulum-v1", num_envs=2, seed=0)
+    env.reset()
+    for _ in range(3):
+        env.step(np.zeros((2, 1)))
+    with pytest.raises(UserError, match="action for env 1 at episode step 3 is nan"):
+        env.step(np.array([[0.0], [np.nan]]))
+    with pytest.raises(UserError, match=r"action has shape \(2, 2\), expected \(2, 1\)"):
+        env.step(np.zeros((2, 2)))
+
+
 def test_unknown_env_is_a_user_error():
     with pytest.raises(UserError, match="unknown env id 'NoSuchEnv-v0'"):
         make("NoSuchEnv-v0")

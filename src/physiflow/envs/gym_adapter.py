@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from physiflow.envs.base import ActionSpace, EnvSpec, Obs
+from physiflow.envs.base import ActionSpace, EnvSpec, Obs, checked_actions
 
 
 def _action_space(space: gym.Space) -> ActionSpace:
@@ -52,20 +52,28 @@ class GymnasiumEnv:
         if space.kind == "continuous":
             self._low = np.asarray(space.low, dtype=np.float32).reshape(space.shape)
             self._high = np.asarray(space.high, dtype=np.float32).reshape(space.shape)
+        self.elapsed = np.zeros(num_envs, dtype=np.int64)  # steps into each episode
 
     def reset(self, seed: int | None = None) -> Obs:
         # Seed once; later resets continue the same random streams.
         if seed is None and self._seed is not None:
             seed, self._seed = self._seed, None
         obs, _ = self._env.reset(seed=seed)
+        self.elapsed[:] = 0
         return {"policy": np.asarray(obs, dtype=np.float32)}
 
     def step(self, action: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict]:
-        if self.spec.action_space.kind == "continuous":
-            action = np.clip(action, self._low, self._high)
+        space = self.spec.action_space
+        if space.kind == "continuous":  # a NaN would pass the clip into the simulation
+            a = np.asarray(action, dtype=np.float64)
+            if a.shape == (self.num_envs, *space.shape):
+                a = a.reshape(self.num_envs, space.dim)
+            a = checked_actions(a, self.num_envs, space.dim, self.elapsed)
+            action = np.clip(a.reshape(self.num_envs, *space.shape), self._low, self._high)
         obs, reward, terminated, truncated, raw_info = self._env.step(action)
         info: dict[str, Any] = {}
         done = terminated | truncated
+        self.elapsed = np.where(done, 0, self.elapsed + 1)
         if done.any():
             final = np.zeros((self.num_envs, *self.spec.obs_shapes["policy"]), dtype=np.float32)
             for i in np.flatnonzero(done):

@@ -20,6 +20,16 @@ def test_categorical_matches_torch():
     torch.testing.assert_close(Categorical.entropy(logits), ref.entropy())
 
 
+def test_categorical_samples_follow_the_softmax():
+    torch.manual_seed(0)
+    logits = torch.tensor([[0.0, 1.0, -1.0]]).expand(200_000, 3)
+    counts = torch.bincount(Categorical.sample(logits), minlength=3).double()
+    # 200k draws: the standard error of each frequency is below 0.0011
+    torch.testing.assert_close(
+        counts / counts.sum(), torch.softmax(logits[0].double(), 0), atol=0.004, rtol=0
+    )
+
+
 def test_gaussian_matches_torch():
     mean, log_std = torch.randn(4, 2), torch.randn(2)
     actions = torch.randn(4, 2)
@@ -219,3 +229,76 @@ def test_running_norm_inverse_undoes_forward():
     norm.observe(x)
     norm.commit()
     torch.testing.assert_close(norm.inverse(norm(x)), x)
+
+
+@pytest.mark.parametrize(
+    ("kind", "layout", "activation", "options"),
+    [
+        ("discrete", "separate", "tanh", {}),
+        ("discrete", "shared", "relu", {"entropy_coef": 0.01}),
+        ("discrete", "separate", "elu", {"clip_value": True, "advantage": "mc"}),
+        ("continuous", "separate", "tanh", {"entropy_coef": 0.01, "clip_value": True}),
+        ("continuous", "separate", "elu", {"advantage_norm": "minibatch", "asymmetric": True}),
+        ("continuous", "shared", "tanh", {"entropy_coef": 0.02}),
+        ("continuous", "separate", "relu", {"warming_up": True}),
+        ("discrete", "shared", "tanh", {"warming_up": True, "clip_value": True}),
+    ],
+)
+def test_analytic_gradients_match_autograd(kind, layout, activation, options):
+    """PPO's closed-form gradients equal autograd's for every network, distribution and loss
+    option they serve, with ratios and value changes on both sides of the clip."""
+    from physiflow.rl.config import PPOConfig
+    from physiflow.rl.ppo import PPO
+    from physiflow.rl.storage import Batch
+
+    options = dict(options)
+    warming_up = options.pop("warming_up", False)
+    asymmetric = options.pop("asymmetric", False) and layout == "separate"
+    torch.manual_seed(0)
+    discrete = kind == "discrete"
+    shapes = {"policy": (5,), "privileged": (3,)}
+    spec = ModelSpec(
+        obs_shapes=shapes,
+        action_space=ActionSpace("discrete", n=3)
+        if discrete
+        else ActionSpace("continuous", shape=(2,)),
+        critic_obs=("policy", "privileged") if asymmetric else ("policy",),
+        layout=layout,
+        hidden_sizes=(16, 8),
+        activation=activation,
+        init_log_std=-0.3,
+    )
+    model = ActorCritic(spec)
+    cfg = PPOConfig(num_envs=1, num_steps=32, minibatch_size=32, value_coef=0.7, **options)
+    algo = PPO(model, cfg, storage=None, num_updates=1, generator=torch.Generator())
+    n = 32
+    obs = {g: torch.randn(n, *s) * 2 for g, s in shapes.items()}
+    with torch.no_grad():
+        actions, log_probs, values = model.act(obs)
+    mb = Batch(
+        obs=obs,
+        actions=actions,
+        # old policies 0.3 nats away and values 0.3 away: about half the ratios and value
+        # changes fall outside a clip of 0.2
+        log_probs=log_probs + 0.3 * torch.randn(n),
+        values=values + 0.3 * torch.randn(n),
+        advantages=torch.randn(n),
+        returns=torch.randn(n),
+    )
+    results = {}
+    for name, fn in (("autograd", algo._autograd_grads), ("analytic", algo._analytic_grads)):
+        model.zero_grad(set_to_none=True)
+        out = fn(mb, 0.2, warming_up)
+        results[name] = (
+            [None if p.grad is None else p.grad.clone() for p in model.parameters()],
+            out,
+        )
+    (auto, auto_out), (ours, our_out) = results["autograd"], results["analytic"]
+    ratio = (auto_out[0] - mb.log_probs).exp()
+    assert ((ratio - 1).abs() > 0.2).float().mean() > 0.2  # the clip is exercised
+    for name, a, b in zip([k for k, _ in model.named_parameters()], auto, ours, strict=True):
+        assert (a is None) == (b is None), name
+        if a is not None:
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6, msg=name)
+    for a, b in zip(auto_out[:4], our_out, strict=True):
+        torch.testing.assert_close(b.detach(), a.detach())

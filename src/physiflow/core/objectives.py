@@ -50,3 +50,50 @@ def value_loss(
         clipped = old_values + torch.clamp(values - old_values, -clip_eps, clip_eps)
         loss = torch.max(loss, (clipped - returns) ** 2)
     return loss.mean()
+
+
+# -- derivatives ---------------------------------------------------------------------------
+# PPO's update differentiates L^CLIP and L^VF through networks small enough that autograd's
+# per-operation bookkeeping costs more than the arithmetic (see physiflow.rl.ppo). These are
+# their derivatives in closed form, with autograd's conventions at the kinks (clamp passes the
+# gradient on its boundary; min and max split it evenly on a tie); tests check them against
+# autograd.
+
+
+def clipped_surrogate_and_grad(
+    ratio: Tensor, advantages: Tensor, clip_eps: float
+) -> tuple[Tensor, Tensor]:
+    """(L^CLIP, dL^CLIP/dr_t) for the batch mean. The derivative is A_t / n where the min takes
+    the unclipped term or r_t lies inside [1 - eps, 1 + eps], and 0 where it takes the flat,
+    clipped one (the "lock")."""
+    unclipped = ratio * advantages
+    clipped = torch.clamp(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages
+    # Inside the range the two terms are equal and both pass A_t (the tie splits it evenly);
+    # outside it they are equal only where A_t = 0.
+    live = unclipped <= clipped
+    objective = torch.where(live, unclipped, clipped).mean()
+    return objective, torch.where(live, advantages, 0.0) / ratio.numel()
+
+
+def value_loss_and_grad(
+    values: Tensor,
+    returns: Tensor,
+    old_values: Tensor | None = None,
+    clip_eps: float | None = None,
+) -> tuple[Tensor, Tensor]:
+    """(L^VF, dL^VF/dV(s_t)) for the batch mean. The derivative is 2 (V - R_t) / n, or with
+    the value clip that of the larger error (0 where the clipped value is taken and held at
+    its bound)."""
+    n = values.numel()
+    error = values - returns
+    if old_values is None or clip_eps is None:
+        return (error * error).mean(), error * (2.0 / n)
+    delta = values - old_values
+    clipped_error = old_values + torch.clamp(delta, -clip_eps, clip_eps) - returns
+    inside = (delta >= -clip_eps) & (delta <= clip_eps)
+    squared, clipped_squared = error * error, clipped_error * clipped_error
+    # Inside the clip the two errors agree up to rounding; whichever is larger passes its own.
+    larger = squared >= clipped_squared
+    loss = torch.where(larger, squared, clipped_squared).mean()
+    grad = torch.where(larger, error, torch.where(inside, clipped_error, 0.0))
+    return loss, grad * (2.0 / n)

@@ -66,6 +66,10 @@ class PPOConfig:
     """K: passes over each rollout."""
     minibatch_size: int | None = 256
     """Samples per gradient step; None uses the whole rollout."""
+    gradients: Literal["analytic", "autograd"] = "analytic"
+    """How the update differentiates the loss: ``analytic``, the closed-form chain rule through
+    the MLPs (about 3x faster for small networks), or ``autograd`` (always used with the mirror
+    loss). Both give the same gradients to rounding."""
     max_grad_norm: float | None = 0.5
     """Clip the global gradient norm; None disables."""
     adam_eps: float = 1e-5

@@ -98,6 +98,7 @@ class MLP(nn.Sequential):
             layers.append(ACTIVATIONS[act]())
         super().__init__(*layers)
         self._act = _FUNCTIONAL[act]
+        self._act_grad = _GRADIENTS[act]
         self._final = final_activation
         self._linears = [m for m in self if isinstance(m, nn.Linear)]
 
@@ -109,8 +110,40 @@ class MLP(nn.Sequential):
                 x = self._act(x)
         return x
 
+    def forward_cached(self, x: Tensor) -> list[Tensor]:
+        """The input and every layer's output (after its activation), for ``backward``."""
+        outs = [x]
+        last = len(self._linears) - 1
+        for i, layer in enumerate(self._linears):
+            x = torch.addmm(layer.bias, x, layer.weight.t())
+            if i < last or self._final:
+                x = self._act(x)
+            outs.append(x)
+        return outs
+
+    def backward(self, outs: list[Tensor], grad: Tensor, input_grad: bool = False):
+        """Backpropagate ``grad`` (d/d the output) through the cached pass ``outs``: sets each
+        parameter's ``.grad`` and returns d/d the input if ``input_grad``."""
+        last = len(self._linears) - 1
+        for i in range(last, -1, -1):
+            layer = self._linears[i]
+            if i < last or self._final:
+                grad = self._act_grad(grad, outs[i + 1])
+            layer.weight.grad = grad.t().mm(outs[i])
+            layer.bias.grad = grad.sum(0)
+            if i > 0 or input_grad:
+                grad = grad.mm(layer.weight)
+        return grad if input_grad else None
+
 
 _FUNCTIONAL = {"tanh": torch.tanh, "relu": torch.relu, "elu": nn.functional.elu}
+# d activation, from the activation's output y: tanh' = 1 - y^2, relu' = [y > 0],
+# elu' = 1 for y > 0 and y + 1 below (alpha = 1).
+_GRADIENTS = {
+    "tanh": lambda g, y: torch.ops.aten.tanh_backward(g, y),
+    "relu": lambda g, y: torch.ops.aten.threshold_backward(g, y, 0.0),
+    "elu": lambda g, y: torch.ops.aten.elu_backward(g, 1.0, 1.0, 1.0, True, y),
+}
 
 
 def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -208,6 +241,65 @@ class ActorCritic(nn.Module):
             DiagGaussian.entropy(out, self.log_std),
             value,
         )
+
+    @torch.no_grad()
+    def evaluate_cached(
+        self, obs: dict[str, Tensor], actions: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, dict]:
+        """``evaluate`` without autograd, plus what ``backward`` needs to differentiate it."""
+        cache: dict = {"actions": actions}
+        if self.trunk is not None:
+            cache["trunk"] = self.trunk.forward_cached(self._cat(obs, self.spec.actor_obs))
+            h = cache["trunk"][-1]
+            out = torch.addmm(self.actor.bias, h, self.actor.weight.t())
+            value = torch.addmm(self.critic.bias, h, self.critic.weight.t()).squeeze(-1)
+        else:
+            cache["actor"] = self.actor.forward_cached(self._cat(obs, self.spec.actor_obs))
+            cache["critic"] = self.critic.forward_cached(self._cat(obs, self.spec.critic_obs))
+            out, value = cache["actor"][-1], cache["critic"][-1].squeeze(-1)
+        if self.discrete:
+            log_prob, entropy, cache["log_p"] = Categorical.log_prob_entropy(out, actions)
+        else:
+            cache["mean"] = out
+            log_prob = DiagGaussian.log_prob(out, self.log_std, actions)
+            entropy = DiagGaussian.entropy(out, self.log_std)
+        return log_prob, entropy, value, cache
+
+    @torch.no_grad()
+    def backward(
+        self,
+        cache: dict,
+        g_log_prob: Tensor | None,
+        g_entropy: Tensor | None,
+        g_value: Tensor,
+    ) -> None:
+        """Set every parameter's ``.grad`` to d/d theta of sum_i g_log_prob_i log pi(a_i|s_i)
+        + g_entropy_i H_i + g_value_i V(s_i) for the pass in ``cache`` (from
+        ``evaluate_cached``); with ``g_log_prob`` None the actor's parameters get no gradient,
+        as when autograd differentiates a loss that does not involve them."""
+        g_out = None
+        if g_log_prob is not None:
+            if self.discrete:
+                g_out = Categorical.backward(
+                    cache["log_p"], cache["actions"], g_log_prob, g_entropy
+                )
+            else:
+                g_out, self.log_std.grad = DiagGaussian.backward(
+                    cache["mean"], self.log_std, cache["actions"], g_log_prob, g_entropy
+                )
+        g_v = g_value.unsqueeze(-1)
+        if self.trunk is None:
+            if g_out is not None:
+                self.actor.backward(cache["actor"], g_out)
+            self.critic.backward(cache["critic"], g_v)
+            return
+        h = cache["trunk"][-1]
+        self.critic.weight.grad, self.critic.bias.grad = g_v.t().mm(h), g_v.sum(0)
+        g_h = g_v.mm(self.critic.weight)
+        if g_out is not None:
+            self.actor.weight.grad, self.actor.bias.grad = g_out.t().mm(h), g_out.sum(0)
+            g_h = g_h.addmm_(g_out, self.actor.weight)
+        self.trunk.backward(cache["trunk"], g_h)
 
     def actor_output(self, obs: dict[str, Tensor]) -> Tensor:
         """The actor head alone (logits or the Gaussian mean) for normalised observations."""

@@ -37,11 +37,7 @@ class Adam:
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
         self.fused = hasattr(torch, "_fused_adam_")
-        # Per-parameter step counts, as 0-d tensors (the fused kernel reads them so).
-        self.step_counts = [
-            torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params
-        ]
-        self._counts = [0] * len(self.params)  # the same counts, read without a tensor sync
+        self._counts = [0] * len(self.params)  # per-parameter step counts
 
     @property
     def steps(self) -> int:
@@ -59,9 +55,6 @@ class Adam:
     @torch.no_grad()
     def step(self) -> None:
         live = [i for i, p in enumerate(self.params) if p.grad is not None]
-        if not live:
-            return
-        torch._foreach_add_([self.step_counts[i] for i in live], 1.0)
         # Parameters with equal step counts share bias corrections: update them together.
         groups: dict[int, list[int]] = {}
         for i in live:
@@ -77,13 +70,15 @@ class Adam:
         exp_avg = [self.exp_avg[i] for i in idx]
         exp_avg_sq = [self.exp_avg_sq[i] for i in idx]
         if self.fused:
+            # The kernel reads each parameter's step count from a 0-d tensor; one serves all.
+            step = torch.full((), float(count), device=params[0].device)
             torch._fused_adam_(
                 params,
                 grads,
                 exp_avg,
                 exp_avg_sq,
                 [],
-                [self.step_counts[i] for i in idx],
+                [step] * len(params),
                 lr=self.lr,
                 beta1=beta1,
                 beta2=beta2,
@@ -108,7 +103,7 @@ class Adam:
         for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True)):
             out[f"adam.exp_avg.{i}"] = m
             out[f"adam.exp_avg_sq.{i}"] = v
-            out[f"adam.step.{i}"] = self.step_counts[i].clone()
+            out[f"adam.step.{i}"] = torch.tensor(float(self._counts[i]))
         return out
 
     def load_state_tensors(self, state: dict[str, Tensor]) -> None:
@@ -122,9 +117,7 @@ class Adam:
                     )
                 buf.copy_(saved)
             # Checkpoints from before per-parameter counts hold one shared count.
-            count = int(state.get(f"adam.step.{i}", state["adam.steps"]))
-            self.step_counts[i].fill_(float(count))
-            self._counts[i] = count
+            self._counts[i] = int(state.get(f"adam.step.{i}", state["adam.steps"]))
 
 
 @torch.no_grad()

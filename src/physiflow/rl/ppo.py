@@ -10,7 +10,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from physiflow.core import clipped_surrogate, importance_ratio, value_loss
+from physiflow.core import (
+    clipped_surrogate,
+    clipped_surrogate_and_grad,
+    importance_ratio,
+    value_loss,
+    value_loss_and_grad,
+)
 from physiflow.envs.base import Mirror
 from physiflow.rl.config import PPOConfig
 from physiflow.rl.models import ActorCritic
@@ -45,6 +51,8 @@ class PPO:
         self.clip_eps = cfg.clip_eps
         self.updates_done = 0
         self.world = 1  # ranks whose gradients are averaged (torchrun)
+        # Closed-form gradients unless a loss term needs autograd (the mirror loss).
+        self.analytic = cfg.gradients == "analytic" and cfg.symmetry_coef == 0
 
     # -- sampling -----------------------------------------------------------------------------
     @torch.no_grad()
@@ -84,55 +92,40 @@ class PPO:
         self._schedule()
         clip_eps = max(self.clip_eps, 1e-8)
         device = self.storage.values.device
-        # policy objective, value loss, entropy, approx KL, clip fraction, minibatches, mirror
-        stats = torch.zeros(7, device=device)
-        zero, one = torch.zeros((), device=device), torch.ones((), device=device)
-        epochs_run = 0
+        zero = torch.zeros((), device=device)
+        losses = []  # per minibatch: policy objective, value loss, entropy, mirror loss
+        epoch_stats = []  # per epoch: approx KL, clip fraction
         warming_up = self.updates_done < cfg.critic_warmup_iterations  # the critic alone
         for _ in range(cfg.epochs):
-            epoch_kl = torch.zeros((), device=device)
-            epoch_n = 0
+            log_ratios = []
             for mb in self.storage.minibatches(cfg.minibatch_size, self.generator):
-                log_probs, entropy, values = self.model.evaluate(mb.obs, mb.actions)
-                if cfg.advantage == "mc":
-                    advantages = mb.returns - values.detach()
-                else:
-                    advantages = mb.advantages  # normalised over the rollout, if at all
-                    if cfg.normalize_advantages and cfg.advantage_norm == "minibatch":
-                        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-
-                ratio = importance_ratio(log_probs, mb.log_probs)
-                policy_obj = clipped_surrogate(ratio, advantages, clip_eps)
-                v_loss = value_loss(
-                    values, mb.returns, mb.values if cfg.clip_value else None, clip_eps
-                )
-                ent = entropy.mean()
-                sym = zero
-                if warming_up:
-                    loss = cfg.value_coef * v_loss  # the actor waits for a useful critic
-                else:
-                    loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
-                    if cfg.symmetry_coef > 0:
-                        sym = mirror_loss(self.model, mb.obs, self.mirror)
-                        loss = loss + cfg.symmetry_coef * sym
-
                 self.optimizer.zero_grad()
-                loss.backward()
+                if self.analytic:
+                    log_probs, policy_obj, v_loss, ent = self._analytic_grads(
+                        mb, clip_eps, warming_up
+                    )
+                    sym = zero
+                else:
+                    log_probs, policy_obj, v_loss, ent, sym = self._autograd_grads(
+                        mb, clip_eps, warming_up
+                    )
                 self._all_reduce_grads()
                 if cfg.max_grad_norm is not None:
                     clip_grad_norm(self.optimizer.params, cfg.max_grad_norm)
                 self.optimizer.step()
-
-                with torch.no_grad():
-                    log_ratio = log_probs - mb.log_probs
-                    kl = ((log_ratio.exp() - 1.0) - log_ratio).mean()
-                    clip_frac = ((ratio - 1.0).abs() > clip_eps).float().mean()
-                    stats += torch.stack([policy_obj, v_loss, ent, kl, clip_frac, one, sym])
-                    epoch_kl = epoch_kl + kl
-                    epoch_n += 1
-            epochs_run += 1
+                # Statistics are reduced once per epoch: per minibatch they would cost as
+                # much as a layer's gradient.
+                losses.append(torch.stack([policy_obj, v_loss, ent, sym]))
+                log_ratios.append(log_probs.detach() - mb.log_probs)
+            with torch.no_grad():
+                log_ratio = torch.cat(log_ratios)
+                ratio_1 = log_ratio.exp() - 1.0
+                # KL(old || new) ~ E[(r - 1) - log r] over the epoch's samples
+                epoch_kl = (ratio_1 - log_ratio).mean()
+                epoch_stats.append(
+                    torch.stack([epoch_kl, (ratio_1.abs() > clip_eps).float().mean()])
+                )
             # One sync per epoch, not per minibatch; all ranks take the same decision.
-            epoch_kl = epoch_kl / max(epoch_n, 1)
             if self.world > 1:
                 import torch.distributed as dist
 
@@ -146,18 +139,70 @@ class PPO:
             if cfg.target_kl is not None and mean_kl > cfg.target_kl:
                 break
         self.updates_done += 1
-        n = max(float(stats[5]), 1.0)
-        extra = {"loss/symmetry": float(stats[6]) / n} if cfg.symmetry_coef > 0 else {}
+        loss_means = torch.stack(losses).mean(0).tolist()
+        kl, clip_frac = torch.stack(epoch_stats).mean(0).tolist()
+        extra = {"loss/symmetry": loss_means[3]} if cfg.symmetry_coef > 0 else {}
         return extra | {
-            "loss/policy": -float(stats[0]) / n,
-            "loss/value": float(stats[1]) / n,
-            "entropy": float(stats[2]) / n,
-            "approx_kl": float(stats[3]) / n,
-            "clip_fraction": float(stats[4]) / n,
-            "epochs": float(epochs_run),
+            "loss/policy": -loss_means[0],
+            "loss/value": loss_means[1],
+            "entropy": loss_means[2],
+            "approx_kl": kl,
+            "clip_fraction": clip_frac,
+            "epochs": float(len(epoch_stats)),
             "lr": self.lr,
             "clip_eps": clip_eps,
         }
+
+    def _advantages(self, mb, values: Tensor) -> Tensor:
+        if self.cfg.advantage == "mc":
+            return mb.returns - values.detach()
+        advantages = mb.advantages  # normalised over the rollout, if at all
+        if self.cfg.normalize_advantages and self.cfg.advantage_norm == "minibatch":
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        return advantages
+
+    def _autograd_grads(self, mb, clip_eps: float, warming_up: bool):
+        """The loss -L^CLIP + c_v L^VF - c_e H (+ the mirror loss), differentiated by autograd."""
+        cfg = self.cfg
+        log_probs, entropy, values = self.model.evaluate(mb.obs, mb.actions)
+        advantages = self._advantages(mb, values)
+        ratio = importance_ratio(log_probs, mb.log_probs)
+        policy_obj = clipped_surrogate(ratio, advantages, clip_eps)
+        v_loss = value_loss(values, mb.returns, mb.values if cfg.clip_value else None, clip_eps)
+        ent = entropy.mean()
+        sym = torch.zeros((), device=values.device)
+        if warming_up:
+            loss = cfg.value_coef * v_loss  # the actor waits for a useful critic
+        else:
+            loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
+            if cfg.symmetry_coef > 0:
+                sym = mirror_loss(self.model, mb.obs, self.mirror)
+                loss = loss + cfg.symmetry_coef * sym
+        loss.backward()
+        return log_probs, policy_obj.detach(), v_loss.detach(), ent.detach(), sym.detach()
+
+    @torch.no_grad()
+    def _analytic_grads(self, mb, clip_eps: float, warming_up: bool):
+        """The same loss's gradient in closed form: the chain rule from d loss/d log pi(a|s)
+        (through r = exp(log pi - log pi_old), so dr/d log pi = r), d loss/dH and d loss/dV
+        down through the networks. For these small networks autograd's bookkeeping costs more
+        than the arithmetic: measured on CartPole's 64x64 actor-critic at minibatch 64, about
+        a third of the time per step (``tests/rl/test_pieces.py`` checks the two agree)."""
+        cfg = self.cfg
+        log_probs, entropy, values, cache = self.model.evaluate_cached(mb.obs, mb.actions)
+        advantages = self._advantages(mb, values)
+        ratio = importance_ratio(log_probs, mb.log_probs)
+        old_values = mb.values if cfg.clip_value else None
+        policy_obj, g_ratio = clipped_surrogate_and_grad(ratio, advantages, clip_eps)
+        v_loss, g_value = value_loss_and_grad(values, mb.returns, old_values, clip_eps)
+        g_value = cfg.value_coef * g_value
+        g_log_prob = g_entropy = None
+        if not warming_up:
+            g_log_prob = -g_ratio * ratio
+            if cfg.entropy_coef > 0:
+                g_entropy = torch.full_like(entropy, -cfg.entropy_coef / entropy.numel())
+        self.model.backward(cache, g_log_prob, g_entropy, g_value)
+        return log_probs, policy_obj, v_loss, entropy.mean()
 
     def _adapt_lr(self, kl: float) -> None:
         # rsl_rl's rule: shrink fast when the policy moved too far, grow when it barely moved.

@@ -302,3 +302,30 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
             torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6, msg=name)
     for a, b in zip(auto_out[:4], our_out, strict=True):
         torch.testing.assert_close(b.detach(), a.detach())
+
+
+def test_running_norm_follows_every_change_of_its_statistics():
+    """The normaliser caches shift and scale; every way the statistics change (a commit, a
+    checkpoint load, a direct write, a move) must reach the next call."""
+    norm = RunningNorm((2,))
+    x = torch.tensor([[1.0, -2.0], [3.0, 5.0]])
+
+    def reference(n):
+        std = torch.sqrt(n.var + n.eps).float()
+        return torch.clamp((x - n.mean.float()) / std, -n.clip, n.clip)
+
+    torch.testing.assert_close(norm(x), x)  # identity before any statistics
+    norm.observe(x * 2)
+    torch.testing.assert_close(norm(x), x)  # observed, not committed
+    norm.commit()
+    torch.testing.assert_close(norm(x), reference(norm))
+    other = RunningNorm((2,))
+    other.observe(torch.randn(50, 2) + 7)
+    other.commit()
+    norm.load_state_dict(other.state_dict())
+    torch.testing.assert_close(norm(x), reference(other))
+    norm.mean[0] = -4.0
+    norm.var.copy_(torch.tensor([0.25, 9.0], dtype=torch.float64))
+    torch.testing.assert_close(norm(x), reference(norm))
+    norm.count.fill_(0.0)
+    torch.testing.assert_close(norm(x), x)

@@ -25,13 +25,34 @@ class RunningNorm(nn.Module):
         self._sum: Tensor | None = None
         self._sumsq: Tensor | None = None
         self._n = 0
+        self._pending: list[Tensor] = []  # observed batches not yet summed
+        self._affine: tuple | None = None  # (key, shift, 1 / std) for the current statistics
         self.world = 1  # with several ranks, commit() pools every rank's batch
 
     def forward(self, x: Tensor) -> Tensor:
-        std = torch.sqrt(self.var + self.eps).to(x.dtype)
-        normalized = torch.clamp((x - self.mean.to(x.dtype)) / std, -self.clip, self.clip)
-        # Identity until the first statistics arrive; branch-free so it exports to ONNX.
-        return torch.where(self.count > 0, normalized, x)
+        if (
+            torch.jit.is_tracing()
+            or torch.onnx.is_in_onnx_export()
+            or torch.compiler.is_compiling()
+        ):
+            std = torch.sqrt(self.var + self.eps).to(x.dtype)
+            normalized = torch.clamp((x - self.mean.to(x.dtype)) / std, -self.clip, self.clip)
+            # Identity until the first statistics arrive; branch-free so it exports to ONNX.
+            return torch.where(self.count > 0, normalized, x)
+        # In the rollout loop: shift and scale computed once per change of the statistics
+        # (any in-place write to the buffers bumps their version), 3 operations per call.
+        key = (self.mean._version, self.var._version, self.count._version)
+        key += (self.mean.data_ptr(), x.dtype)
+        if self._affine is None or self._affine[0] != key:
+            if float(self.count) > 0:
+                inv_std = torch.rsqrt(self.var + self.eps).to(x.dtype)
+                self._affine = (key, self.mean.to(x.dtype), inv_std)
+            else:
+                self._affine = (key, None, None)
+        _, shift, inv_std = self._affine
+        if shift is None:
+            return x
+        return torch.clamp((x - shift) * inv_std, -self.clip, self.clip)
 
     def inverse(self, y: Tensor) -> Tensor:
         """Undo ``forward`` (exactly, wherever the clip did not act)."""
@@ -40,7 +61,14 @@ class RunningNorm(nn.Module):
 
     @torch.no_grad()
     def observe(self, x: Tensor) -> None:
-        x = x.reshape(-1, *self.mean.shape).to(torch.float64)
+        # A float64 copy now, the sums at commit: one operation per call in the rollout loop.
+        self._pending.append(x.reshape(-1, *self.mean.shape).to(torch.float64, copy=True))
+
+    def _sum_pending(self) -> None:
+        if not self._pending:
+            return
+        x = torch.cat(self._pending) if len(self._pending) > 1 else self._pending[0]
+        self._pending = []
         s, ss = x.sum(0), (x * x).sum(0)
         self._sum = s if self._sum is None else self._sum + s
         self._sumsq = ss if self._sumsq is None else self._sumsq + ss
@@ -48,6 +76,7 @@ class RunningNorm(nn.Module):
 
     @torch.no_grad()
     def commit(self) -> None:
+        self._sum_pending()
         if self.world > 1:
             self._all_reduce()
         if self._n == 0:

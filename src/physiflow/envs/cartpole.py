@@ -62,14 +62,15 @@ class CartPole:
         )
         x_acc = temp - POLE_MASS_LENGTH * theta_acc * cos / TOTAL_MASS
         # Explicit Euler in Gymnasium's order: positions from the old velocities.
-        x = x + TAU * x_dot
-        x_dot = x_dot + TAU * x_acc
-        theta = theta + TAU * theta_dot
-        theta_dot = theta_dot + TAU * theta_acc
-        self.state = np.stack([x, x_dot, theta, theta_dot], axis=1)
+        state = np.empty_like(self.state)
+        state[:, 0] = x + TAU * x_dot
+        state[:, 1] = x_dot + TAU * x_acc
+        state[:, 2] = theta + TAU * theta_dot
+        state[:, 3] = theta_dot + TAU * theta_acc
+        self.state = state
         self.elapsed += 1
 
-        terminated = (np.abs(x) > X_LIMIT) | (np.abs(theta) > THETA_LIMIT)
+        terminated = (np.abs(state[:, 0]) > X_LIMIT) | (np.abs(state[:, 2]) > THETA_LIMIT)
         truncated = (self.elapsed >= self.max_episode_steps) & ~terminated
         reward = np.ones(self.num_envs, dtype=np.float32)
         obs = self.state.astype(np.float32)

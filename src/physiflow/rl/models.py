@@ -101,11 +101,15 @@ class MLP(nn.Sequential):
         self._act_grad = _GRADIENTS[act]
         self._final = final_activation
         self._linears = [m for m in self if isinstance(m, nn.Linear)]
+        # (weight, bias) of each layer, fetched once: a Module attribute lookup costs about as
+        # much as a small layer's arithmetic. The Parameter objects stay the same through
+        # .to(), load_state_dict() and the optimizer's in-place updates.
+        self._weights = [(m.weight, m.bias) for m in self._linears]
 
     def forward(self, x: Tensor) -> Tensor:
-        last = len(self._linears) - 1
-        for i, layer in enumerate(self._linears):
-            x = nn.functional.linear(x, layer.weight, layer.bias)
+        last = len(self._weights) - 1
+        for i, (weight, bias) in enumerate(self._weights):
+            x = nn.functional.linear(x, weight, bias)
             if i < last or self._final:
                 x = self._act(x)
         return x
@@ -113,9 +117,9 @@ class MLP(nn.Sequential):
     def forward_cached(self, x: Tensor) -> list[Tensor]:
         """The input and every layer's output (after its activation), for ``backward``."""
         outs = [x]
-        last = len(self._linears) - 1
-        for i, layer in enumerate(self._linears):
-            x = torch.addmm(layer.bias, x, layer.weight.t())
+        last = len(self._weights) - 1
+        for i, (weight, bias) in enumerate(self._weights):
+            x = torch.addmm(bias, x, weight.t())
             if i < last or self._final:
                 x = self._act(x)
             outs.append(x)
@@ -124,15 +128,15 @@ class MLP(nn.Sequential):
     def backward(self, outs: list[Tensor], grad: Tensor, input_grad: bool = False):
         """Backpropagate ``grad`` (d/d the output) through the cached pass ``outs``: sets each
         parameter's ``.grad`` and returns d/d the input if ``input_grad``."""
-        last = len(self._linears) - 1
+        last = len(self._weights) - 1
         for i in range(last, -1, -1):
-            layer = self._linears[i]
+            weight, bias = self._weights[i]
             if i < last or self._final:
                 grad = self._act_grad(grad, outs[i + 1])
-            layer.weight.grad = grad.t().mm(outs[i])
-            layer.bias.grad = grad.sum(0)
+            weight.grad = grad.t().mm(outs[i])
+            bias.grad = grad.sum(0)
             if i > 0 or input_grad:
-                grad = grad.mm(layer.weight)
+                grad = grad.mm(weight)
         return grad if input_grad else None
 
 

@@ -65,21 +65,24 @@ def test_value_loss_and_its_clip():
 def test_clipped_surrogate_grad_by_hand_and_against_autograd():
     # r = 0.5, 1.0, 1.5 with A = 1, -1, 1 and eps 0.2: the first keeps its gradient (A > 0 and
     # r below the range: the min takes the unclipped term), the second is inside the range,
-    # the third is locked (A > 0, r > 1 + eps); n = 3.
-    ratio = torch.tensor([0.5, 1.0, 1.5], requires_grad=True)
+    # the third is locked (A > 0, r > 1 + eps). dL/dr = A / n = 1/3, -1/3, 0 with n = 3, and
+    # dL/d log r = r dL/dr = 0.5/3, -1/3, 0.
+    log_ratio = torch.log(torch.tensor([0.5, 1.0, 1.5])).requires_grad_()
     adv = torch.tensor([1.0, -1.0, 1.0])
-    expected = torch.tensor([1.0, -1.0, 0.0]) / 3
-    objective, grad = clipped_surrogate_and_grad(ratio.detach(), adv, 0.2)
+    expected = torch.tensor([0.5, -1.0, 0.0]) / 3
+    objective, grad = clipped_surrogate_and_grad(log_ratio.detach().exp(), adv, 0.2)
     torch.testing.assert_close(grad, expected)
-    torch.testing.assert_close(objective, clipped_surrogate(ratio, adv, 0.2).detach())
-    clipped_surrogate(ratio, adv, 0.2).backward()
-    torch.testing.assert_close(ratio.grad, expected)
-    r = (torch.rand(1000) * 2).requires_grad_()
+    reference = clipped_surrogate(log_ratio.exp(), adv, 0.2)
+    torch.testing.assert_close(objective, reference.detach())
+    reference.backward()
+    torch.testing.assert_close(log_ratio.grad, expected)
+    lr = torch.randn(1000).requires_grad_()
     a = torch.randn(1000)
-    clipped_surrogate(r, a, 0.2).backward()
-    objective, grad = clipped_surrogate_and_grad(r.detach(), a, 0.2)
-    torch.testing.assert_close(grad, r.grad)
-    torch.testing.assert_close(objective, clipped_surrogate(r, a, 0.2).detach())
+    reference = clipped_surrogate(lr.exp(), a, 0.2)
+    reference.backward()
+    objective, grad = clipped_surrogate_and_grad(lr.detach().exp(), a, 0.2)
+    torch.testing.assert_close(grad, lr.grad)
+    torch.testing.assert_close(objective, reference.detach())
 
 
 def test_value_loss_grad_by_hand_and_against_autograd():

@@ -63,16 +63,19 @@ def value_loss(
 def clipped_surrogate_and_grad(
     ratio: Tensor, advantages: Tensor, clip_eps: float
 ) -> tuple[Tensor, Tensor]:
-    """(L^CLIP, dL^CLIP/dr_t) for the batch mean. The derivative is A_t / n where the min takes
-    the unclipped term or r_t lies inside [1 - eps, 1 + eps], and 0 where it takes the flat,
-    clipped one (the "lock")."""
+    """(L^CLIP, dL^CLIP/d log r_t) for the batch mean.
+
+    The derivative is taken with respect to log r_t = log pi_theta - log pi_old, the form the
+    chain rule down to the network needs (it equals r_t dL^CLIP/dr_t): r_t A_t / n where the min
+    takes the unclipped term or r_t lies inside [1 - eps, 1 + eps], and 0 where it takes the
+    flat, clipped one (the "lock")."""
     unclipped = ratio * advantages
     clipped = torch.clamp(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages
-    # Inside the range the two terms are equal and both pass A_t (the tie splits it evenly);
-    # outside it they are equal only where A_t = 0.
+    # Inside the range the two terms are equal and both pass the gradient (the tie splits it
+    # evenly); outside it they are equal only where A_t = 0.
     live = unclipped <= clipped
     objective = torch.where(live, unclipped, clipped).mean()
-    return objective, torch.where(live, advantages, 0.0) / ratio.numel()
+    return objective, torch.where(live, unclipped, 0.0) / ratio.numel()
 
 
 def value_loss_and_grad(

@@ -38,20 +38,25 @@ class Categorical:
         return logits.argmax(-1)
 
     @staticmethod
-    def log_prob_entropy(logits: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(log pi(a|s), entropy, log-softmax) from one log-softmax, for ``backward``."""
+    def log_prob_entropy(logits: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(log pi(a|s), entropy, log-softmax, softmax) from one log-softmax; the last two are
+        what ``backward`` needs."""
         log_p = torch.log_softmax(logits, dim=-1)
+        p = log_p.exp()
         log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-        return log_prob, -(log_p.exp() * log_p).sum(-1), log_p
+        return log_prob, -(p * log_p).sum(-1), log_p, p
 
     @staticmethod
     def backward(
-        log_p: Tensor, actions: Tensor, g_log_prob: Tensor, g_entropy: Tensor | None = None
+        log_p: Tensor,
+        p: Tensor,
+        actions: Tensor,
+        g_log_prob: Tensor,
+        g_entropy: Tensor | None = None,
     ) -> Tensor:
         """d/d logits of sum_i g_log_prob_i log pi(a_i|s_i) + g_entropy_i H_i, from the
-        log-softmax: d log pi(a)/dz = onehot(a) - p, dH/dz = -p (log p + H)."""
-        p = log_p.exp()
-        grad = -p * g_log_prob.unsqueeze(-1)
+        log-softmax and softmax: d log pi(a)/dz = onehot(a) - p, dH/dz = -p (log p + H)."""
+        grad = p * -g_log_prob.unsqueeze(-1)
         grad.scatter_add_(-1, actions.long().unsqueeze(-1), g_log_prob.unsqueeze(-1))
         if g_entropy is not None:
             entropy = -(p * log_p).sum(-1, keepdim=True)

@@ -119,7 +119,7 @@ class MLP(nn.Sequential):
         outs = [x]
         last = len(self._weights) - 1
         for i, (weight, bias) in enumerate(self._weights):
-            x = torch.addmm(bias, x, weight.t())
+            x = nn.functional.linear(x, weight, bias)
             if i < last or self._final:
                 x = self._act(x)
             outs.append(x)
@@ -255,14 +255,16 @@ class ActorCritic(nn.Module):
         if self.trunk is not None:
             cache["trunk"] = self.trunk.forward_cached(self._cat(obs, self.spec.actor_obs))
             h = cache["trunk"][-1]
-            out = torch.addmm(self.actor.bias, h, self.actor.weight.t())
-            value = torch.addmm(self.critic.bias, h, self.critic.weight.t()).squeeze(-1)
+            out = nn.functional.linear(h, self.actor.weight, self.actor.bias)
+            value = nn.functional.linear(h, self.critic.weight, self.critic.bias).squeeze(-1)
         else:
             cache["actor"] = self.actor.forward_cached(self._cat(obs, self.spec.actor_obs))
             cache["critic"] = self.critic.forward_cached(self._cat(obs, self.spec.critic_obs))
             out, value = cache["actor"][-1], cache["critic"][-1].squeeze(-1)
         if self.discrete:
-            log_prob, entropy, cache["log_p"] = Categorical.log_prob_entropy(out, actions)
+            log_prob, entropy, cache["log_p"], cache["p"] = Categorical.log_prob_entropy(
+                out, actions
+            )
         else:
             cache["mean"] = out
             log_prob = DiagGaussian.log_prob(out, self.log_std, actions)
@@ -285,7 +287,7 @@ class ActorCritic(nn.Module):
         if g_log_prob is not None:
             if self.discrete:
                 g_out = Categorical.backward(
-                    cache["log_p"], cache["actions"], g_log_prob, g_entropy
+                    cache["log_p"], cache["p"], cache["actions"], g_log_prob, g_entropy
                 )
             else:
                 g_out, self.log_std.grad = DiagGaussian.backward(

@@ -183,22 +183,23 @@ class PPO:
 
     @torch.no_grad()
     def _analytic_grads(self, mb, clip_eps: float, warming_up: bool):
-        """The same loss's gradient in closed form: the chain rule from d loss/d log pi(a|s)
-        (through r = exp(log pi - log pi_old), so dr/d log pi = r), d loss/dH and d loss/dV
-        down through the networks. For these small networks autograd's bookkeeping costs more
-        than the arithmetic: measured on CartPole's 64x64 actor-critic at minibatch 64, about
-        a third of the time per step (``tests/rl/test_pieces.py`` checks the two agree)."""
+        """The same loss's gradient in closed form: the chain rule from d loss/d log pi(a|s),
+        d loss/dH and d loss/dV down through the networks. For these small networks autograd's
+        bookkeeping costs more than the arithmetic: on CartPole's 64x64 actor-critic at
+        minibatch 64 this takes about half autograd's time (``tests/rl/test_pieces.py``
+        checks the two agree)."""
         cfg = self.cfg
         log_probs, entropy, values, cache = self.model.evaluate_cached(mb.obs, mb.actions)
         advantages = self._advantages(mb, values)
         ratio = importance_ratio(log_probs, mb.log_probs)
         old_values = mb.values if cfg.clip_value else None
-        policy_obj, g_ratio = clipped_surrogate_and_grad(ratio, advantages, clip_eps)
+        # d log r / d log pi = 1, so the objective's derivative in log r is the one in log pi
+        policy_obj, g_log_ratio = clipped_surrogate_and_grad(ratio, advantages, clip_eps)
         v_loss, g_value = value_loss_and_grad(values, mb.returns, old_values, clip_eps)
         g_value = cfg.value_coef * g_value
         g_log_prob = g_entropy = None
         if not warming_up:
-            g_log_prob = -g_ratio * ratio
+            g_log_prob = -g_log_ratio
             if cfg.entropy_coef > 0:
                 g_entropy = torch.full_like(entropy, -cfg.entropy_coef / entropy.numel())
         self.model.backward(cache, g_log_prob, g_entropy, g_value)

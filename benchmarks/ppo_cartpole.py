@@ -76,10 +76,9 @@ class _Pause:
         self.clock.paused += time.perf_counter() - self.t
 
 
-def solve_physiflow(seed: int, base=None, max_steps: int | None = None) -> dict:
-    """Train ``base`` (the default preset unless given) until solved, or until ``max_steps``."""
-    clock = Clock()
-    base = base or preset("default")
+def quiet_runner(base, seed: int):
+    """A runner for ``base`` without progress bar, TensorBoard or periodic checkpoints, in a
+    temporary directory, and its policy as a NumPy obs -> actions function."""
     cfg = dataclasses.replace(
         base,
         seed=seed,
@@ -89,12 +88,20 @@ def solve_physiflow(seed: int, base=None, max_steps: int | None = None) -> dict:
         out=Path(tempfile.mkdtemp()),
     )
     runner = PPORunner(cfg, cfg.out)
-    result = {"solved_s": None, "solved_steps": None}
-    next_eval = [EVAL_EVERY]
 
     def act(obs):
         with torch.no_grad():
             return runner.model.policy({"policy": torch.from_numpy(obs)}).numpy()
+
+    return runner, act
+
+
+def solve_physiflow(seed: int, base=None, max_steps: int | None = None) -> dict:
+    """Train ``base`` (the default preset unless given) until solved, or until ``max_steps``."""
+    clock = Clock()
+    runner, act = quiet_runner(base or preset("default"), seed)
+    result = {"solved_s": None, "solved_steps": None}
+    next_eval = [EVAL_EVERY]
 
     def callback(r: PPORunner) -> bool:
         if r.global_step < next_eval[0]:

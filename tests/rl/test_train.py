@@ -68,10 +68,16 @@ def test_same_seed_same_metrics(tmp):
     assert _rows(tmp / "a") != _rows(tmp / "c")
 
 
-def test_resume_continues_exactly(tmp):
+@pytest.mark.parametrize("running_advantages", [False, True])
+def test_resume_continues_exactly(tmp, running_advantages):
     # Stop after 7 of 16 iterations (as if killed right after a checkpoint), then resume.
-    assert _train(tmp / "full") == 0
+    # The running advantage scale is state too, saved with the checkpoint.
+    flags = ["--advantage-norm", "running", "--normalize-obs"] if running_advantages else []
+    assert _train(tmp / "full", *flags) == 0
     cfg = dataclasses.replace(PRESETS["debug"](), out=tmp / "part")
+    if running_advantages:
+        ppo = dataclasses.replace(cfg.ppo, advantage_norm="running", normalize_obs=True)
+        cfg = dataclasses.replace(cfg, ppo=ppo)
     PPORunner(cfg, tmp / "part").train(callback=lambda runner: runner.iteration == 7)
     assert ckpt.latest_checkpoint(tmp / "part" / "checkpoints").name == str(7 * 128)
     assert main(["train", "ppo", "--resume", str(tmp / "part")]) == 0

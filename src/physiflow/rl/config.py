@@ -48,8 +48,13 @@ class PPOConfig:
     """Weight of the entropy bonus."""
     normalize_advantages: bool = True
     """Normalise advantages to zero mean and unit std (see advantage_norm)."""
-    advantage_norm: Literal["rollout", "minibatch"] = "rollout"
-    """Over the whole rollout once (rsl_rl's default) or over each minibatch (SB3, CleanRL)."""
+    advantage_norm: Literal["rollout", "minibatch", "running"] = "rollout"
+    """Over the whole rollout once (rsl_rl's default), over each minibatch (SB3, CleanRL), or
+    ``running``: centred per rollout but scaled by the mean advantage variance of all rollouts
+    so far. Once a policy stops failing, a rollout's advantages are only the critic's noise, and
+    scaling them to unit variance turns it into full-size policy steps that can undo a solved
+    task (seen on CartPole with --normalize-obs: 2 of 24 final policies collapsed, 0 of 24 with
+    ``running``)."""
 
     lr: float = 3e-4
     """Adam learning rate."""
@@ -224,7 +229,10 @@ def from_dict(d: dict) -> TrainConfig:
 
 
 def _default() -> TrainConfig:
-    # Tuned for wall-clock time to solve CartPole-v1 on a 2-core CPU (see benchmarks/).
+    # Tuned for wall-clock time to solve CartPole-v1 on a 2-core CPU, and for a final policy
+    # that stays solved (benchmarks/ppo_cartpole.py, benchmarks/cartpole_robustness.py).
+    # Observation normalisation halves the samples to solve; the running advantage scale and
+    # the tighter gradient clip keep the solved policies from collapsing (0 of 24 seeds).
     return TrainConfig(
         total_steps=70_000,
         ppo=PPOConfig(
@@ -237,6 +245,9 @@ def _default() -> TrainConfig:
             minibatch_size=64,
             lr_schedule="linear",
             anneal_clip=True,
+            normalize_obs=True,
+            advantage_norm="running",
+            max_grad_norm=0.25,
         ),
     )
 

@@ -50,6 +50,7 @@ class PPO:
         self.lr = cfg.lr
         self.clip_eps = cfg.clip_eps
         self.updates_done = 0
+        self.adv_var, self.adv_var_count = 0.0, 0  # for advantage_norm="running"
         self.world = 1  # ranks whose gradients are averaged (torchrun)
         # Closed-form gradients unless a loss term needs autograd (the mirror loss).
         self.analytic = cfg.gradients == "analytic" and cfg.symmetry_coef == 0
@@ -74,8 +75,16 @@ class PPO:
         else:
             last_values = self.model.value(last_obs)
             self.storage.compute_gae(last_values, self.cfg.gamma, self.cfg.gae_lambda)
-            if self.cfg.normalize_advantages and self.cfg.advantage_norm == "rollout":
+            if not self.cfg.normalize_advantages:
+                return
+            if self.cfg.advantage_norm == "rollout":
                 self.storage.normalize_advantages()
+            elif self.cfg.advantage_norm == "running":
+                # the mean of every rollout's advantage variance so far
+                var, n = self.storage.advantage_variance(), self.adv_var_count
+                self.adv_var = var if n == 0 else (self.adv_var * n + var) / (n + 1)
+                self.adv_var_count = n + 1
+                self.storage.normalize_advantages(std=self.adv_var**0.5)
 
     # -- learning -----------------------------------------------------------------------------
     def _schedule(self) -> None:

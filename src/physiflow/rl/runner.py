@@ -324,6 +324,8 @@ class PPORunner:
             "lr": self.algo.lr,
             "clip_eps": self.algo.clip_eps,
             "updates_done": self.algo.updates_done,
+            "adv_var": self.algo.adv_var,
+            "adv_var_count": self.algo.adv_var_count,
             "wall_s": wall_s,
             "episodes": self.episodes,
             "recent_returns": list(self.recent_returns),
@@ -386,6 +388,8 @@ class PPORunner:
             self.algo.lr = extra["lr"]
         self.algo.optimizer.lr = self.algo.lr  # (clip_eps is --clip-eps or its annealed value)
         self.algo.updates_done = extra["updates_done"]
+        self.algo.adv_var = extra.get("adv_var", 0.0)
+        self.algo.adv_var_count = extra.get("adv_var_count", 0)
         self.wall_offset = extra["wall_s"]
         self.episodes = extra["episodes"]
         self.recent_returns.extend(extra["recent_returns"])

@@ -97,10 +97,14 @@ class RolloutStorage:
         )
         self.returns[:n] = self.advantages[:n] + values
 
-    def normalize_advantages(self) -> None:
-        """Zero mean, unit std over the whole rollout (once, not per minibatch)."""
+    def advantage_variance(self) -> float:
+        return float(self.advantages[: self.size].var())
+
+    def normalize_advantages(self, std: float | None = None) -> None:
+        """Zero mean over the whole rollout (once, not per minibatch), and unit std, or divided
+        by ``std`` when given."""
         adv = self.advantages[: self.size]
-        adv.sub_(adv.mean()).div_(adv.std() + 1e-8)
+        adv.sub_(adv.mean()).div_((adv.std() if std is None else std) + 1e-8)
 
     def compute_mc_returns(self, gamma: float, normalize: bool = True) -> None:
         """The text's targets: Monte-Carlo returns with no bootstrap, normalised over the batch.

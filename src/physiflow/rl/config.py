@@ -53,8 +53,8 @@ class PPOConfig:
     ``running``: centred per rollout but scaled by the mean advantage variance of all rollouts
     so far. Once a policy stops failing, a rollout's advantages are only the critic's noise, and
     scaling them to unit variance turns it into full-size policy steps that can undo a solved
-    task (seen on CartPole with --normalize-obs: 2 of 24 final policies collapsed, 0 of 24 with
-    ``running``)."""
+    task (CartPole with --normalize-obs: 2 of 24 final policies collapsed; 1 of 24 with
+    ``running``, none with it and --max-grad-norm 0.25)."""
 
     lr: float = 3e-4
     """Adam learning rate."""
@@ -73,8 +73,8 @@ class PPOConfig:
     """Samples per gradient step; None uses the whole rollout."""
     gradients: Literal["analytic", "autograd"] = "analytic"
     """How the update differentiates the loss: ``analytic``, the closed-form chain rule through
-    the MLPs (about 3x faster for small networks), or ``autograd`` (always used with the mirror
-    loss). Both give the same gradients to rounding."""
+    the MLPs (1.8x faster on CartPole's 64x64 networks), or ``autograd`` (always used with the
+    mirror loss). Both give the same gradients to rounding."""
     max_grad_norm: float | None = 0.5
     """Clip the global gradient norm; None disables."""
     adam_eps: float = 1e-5

@@ -47,7 +47,7 @@ class PPOConfig:
     entropy_coef: float = 0.0
     """Weight of the entropy bonus."""
     normalize_advantages: bool = True
-    """Normalise advantages to zero mean and unit std (see advantage_norm)."""
+    """Normalise advantages to zero mean and unit std, or a running scale (see advantage_norm)."""
     advantage_norm: Literal["rollout", "minibatch", "running"] = "rollout"
     """Over the whole rollout once (rsl_rl's default), over each minibatch (SB3, CleanRL), or
     ``running``: centred per rollout but scaled by the mean advantage variance of all rollouts

@@ -31,14 +31,33 @@ def test_td_target_and_error_by_hand():
 
 
 def test_gae_by_hand():
-    # Two steps, gamma = 0.5, lambda = 0.5, no episode end, bootstrap V(s_2) = 4.
-    r, v = T([1.0, 1.0]), T([2.0, 3.0])
-    nv = T([3.0, 4.0])
-    no = T([False, False])
-    adv = gae(r, v, nv, no, no, 0.5, 0.5)
-    d1 = 1.0 + 0.5 * 4.0 - 3.0  # 0
-    d0 = 1.0 + 0.5 * 3.0 - 2.0  # 0.5
-    assert adv.tolist() == pytest.approx([d0 + 0.25 * d1, d1])
+    # Three steps, gamma = 0.5, lambda = 0.75 (gamma * lambda = 0.375, distinct from
+    # gamma * lambda^2 = 0.28125 and gamma^2 * lambda = 0.1875), no episode end,
+    # V = 1, 2, 3 and bootstrap V(s_3) = 6; every reward 1.
+    #   delta_2 = 1 + 0.5 * 6 - 3 = 1
+    #   delta_1 = 1 + 0.5 * 3 - 2 = 0.5
+    #   delta_0 = 1 + 0.5 * 2 - 1 = 1
+    #   A_2 = 1
+    #   A_1 = 0.5 + 0.375 * 1 = 0.875
+    #   A_0 = 1 + 0.375 * 0.875 = 1.328125
+    r, v = T([1.0, 1.0, 1.0]), T([1.0, 2.0, 3.0])
+    nv = T([2.0, 3.0, 6.0])
+    no = T([False, False, False])
+    adv = gae(r, v, nv, no, no, 0.5, 0.75)
+    assert adv.tolist() == pytest.approx([1.328125, 0.875, 1.0])
+
+
+def test_gae_by_hand_over_parallel_envs():
+    # [T = 2, N = 2], gamma = 0.5, lambda = 0.5: env 0 runs on, env 1 falls after step 0.
+    #   env 0: delta = (1 + 0.5 * 4 - 2, 1 + 0.5 * 8 - 4) = (1, 1); A = (1 + 0.25 * 1, 1)
+    #   env 1: delta_0 = 2 - 2 = 0 (a fall: V(s_1) = 4 is not used), delta_1 = 3 + 0.5 * 2 - 1
+    #          = 3; A_1 = 3 and A_0 = 0 (nothing crosses the fall; leaking would give 0.75)
+    r = T([[1.0, 2.0], [1.0, 3.0]])
+    v = T([[2.0, 2.0], [4.0, 1.0]])
+    nv = T([[4.0, 4.0], [8.0, 2.0]])
+    term = T([[False, True], [False, False]])
+    adv = gae(r, v, nv, term, torch.zeros_like(term), 0.5, 0.5)
+    torch.testing.assert_close(adv, T([[1.25, 0.0], [1.0, 3.0]]))
 
 
 def test_gae_termination_does_not_bootstrap_but_truncation_does():

@@ -56,8 +56,16 @@ def test_debug_run_writes_the_run_directory(tmp, capsys):
     capsys.readouterr()
     assert main(["eval", str(run), "--episodes", "3"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["episodes"] == 3 and result["mean_return"] > 0
-    assert {"mean_return", "std_return", "episodes"} <= set(result)
+    assert main(["eval", str(run), "--episodes", "3"]) == 0
+    assert json.loads(capsys.readouterr().out) == result  # deterministic policy, fixed seeds
+    assert result["episodes"] == 3 and result["step"] == 2048
+    # CartPole pays 1 per step, so each return is its episode's length: the mean is a whole
+    # number of steps over 3 episodes, between a pole that falls at once (the always-push-left
+    # policy lasts 9 or 10 steps) and the 500-step limit.
+    assert result["mean_return"] == result["mean_length"]
+    assert 3 * result["mean_return"] == pytest.approx(round(3 * result["mean_return"]))
+    assert 8 <= result["mean_return"] <= 500
+    assert result["std_return"] <= (500 - 8) / 2  # |G - mean| <= 492 / 2 for 3 such episodes
 
 
 def test_same_seed_same_metrics(tmp):
@@ -221,19 +229,75 @@ def test_eval_video_and_plot(tmp, capsys):
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_seed_preset_is_the_texts_algorithm():
-    cfg = PRESETS["seed"]()
-    p = cfg.ppo
-    assert (p.lr, p.gamma, p.clip_eps, p.epochs, p.entropy_coef, p.value_coef) == (
-        0.002,
-        0.99,
-        0.2,
-        4,
-        0.01,
-        0.5,
-    )
-    assert (p.layout, p.hidden_sizes, p.advantage, p.rollout) == ("shared", (128,), "mc", "episode")
-    assert p.minibatch_size is None and p.num_steps == 300
+def test_seed_preset_is_the_texts_algorithm(tmp_path, monkeypatch):
+    """What a run of the ``seed`` preset does, against the text's code: a shared Linear-128 +
+    ReLU trunk, value targets that are the episode's normalised Monte-Carlo returns (each
+    epoch's advantages are these minus V(s_t)), Adam at a constant lr 0.002, and no gradient
+    clipping."""
+    import numpy as np
+
+    cfg = dataclasses.replace(PRESETS["seed"](), out=tmp_path / "seed", log_interval=1)
+    cfg = dataclasses.replace(cfg, progress=False, tensorboard=False)
+    runner = PPORunner(cfg, cfg.out)
+
+    # ReLU: V(s) = c . max(0, W s + b) + d with the network's own weights, and every activation
+    # module a ReLU (tanh would give a different V for any input with W s + b != 0).
+    model = runner.model
+    linears = [m for m in model.modules() if isinstance(m, torch.nn.Linear)]
+    trunk = next(m for m in linears if m.in_features == 4)
+    critic = next(m for m in linears if m.out_features == 1)
+    assert trunk.out_features == 128 and critic.in_features == 128
+    s = 3.0 * torch.randn(16, 4, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        hidden = (s @ trunk.weight.T + trunk.bias).clamp(min=0.0)
+        assert (hidden == 0).any() and (hidden > 0).any()
+        by_hand = hidden @ critic.weight[0] + critic.bias[0]
+        torch.testing.assert_close(model.value({"policy": s}), by_hand)
+    activations = {
+        type(m) for m in model.modules() if type(m).__module__ == "torch.nn.modules.activation"
+    }
+    assert activations == {torch.nn.ReLU}
+
+    # One episode per update, reward 1 per step: G_t = sum_{k < L - t} 0.99^k
+    # = (1 - 0.99^(L - t)) / (1 - 0.99), no bootstrap, then (G - mean) / (sample std + 1e-7).
+    runner._rollout()
+    st = runner.storage
+    n = st.size
+    assert bool(st.terminated[n - 1, 0]) or n == 300
+    g = (1.0 - 0.99 ** np.arange(n, 0, -1)) / (1.0 - 0.99)
+    expected = (g - g.mean()) / (g.std(ddof=1) + 1e-7)
+    np.testing.assert_allclose(st.returns[:n, 0].numpy(), expected, rtol=0, atol=1e-5)
+    st.clear()
+
+    # No gradient clipping: count calls to any clip function the update could reach. The spy
+    # is first shown to see the clipping of a run that has it.
+    calls = []
+
+    def spy(params, max_norm, *args, **kwargs):
+        calls.append(max_norm)
+        return torch.zeros(())
+
+    for name, module in list(sys.modules.items()):
+        if name.startswith("physiflow"):
+            for attr in ("clip_grad_norm", "clip_grad_norm_"):
+                if hasattr(module, attr):
+                    monkeypatch.setattr(module, attr, spy)
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", spy)
+    clipped = dataclasses.replace(cfg, out=tmp_path / "clipped")
+    clipped = dataclasses.replace(clipped, ppo=dataclasses.replace(cfg.ppo, max_grad_norm=0.5))
+    PPORunner(clipped, clipped.out).train(callback=lambda r: r.iteration == 1)
+    assert calls and calls[0] == 0.5
+    calls.clear()
+
+    # Five updates (4 full-batch epochs each) at lr 0.002 throughout: a linear schedule over
+    # this run's 1,000 planned updates would already log 0.002 * (1 - 4/1000) = 0.001992.
+    runner.train(callback=lambda r: r.iteration == 5)
+    assert calls == []
+    rows = read_metrics(cfg.out / "metrics.jsonl")
+    assert [r["lr"] for r in rows] == [0.002] * 5
+    opt = runner.algo.optimizer
+    lrs = [g["lr"] for g in opt.param_groups] if hasattr(opt, "param_groups") else [opt.lr]
+    assert lrs and all(lr == 0.002 for lr in lrs)
 
 
 def test_two_ranks_with_torchrun_keep_identical_weights(tmp):

@@ -132,9 +132,9 @@ def test_pushes_hit_the_torso():
     env = G1Stand(num_envs=2, seed=0, config=cfg)
     env.reset()
     env.step(np.zeros((2, 15)))
-    force = env.xfrc[:, env.robot.torso_body, :3]
+    force = env.disturb.xfrc[:, env.robot.torso_body, :3]
     np.testing.assert_allclose(np.linalg.norm(force, axis=1), 80.0)
-    assert np.abs(env.xfrc).sum() == pytest.approx(np.abs(force).sum())
+    assert np.abs(env.disturb.xfrc).sum() == pytest.approx(np.abs(force).sum())
 
 
 def test_randomisation_gives_each_env_its_own_physics():

@@ -33,15 +33,11 @@ class BalanceConfig(StandConfig):
 
 class G1Balance(G1Stand):
     name = "g1-balance"
+    config_type = BalanceConfig
+    cfg: BalanceConfig
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        seed: int = 0,
-        config: BalanceConfig | None = None,
-        nthread: int | None = None,
-    ):
-        super().__init__(num_envs, seed, config or BalanceConfig(), nthread)
+    def _setup(self) -> None:
+        super()._setup()
         r = self.robot
         self.arm_idx = np.array([r.joint_names.index(n) for n in ARM_JOINTS])
         self.arm_default = r.default_joints[self.arm_idx]
@@ -49,12 +45,12 @@ class G1Balance(G1Stand):
             [next(v for k, v in AMPLITUDE.items() if k in n) for n in ARM_JOINTS]
         )
         self.arm_low, self.arm_high = r.joint_low[self.arm_idx], r.joint_high[self.arm_idx]
-        n, j = num_envs, len(ARM_JOINTS)
+        n, j = self.num_envs, len(ARM_JOINTS)
         self.amp = np.zeros((n, 2, j))
         self.freq = np.ones((n, 2, j))
         self.phase = np.zeros((n, 2, j))
         self.gesture = np.full(n, -1)
-        self._task_reset(np.arange(n))
+        self._reset_task(np.arange(n))  # references exist before the first reset
 
     def _task_obs_dim(self) -> int:
         return 2 * len(ARM_JOINTS)
@@ -63,7 +59,7 @@ class G1Balance(G1Stand):
         arms = joint_reflection(ARM_JOINTS)
         return Reflection.concat(arms, arms)  # the reference now and lookahead_s ahead
 
-    def _task_reset(self, idx: np.ndarray) -> None:
+    def _reset_task(self, idx: np.ndarray) -> None:
         cfg, k, j = self.cfg, len(idx), len(ARM_JOINTS)
         self.amp[idx] = self.rng.uniform(0.0, 0.5, size=(k, 2, j)) * self.arm_amp
         self.freq[idx] = self.rng.uniform(*cfg.frequency_hz, size=(k, 2, j))

@@ -27,10 +27,10 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from physiflow.envs.base import ActionSpace, EnvSpec, Obs, checked_actions
-from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM, G1Model
-from physiflow.envs.g1.sim import BatchedSim
-from physiflow.envs.options import check_positive, check_range, check_timing
+from physiflow.envs.base import Obs
+from physiflow.envs.g1.base import G1Config, G1Env
+from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM
+from physiflow.envs.options import check_positive, check_range
 from physiflow.errors import UserError
 
 COLORS = {
@@ -50,6 +50,11 @@ TEMPLATES = {
     "raise": ("raise your {hand} arm",),
 }
 
+
+_HEAD_VIEW = mujoco.MjvOption()
+# The table, balls and hand proxies only: no meshes, no floor (its texture alone costs two
+# thirds of the frame time in software rendering).
+_HEAD_VIEW.geomgroup[:] = [0, 1, 0, 0, 0, 0]
 
 HELD_OUT = frozenset({("red", "left"), ("blue", "right")})
 """The (colour, hand) pairs kept out of training data, for tests of compositional transfer:
@@ -81,9 +86,7 @@ def parse_compositions(items: tuple[str, ...] | list[str]) -> frozenset[tuple[st
 
 
 @dataclass(frozen=True)
-class ReachConfig:
-    sim_dt: float = 0.002
-    ctrl_dt: float = 0.02
+class ReachConfig(G1Config):
     episode_s: float = 4.0
     num_balls: tuple[int, int] = (2, 4)
     ball_radius: float = 0.04
@@ -105,7 +108,7 @@ class ReachConfig:
     camera_fovy_deg: float = 60.0
 
     def __post_init__(self) -> None:
-        check_timing(self.sim_dt, self.ctrl_dt, self.episode_s)
+        super().__post_init__()
         lo, hi = self.num_balls
         if not 1 <= lo <= hi <= len(COLORS):
             raise UserError(
@@ -127,20 +130,34 @@ class ReachConfig:
             raise UserError(f"task_weights must be >= 0 with a positive sum, got {tuple(w)}")
 
     @property
-    def substeps(self) -> int:
-        return int(round(self.ctrl_dt / self.sim_dt))
-
-    @property
     def hold_steps(self) -> int:
         return int(round(self.hold_s / self.ctrl_dt))
 
-    @property
-    def max_steps(self) -> int:
-        return int(round(self.episode_s / self.ctrl_dt))
 
+class G1Reach(G1Env):
+    name = "g1-reach"
+    config_type = ReachConfig
+    cfg: ReachConfig
+    action_limit = 3.0
 
-def _edit_scene(cfg: ReachConfig):
-    def edit(spec: mujoco.MjSpec) -> None:
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int = 0,
+        config: ReachConfig | None = None,
+        nthread: int | None = None,
+        templates: dict[str, tuple[str, ...]] | None = None,
+        compositions: set[tuple[str, str]] | None = None,
+    ):
+        """``templates`` replace the instruction templates (for paraphrase tests);
+        ``compositions`` restricts (color, hand) pairs of touch/point instructions."""
+        self.templates = templates or TEMPLATES
+        self.compositions = compositions
+        super().__init__(num_envs, seed, config, nthread)
+
+    # -- layout -------------------------------------------------------------------------------
+    def _edit_scene(self, spec: mujoco.MjSpec) -> None:
+        cfg = self.cfg
         world = spec.worldbody
         for name, rgba in COLORS.items():
             body = world.add_body(name=f"ball_{name}", mocap=True, pos=[0, 0, -5])
@@ -191,51 +208,18 @@ def _edit_scene(cfg: ReachConfig):
             type=mujoco.mjtEq.mjEQ_WELD, name1="pelvis", objtype=mujoco.mjtObj.mjOBJ_BODY
         )
 
-    return edit
+    def _actuated(self) -> np.ndarray:
+        return np.array([self.robot.joint_names.index(j) for j in LEFT_ARM + RIGHT_ARM])
 
-
-class G1Reach:
-    name = "g1-reach"
-
-    def __init__(
-        self,
-        num_envs: int = 1,
-        seed: int = 0,
-        config: ReachConfig | None = None,
-        nthread: int | None = None,
-        templates: dict[str, tuple[str, ...]] | None = None,
-        compositions: set[tuple[str, str]] | None = None,
-    ):
-        """``templates`` replace the instruction templates (for paraphrase tests);
-        ``compositions`` restricts (color, hand) pairs of touch/point instructions."""
-        self.cfg = cfg = config or ReachConfig()
-        self.num_envs = n = num_envs
-        self.robot = r = G1Model.build(cfg.sim_dt, edit=_edit_scene(cfg))
-        m = r.model
-        self.sim = BatchedSim(m, n, cfg.substeps, nthread=nthread)
-        self.rng = np.random.default_rng(seed)
-        self.templates = templates or TEMPLATES
-        self.compositions = compositions
+    def _setup(self) -> None:
+        m, n = self.robot.model, self.num_envs
         self.arm_idx = {
-            "left": np.array([r.joint_names.index(j) for j in LEFT_ARM]),
-            "right": np.array([r.joint_names.index(j) for j in RIGHT_ARM]),
+            "left": self.act_idx[: len(LEFT_ARM)],
+            "right": self.act_idx[len(LEFT_ARM) :],
         }
-        self.act_idx = np.concatenate([self.arm_idx["left"], self.arm_idx["right"]])
-        self.palm_adr = {h: r.sensor_adr[f"{h}_palm_pos"] for h in HANDS}
+        self.palm_adr = {h: self.robot.sensor_adr[f"{h}_palm_pos"] for h in HANDS}
         self.ball_mocap = np.array([m.body_mocapid[m.body(f"ball_{c}").id] for c in COLORS])
         self.shoulder = {"left": np.array([0.0, 0.1, 1.077]), "right": np.array([0.0, -0.1, 1.077])}
-        self.spec = EnvSpec(
-            name=self.name,
-            obs_shapes={"policy": (14 + 14 + 6,), "privileged": (len(COLORS) * 4 + 3,)},
-            action_space=ActionSpace(
-                "continuous", shape=(14,), low=(-np.inf,) * 14, high=(np.inf,) * 14
-            ),
-            max_episode_steps=cfg.max_steps,
-            control_dt=cfg.ctrl_dt,
-            has_success=True,
-            extras={"image_shape": (cfg.image_size, cfg.image_size, 3)},
-        )
-        self.elapsed = np.zeros(n, dtype=np.int64)
         self.reached = np.full(n, -1, dtype=np.int64)
         """The step at which each env's success test first held (-1: not yet)."""
         self.ball_pos = np.zeros((n, len(COLORS), 3))
@@ -244,19 +228,16 @@ class G1Reach:
         self.color = np.array(["red"] * n, dtype=object)
         self.hand = np.array(["left"] * n, dtype=object)
         self.instructions = [""] * n
-        self._renderer = None
+
+    def _obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"policy": (14 + 14 + 6,), "privileged": (len(COLORS) * 4 + 3,)}
+
+    def _spec_extras(self) -> dict[str, Any]:
+        return {"image_shape": (self.cfg.image_size, self.cfg.image_size, 3)}
 
     # -- episodes -----------------------------------------------------------------------------
-    def reset(self, seed: int | None = None) -> Obs:
-        if seed is not None:
-            self.rng = np.random.default_rng(seed)
-        self._reset(np.arange(self.num_envs))
-        return self._obs()
-
-    def _reset(self, idx: np.ndarray) -> None:
-        r, cfg = self.robot, self.cfg
-        self.sim.set_state(idx, r.default_qpos, np.zeros(r.model.nv))
-        self.elapsed[idx] = 0
+    def _reset_task(self, idx: np.ndarray) -> None:
+        cfg = self.cfg
         self.reached[idx] = -1
         colors = list(COLORS)
         lo, hi = np.array(cfg.workspace_low), np.array(cfg.workspace_high)
@@ -299,41 +280,20 @@ class G1Reach:
         )
         return w / w.sum()
 
-    # -- step ---------------------------------------------------------------------------------
-    def step(self, action: np.ndarray) -> tuple[Obs, np.ndarray, np.ndarray, np.ndarray, dict]:
-        r = self.robot
-        action = checked_actions(action, self.num_envs, len(self.act_idx), self.elapsed)
-        action = np.clip(action, -3.0, 3.0)
-        targets = np.tile(r.default_joints, (self.num_envs, 1))
-        targets[:, self.act_idx] += action
-        targets = np.clip(targets, r.joint_low, r.joint_high)
-        self.sim.step(targets)
-        self.elapsed += 1
+    def _outcome(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         at_goal = self.success()
         first = at_goal & (self.reached < 0)
         self.reached[first] = self.elapsed[first]
         # Done once the hold time has passed since the goal was first reached (not a failure;
         # ``success`` says which); out of time otherwise.
         terminated = (self.reached >= 0) & (self.elapsed - self.reached >= self.cfg.hold_steps)
-        success = terminated & at_goal
-        truncated = (self.elapsed >= self.cfg.max_steps) & ~terminated
         dist = self._target_distance()
-        reward = (-dist + 1.0 * at_goal).astype(np.float32)
         info: dict[str, Any] = {
-            "success": success.copy(),
+            "success": terminated & at_goal,
             "metrics": {"target_distance_m": dist},
             "instructions": list(self.instructions),
         }
-        obs = self._obs()
-        done = terminated | truncated
-        if done.any():
-            info["final_obs"] = {g: x.copy() for g, x in obs.items()}
-            idx = np.flatnonzero(done)
-            self._reset(idx)
-            fresh = self._obs()
-            for g in obs:
-                obs[g][idx] = fresh[g][idx]
-        return obs, reward, terminated, truncated, info
+        return -dist + 1.0 * at_goal, terminated, info
 
     # -- geometry -----------------------------------------------------------------------------
     def palms(self) -> dict[str, np.ndarray]:
@@ -397,28 +357,20 @@ class G1Reach:
         return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}
 
     # -- camera -------------------------------------------------------------------------------
+    def _place_objects(self, data: mujoco.MjData, index: int) -> None:
+        data.mocap_pos[self.ball_mocap] = self.ball_pos[index]
+
     def camera_images(self, idx: np.ndarray | None = None) -> np.ndarray:
         """Head-camera RGB images [len(idx), S, S, 3] uint8 (MUJOCO_GL=egl without a display)."""
         m, s = self.robot.model, self.cfg.image_size
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(m, s, s)
-            self._render_data = mujoco.MjData(m)
-            self._vopt = mujoco.MjvOption()
-            # The table, balls and hand proxies only: no meshes, no floor (its texture alone
-            # costs two thirds of the frame time in software rendering).
-            self._vopt.geomgroup[:] = [0, 1, 0, 0, 0, 0]
+        view = self._view(s, s, "head")
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         out = np.zeros((len(idx), s, s, 3), dtype=np.uint8)
-        d = self._render_data
         for j, i in enumerate(idx):
-            d.qpos[:] = self.sim.qpos[i]
-            d.mocap_pos[self.ball_mocap] = self.ball_pos[i]
+            d = self._pose(view, i)
             mujoco.mj_kinematics(m, d)
             mujoco.mj_camlight(m, d)
-            self._renderer.update_scene(d, camera="head", scene_option=self._vopt)
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            out[j] = self._renderer.render()
+            out[j] = self._draw(view, "head", _HEAD_VIEW)
         return out
 
     def render(self, index: int = 0) -> np.ndarray:
@@ -427,31 +379,12 @@ class G1Reach:
     def render_scene(self, index: int = 0, size: int = 240) -> np.ndarray:
         """A view from in front of the robot, full meshes, for videos (slow in software:
         a few tens of frames/s)."""
-        m = self.robot.model
-        if getattr(self, "_scene_renderer", None) is None or self._scene_size != size:
-            self._scene_renderer = mujoco.Renderer(m, size, size)
-            self._scene_size = size
-            self._scene_cam = mujoco.MjvCamera()
-            self._scene_cam.lookat[:] = (0.15, 0.0, 0.95)
-            self._scene_cam.distance, self._scene_cam.azimuth = 1.7, 150.0
-            self._scene_cam.elevation = -20.0
-            self._scene_data = mujoco.MjData(m)
-        d = self._scene_data
-        d.qpos[:] = self.sim.qpos[index]
-        d.mocap_pos[self.ball_mocap] = self.ball_pos[index]
-        mujoco.mj_forward(m, d)
-        self._scene_renderer.update_scene(d, camera=self._scene_cam)
-        self._scene_renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        return self._scene_renderer.render()
-
-    def close(self) -> None:
-        self.sim.close()
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if getattr(self, "_scene_renderer", None) is not None:
-            self._scene_renderer.close()
-            self._scene_renderer = None
+        view = self._view(size, size)
+        camera = mujoco.MjvCamera()
+        camera.lookat[:] = (0.15, 0.0, 0.95)
+        camera.distance, camera.azimuth, camera.elevation = 1.7, 150.0, -20.0
+        mujoco.mj_forward(self.robot.model, self._pose(view, index))
+        return self._draw(view, camera, reflections=True)
 
 
 class ReachExpert:

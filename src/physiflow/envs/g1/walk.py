@@ -60,17 +60,13 @@ class WalkConfig(StandConfig):
 
 class G1Walk(G1Stand):
     name = "g1-walk"
+    config_type = WalkConfig
+    cfg: WalkConfig
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        seed: int = 0,
-        config: WalkConfig | None = None,
-        nthread: int | None = None,
-    ):
-        self.command = np.zeros((num_envs, 3))
-        super().__init__(num_envs, seed, config or WalkConfig(), nthread)
+    def _setup(self) -> None:
+        super()._setup()
         r = self.robot
+        self.command = np.zeros((self.num_envs, 3))
         self.foot_adr = [r.sensor_adr["left_foot_pos"], r.sensor_adr["right_foot_pos"]]
         self.foot_rest_z = self._foot_rest_height()
 
@@ -98,7 +94,7 @@ class G1Walk(G1Stand):
         cmd[self.rng.random(k) < cfg.zero_command_prob] = 0.0
         self.command[idx] = cmd
 
-    def _task_reset(self, idx: np.ndarray) -> None:
+    def _reset_task(self, idx: np.ndarray) -> None:
         self._draw_commands(idx)
 
     def _phase(self) -> np.ndarray:

@@ -28,11 +28,13 @@ from pathlib import Path
 import numpy as np
 
 from physiflow.envs import make
+from physiflow.il.policy import bc_actor, load_bc, student_actor
 from physiflow.il.record import record
-from physiflow.il.train_bc import BCConfig, bc_actor, load_bc, train_bc
+from physiflow.il.train_bc import BCConfig, train_bc
 from physiflow.rl.config import preset
-from physiflow.rl.evaluate import evaluate, evaluate_policy, load_policy, policy_actor, zero_action
+from physiflow.rl.evaluate import evaluate, evaluate_policy, policy_actor, zero_action
 from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+from physiflow.utils.loaders import load_policy
 from physiflow.utils.logging import read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +63,7 @@ def brief(result: dict) -> dict:
 def expert_eval() -> dict:
     results = json.loads(RESULT.read_text()) if RESULT.exists() else {}
     if "expert" not in results:
-        model, _ = load_policy(EXPERT)
+        model = load_policy(EXPERT).model
         save("expert", brief(evaluate_policy(model, ENV, EVAL_EPISODES, seed=EVAL_SEED)))
     return json.loads(RESULT.read_text())["expert"]
 
@@ -73,7 +75,7 @@ def bc_policy(run: Path):
 def demos(work: Path) -> None:
     data = work / "g1-stand-demos"
     if not (data / "meta" / "info.json").exists():
-        model, _ = load_policy(EXPERT)
+        model = load_policy(EXPERT).model
         print(json.dumps(record(policy_actor(model), ENV, max(DEMOS), data, seed=0)))
     expert = expert_eval()
     env = make(ENV, num_envs=1)
@@ -95,7 +97,7 @@ def demos(work: Path) -> None:
                 )
             )
         summary = json.loads((run / "summary.json").read_text())
-        result = brief(evaluate(bc_actor(bc_policy(run), 1), ENV, EVAL_EPISODES, EVAL_SEED))
+        result = brief(evaluate(bc_actor(bc_policy(run)), ENV, EVAL_EPISODES, EVAL_SEED))
         result.update(demos=n, frames=summary["frames"], train_s=summary["wall_s"])
         result["fraction_of_expert_return"] = round(
             result["mean_return"] / expert["mean_return"], 4
@@ -226,7 +228,7 @@ def plot_init(work: Path, seeds: tuple[int, ...], path: Path) -> None:
 
 
 def distill(work: Path, teacher_steps: int, iterations: int) -> None:
-    from physiflow.il.distill import DistillConfig, student_actor
+    from physiflow.il.distill import DistillConfig
     from physiflow.il.distill import distill as run_distill
     from physiflow.rl.runner import PPORunner
 
@@ -244,7 +246,7 @@ def distill(work: Path, teacher_steps: int, iterations: int) -> None:
     )
     if not (teacher / "summary.json").exists():
         PPORunner(cfg, teacher, resume=(teacher / "checkpoints").is_dir()).train()
-    model, _ = load_policy(teacher)
+    model = load_policy(teacher).model
     teacher_result = brief(evaluate_policy(model, ENV, EVAL_EPISODES, seed=EVAL_SEED))
     print(json.dumps({"teacher": teacher_result}))
     student = work / "student"

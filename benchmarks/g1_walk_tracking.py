@@ -17,7 +17,8 @@ import torch
 
 from physiflow.envs import make
 from physiflow.envs.g1.math import rotate_inverse
-from physiflow.rl.evaluate import load_policy, policy_actor
+from physiflow.rl.evaluate import policy_actor
+from physiflow.utils.loaders import load_policy
 
 
 def main() -> None:
@@ -28,7 +29,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=10_000)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model, c = load_policy(args.path)
+    loaded = load_policy(args.path, expect=("ppo",))
+    model, c = loaded.model, loaded.checkpoint
     act = policy_actor(model)
     env = make("g1-walk", num_envs=args.num_envs, seed=args.seed)
     obs = env.reset()

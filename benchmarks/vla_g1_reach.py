@@ -61,13 +61,16 @@ def record_demos(episodes: int) -> None:
 
 
 def train(head: str, minutes: float, steps: int) -> None:
+    from physiflow.vla.model import VLAConfig
     from physiflow.vla.train import VLATrainConfig, train_vla
 
     run = WORK / head
     if (run / "config.json").exists():
         cfg = VLATrainConfig(resume=run, steps=steps, minutes=minutes)
     else:
-        cfg = VLATrainConfig(dataset=DATA, out=run, head=head, steps=steps, minutes=minutes)
+        cfg = VLATrainConfig(
+            dataset=DATA, out=run, steps=steps, minutes=minutes, model=VLAConfig(head=head)
+        )
     print(json.dumps(train_vla(cfg)))
 
 

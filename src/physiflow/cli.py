@@ -7,7 +7,6 @@ Each subcommand is a typed dataclass; tyro turns its fields and docstrings into 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -67,7 +66,8 @@ class EvalArgs:
     compositions: tuple[str, ...] = ()
     """g1-reach: the (colour, hand) pairs of touch/point instructions, as COLOR:HAND pairs
     or a named split: ``train`` or ``held-out`` (red:left, blue:right); default every pair."""
-    max_parallel: int = 32
+    max_parallel: int | None = None
+    """Episodes run side by side; default: the policy kind's (32 for the VLA, else 128)."""
 
 
 @dataclass(frozen=True)
@@ -113,32 +113,6 @@ class ExportArgs:
 
 
 @dataclass(frozen=True)
-class BenchEnvArgs:
-    """Env control steps per second, beside the bare physics rate of the same model."""
-
-    env: str = "g1-stand"
-    num_envs: int = 64
-    seconds: float = 3.0
-
-
-@dataclass(frozen=True)
-class BenchRenderArgs:
-    """Head-camera frames per second (offscreen; MUJOCO_GL=egl on a machine without display)."""
-
-    env: str = "g1-reach"
-    frames: int = 200
-
-
-@dataclass(frozen=True)
-class BenchVLAArgs:
-    """Latency of one action chunk (50 steps) at the default VLA size, batch 1."""
-
-    head: Literal["flow", "tokens"] = "flow"
-    repeats: int = 30
-    threads: int | None = None
-
-
-@dataclass(frozen=True)
 class DemoArgs:
     """The main job: train PPO on CartPole-v1, evaluate it, write a learning-curve PNG."""
 
@@ -147,32 +121,35 @@ class DemoArgs:
     episodes: int = 20
 
 
+@dataclass(frozen=True)
+class _PPOStart:
+    """The flags that choose the defaults every other flag of ``train ppo`` overrides."""
+
+    preset: str = "auto"
+    env: str | None = None
+    resume: Path | None = None
+
+
 def _train_ppo(argv: list[str]) -> int:
     from physiflow.rl.config import TrainConfig, from_dict, preset
     from physiflow.rl.runner import PPORunner
+    from physiflow.utils.run import saved_config
 
-    # --preset and --resume choose the defaults that the other flags then override.
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default="auto")
-    pre.add_argument("--env", default=None)
-    pre.add_argument("--resume", type=Path, default=None)
-    known, _ = pre.parse_known_args(argv)
-    if known.resume is not None:
-        run = known.resume
-        if not (run / "config.json").is_file():
-            raise UserError(
-                f"--resume {run} is not a run directory (expected {run}/config.json and "
-                f"{run}/checkpoints/ written by `physiflow train`)"
-            )
+    # --preset (or the saved config of --resume) gives the defaults the other flags override.
+    start, _ = tyro.cli(
+        _PPOStart, args=argv, return_unknown_args=True, add_help=False, console_outputs=False
+    )
+    if start.resume is not None:
+        run = start.resume
         try:
-            base = from_dict(json.loads((run / "config.json").read_text()))
-        except (json.JSONDecodeError, TypeError, KeyError) as e:
+            base = from_dict(saved_config(run))
+        except (TypeError, KeyError, ValueError) as e:
             raise UserError(
                 f"--resume {run}: config.json is not a physiflow config ({e})"
             ) from None
         base = dataclasses.replace(base, resume=run, out=run)
     else:
-        base = preset(known.preset, known.env)
+        base = preset(start.preset, start.env)
     cfg = tyro.cli(
         TrainConfig,
         args=argv,
@@ -180,18 +157,11 @@ def _train_ppo(argv: list[str]) -> int:
         prog="physiflow train ppo",
         config=(tyro.conf.OmitArgPrefixes,),
     )
-    if cfg.out is None:
-        raise UserError("--out is required: the run directory to write")
     resume = cfg.resume is not None
     if resume and cfg.out != cfg.resume:
         raise UserError(
             f"--out {cfg.out} differs from --resume {cfg.resume}; a resumed run "
             "continues in its own directory"
-        )
-    if not resume and (cfg.out / "config.json").exists():
-        raise UserError(
-            f"{cfg.out} already holds a run; pass --resume {cfg.out} to continue it "
-            "or choose another --out"
         )
     summary = PPORunner(cfg, cfg.out, resume=resume).train()
     print(json.dumps(summary))
@@ -199,26 +169,27 @@ def _train_ppo(argv: list[str]) -> int:
 
 
 def _record(argv: list[str]) -> int:
-    from physiflow.il.record import record
-    from physiflow.rl.evaluate import load_policy, policy_actor
+    from physiflow.il.record import record, scripted_expert
+    from physiflow.utils.loaders import check_env_name, load_policy
 
     args = tyro.cli(RecordArgs, args=argv, prog="physiflow record")
     if args.out is None:
         raise UserError("--out is required: the dataset directory to write")
+    if args.out.exists() and not args.out.is_dir():
+        raise UserError(f"--out {args.out} is a file; expected a directory for the dataset")
     if (args.policy is None) == (args.scripted is None):
         raise UserError("record needs exactly one expert: --policy DIR or --scripted NAME")
     if args.episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {args.episodes}")
+    env_kwargs = _reach_kwargs(args.env, args.compositions)
     if args.scripted is not None:
-        from physiflow.il.record import scripted_expert
-
-        factory = scripted_expert(args.scripted)
-        if factory is None:
+        expert = scripted_expert(args.scripted)
+        if expert is None:
             raise UserError(f"no scripted expert named {args.scripted!r}; expected g1-reach")
-        expert, bind = factory, True
     else:
-        model, _ = load_policy(args.policy)
-        expert, bind = policy_actor(model), False
+        policy = load_policy(args.policy)
+        check_env_name(policy, args.env, env_kwargs)
+        expert = policy.actor
     try:
         result = record(
             expert,
@@ -228,8 +199,8 @@ def _record(argv: list[str]) -> int:
             seed=args.seed,
             num_envs=args.num_envs,
             task=args.task,
-            bind_to_env=bind,
-            env_kwargs=_reach_kwargs(args.env, args.compositions),
+            bind_to_env=True,
+            env_kwargs=env_kwargs,
         )
     except KeyboardInterrupt:
         print(json.dumps({"dataset": str(args.out), "interrupted": True}))
@@ -238,14 +209,25 @@ def _record(argv: list[str]) -> int:
     return 0
 
 
-def _reach_kwargs(env: str, compositions: tuple[str, ...]) -> dict | None:
-    if not compositions:
-        return None
+def _reach_kwargs(
+    env: str, compositions: tuple[str, ...], instructions: Path | None = None
+) -> dict:
+    """g1-reach's own evaluation options, with an error when given for another env."""
+    if not compositions and instructions is None:
+        return {}
     if env != "g1-reach":
-        raise UserError(f"--compositions applies to g1-reach only, not {env}")
-    from physiflow.envs.g1.reach import parse_compositions
+        flag = "--compositions" if compositions else "--instructions"
+        raise UserError(f"{flag} applies to g1-reach only, not {env}")
+    kwargs = {}
+    if compositions:
+        from physiflow.envs.g1.reach import parse_compositions
 
-    return {"compositions": parse_compositions(compositions)}
+        kwargs["compositions"] = parse_compositions(compositions)
+    if instructions is not None:
+        from physiflow.vla.policy import read_templates
+
+        kwargs["templates"] = read_templates(instructions)
+    return kwargs
 
 
 def _train_bc(argv: list[str]) -> int:
@@ -267,19 +249,21 @@ def _train_distill(argv: list[str]) -> int:
 def _train_vla(argv: list[str]) -> int:
     from physiflow.vla.train import VLATrainConfig, train_vla
 
-    cfg = tyro.cli(VLATrainConfig, args=argv, prog="physiflow train vla")
+    cfg = tyro.cli(
+        VLATrainConfig, args=argv, prog="physiflow train vla", config=(tyro.conf.OmitArgPrefixes,)
+    )
     print(json.dumps(train_vla(cfg)))
     return 0
 
 
 def _eval(argv: list[str]) -> int:
-    from physiflow.rl.evaluate import evaluate_policy, load_policy, record_video
+    from physiflow.rl.evaluate import evaluate, record_video, zero_action
+    from physiflow.utils.loaders import ActOptions, load_policy
 
     args = tyro.cli(EvalArgs, args=argv, prog="physiflow eval")
     options = {"options": args.env_option} if args.env_option else {}
     if args.baseline is not None:
         from physiflow.envs import make
-        from physiflow.rl.evaluate import evaluate, zero_action
 
         if args.env is None or args.path is not None:
             raise UserError("--baseline needs --env NAME and no policy directory")
@@ -294,62 +278,30 @@ def _eval(argv: list[str]) -> int:
         return 0
     if args.path is None:
         raise UserError("eval needs a run or checkpoint directory (or --baseline pd --env NAME)")
-    from physiflow.rl.evaluate import evaluate, resolve_checkpoint
-    from physiflow.utils.checkpoint import load_checkpoint
+    policy = load_policy(args.path, device=args.device)
+    env = args.env or policy.env
+    if env is None:
+        raise UserError(f"{args.path}: the checkpoint names no env; pass --env NAME")
+    kwargs = {**_reach_kwargs(env, args.compositions, args.instructions), **options}
+    act = ActOptions(deterministic=not args.stochastic, replan=args.replan)
 
-    probe = load_checkpoint(resolve_checkpoint(args.path))
-    env = args.env or probe.meta.get("env") or probe.config.get("env")
-    if probe.meta.get("kind") == "vla":
-        from physiflow.vla.policy import load_vla, read_templates, vla_actor
+    def actor(e):  # per batch of envs: history and chunk queues start empty
+        return policy.actor(e, act)
 
-        model, language = load_vla(probe)
-        kwargs = {**(_reach_kwargs(env, args.compositions) or {}), **options}
-        if args.instructions is not None:
-            kwargs["templates"] = read_templates(args.instructions)
-        result = evaluate(
-            vla_actor(model, language, probe.meta, args.replan),
-            env,
-            args.episodes,
-            seed=args.seed,
-            max_parallel=args.max_parallel,
-            bind_to_env=True,
-            env_kwargs=kwargs,
-        )
-        result.update(checkpoint=str(probe.path), step=probe.meta.get("step"))
-        print(json.dumps(result))
-        return 0
-    if probe.meta.get("kind") in ("bc", "student"):
-        from physiflow.il.distill import student_actor
-        from physiflow.il.train_bc import bc_actor, load_bc
-
-        c = probe
-        bc = load_bc(c)
-
-        def fresh_actor(_env):  # per batch of envs: history and chunk queues start empty
-            if c.meta["kind"] == "student":
-                return student_actor(bc, c.meta["history"])
-            return bc_actor(bc, 1)
-
-        result = evaluate(
-            fresh_actor, env, args.episodes, seed=args.seed, bind_to_env=True, env_kwargs=options
-        )
-        result.update(checkpoint=str(c.path), step=c.meta.get("step"))
-        print(json.dumps(result))
-        return 0
-    model, c = load_policy(args.path, device=args.device)
-    result = evaluate_policy(
-        model,
+    result = evaluate(
+        actor,
         env,
         args.episodes,
         seed=args.seed,
-        deterministic=not args.stochastic,
-        env_kwargs=options,
+        max_parallel=args.max_parallel or policy.eval_batch,
+        check=lambda spec: policy.check_env(spec, env),
+        bind_to_env=True,
+        env_kwargs=kwargs,
     )
-    result["checkpoint"] = str(c.path)
-    result["step"] = c.meta.get("step")
+    result.update(checkpoint=str(policy.checkpoint.path), step=policy.checkpoint.meta.get("step"))
     if args.video is not None:
         result["video"] = str(args.video)
-        result["video_frames"] = record_video(model, env, args.video, args.seed, options)
+        result["video_frames"] = record_video(actor, env, args.video, args.seed, kwargs)
     print(json.dumps(result))
     return 0
 
@@ -365,8 +317,9 @@ def _plot(argv: list[str]) -> int:
 
 def _demo(argv: list[str]) -> int:
     from physiflow.rl.config import preset
-    from physiflow.rl.evaluate import evaluate_policy, load_policy
+    from physiflow.rl.evaluate import evaluate_policy
     from physiflow.rl.runner import PPORunner
+    from physiflow.utils.loaders import load_policy
     from physiflow.utils.plot import plot_runs
 
     args = tyro.cli(DemoArgs, args=argv, prog="physiflow demo")
@@ -376,8 +329,7 @@ def _demo(argv: list[str]) -> int:
         out = args.out.with_name(f"{args.out.name}-{n}")
     cfg = dataclasses.replace(preset("default"), out=out, seed=args.seed)
     summary = PPORunner(cfg, out).train()
-    model, _ = load_policy(out)
-    result = evaluate_policy(model, cfg.env, args.episodes)
+    result = evaluate_policy(load_policy(out).model, cfg.env, args.episodes)
     plot_runs([out], out / "learning_curve.png")
     result.update(
         train_wall_s=summary["wall_s"],
@@ -394,77 +346,32 @@ def _export(argv: list[str]) -> int:
     if not argv or argv[0] not in formats:
         got = argv[0] if argv else "nothing"
         raise UserError(f"`physiflow export` needs a format, one of {sorted(formats)}; got {got}")
-    from physiflow.rl.evaluate import load_policy
-    from physiflow.rl.export import export_onnx
+    from physiflow.utils.loaders import export, load_policy
 
     args = tyro.cli(ExportArgs, args=argv[1:], prog="physiflow export onnx")
-    model, c = load_policy(args.path)
-    export_onnx(model, args.output)
-    print(json.dumps({"onnx": str(args.output), "checkpoint": str(c.path)}))
+    policy = load_policy(args.path)
+    export(policy, args.output)
+    print(json.dumps({"onnx": str(args.output), "checkpoint": str(policy.checkpoint.path)}))
     return 0
+
+
+BENCHES = {
+    "env": "physiflow.envs.bench",
+    "vla": "physiflow.vla.bench",
+    "render": "physiflow.envs.bench_render",
+}
 
 
 def _bench(argv: list[str]) -> int:
-    benches = {"env": _bench_env, "vla": _bench_vla, "render": _bench_render}
-    if not argv or argv[0] not in benches:
+    """``physiflow bench NAME``: each benchmark's module holds its ``Args`` and ``run``."""
+    import importlib
+
+    if not argv or argv[0] not in BENCHES:
         got = argv[0] if argv else "nothing"
-        raise UserError(f"`physiflow bench` needs one of {sorted(benches)}; got {got}")
-    return benches[argv[0]](argv[1:])
-
-
-def _bench_render(argv: list[str]) -> int:
-    import time
-
-    import numpy as np
-
-    from physiflow.envs import make
-
-    args = tyro.cli(BenchRenderArgs, args=argv, prog="physiflow bench render")
-    env = make(args.env, num_envs=1)
-    if not hasattr(env, "camera_images"):
-        raise UserError(f"env {args.env} has no camera; expected g1-reach")
-    env.reset()
-    env.camera_images()
-    start = time.perf_counter()
-    for _ in range(args.frames):
-        env.step(np.zeros((1, *env.spec.action_space.shape)))
-        env.camera_images()
-    total = time.perf_counter() - start
-    start = time.perf_counter()
-    for _ in range(args.frames):
-        env.camera_images()
-    render_only = time.perf_counter() - start
-    env.close()
-    shape = env.spec.extras["image_shape"]
-    print(
-        json.dumps(
-            {
-                "env": args.env,
-                "image": list(shape),
-                "frames": args.frames,
-                "frames_per_s": round(args.frames / render_only, 1),
-                "steps_with_frames_per_s": round(args.frames / total, 1),
-            }
-        )
-    )
-    return 0
-
-
-def _bench_vla(argv: list[str]) -> int:
-    from physiflow.vla.bench import bench_vla
-
-    args = tyro.cli(BenchVLAArgs, args=argv, prog="physiflow bench vla")
-    print(json.dumps(bench_vla(args.head, args.repeats, args.threads)))
-    return 0
-
-
-def _bench_env(argv: list[str]) -> int:
-    from physiflow.envs.bench import bench_env
-
-    args = tyro.cli(BenchEnvArgs, args=argv, prog="physiflow bench env")
-    if args.num_envs < 1 or args.seconds <= 0:
-        raise UserError("--num-envs must be >= 1 and --seconds > 0")
-    print(json.dumps(bench_env(args.env, args.num_envs, args.seconds)))
+        raise UserError(f"`physiflow bench` needs one of {sorted(BENCHES)}; got {got}")
+    module = importlib.import_module(BENCHES[argv[0]])
+    args = tyro.cli(module.Args, args=argv[1:], prog=f"physiflow bench {argv[0]}")
+    print(json.dumps(module.run(args)))
     return 0
 
 

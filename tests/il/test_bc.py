@@ -158,7 +158,7 @@ def test_distill_a_privileged_teacher_into_a_student(tmp_path, capsys):
 def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_demos):
     import dataclasses
 
-    from physiflow.il.train_bc import load_bc
+    from physiflow.il.policy import load_bc
     from physiflow.rl.config import preset
     from physiflow.rl.runner import PPORunner
     from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint

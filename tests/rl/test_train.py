@@ -338,12 +338,12 @@ def test_onnx_export_matches_torch(tmp, env, capsys):
     import numpy as np
     import onnxruntime as ort
 
-    from physiflow.rl.evaluate import load_policy
+    from physiflow.utils.loaders import load_policy
 
     assert _train(tmp / "run", "--env", env, "--normalize-obs", "--total-steps", "512") == 0
     onnx_path = tmp / "policy.onnx"
     assert main(["export", "onnx", str(tmp / "run"), "-o", str(onnx_path)]) == 0
-    model, _ = load_policy(tmp / "run")
+    model = load_policy(tmp / "run").model
     obs = (
         np.random.default_rng(0).normal(size=(7, model.spec.in_dim(("policy",)))).astype(np.float32)
     )
@@ -365,6 +365,8 @@ def test_a_run_directory_takes_one_writer_at_a_time(tmp_path):
     cfg = dataclasses.replace(preset("debug", "CartPole-v1"), out=tmp_path, total_steps=64)
     first = PPORunner(cfg, tmp_path)
     with pytest.raises(UserError, match="being written by another process"):
+        PPORunner(cfg, tmp_path, resume=True)
+    with pytest.raises(UserError, match="already holds a run; pass --resume"):
         PPORunner(cfg, tmp_path)
     first.train()  # releases the directory when done
     PPORunner(cfg, tmp_path, resume=True).close()

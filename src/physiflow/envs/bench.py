@@ -3,10 +3,29 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from physiflow.envs.registry import make
+from physiflow.errors import UserError
+
+
+@dataclass(frozen=True)
+class Args:
+    """Env control steps per second, beside the bare physics rate of the same model."""
+
+    env: str = "g1-stand"
+    num_envs: int = 64
+    seconds: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1 or not self.seconds > 0:
+            raise UserError("--num-envs must be >= 1 and --seconds > 0")
+
+
+def run(args: Args) -> dict:
+    return bench_env(args.env, args.num_envs, args.seconds)
 
 
 def _zero_action(env) -> np.ndarray:

@@ -154,6 +154,8 @@ class DatasetWriter:
         self, root: Path, fps: float, features: dict[str, Feature], robot_type: str | None = None
     ):
         self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise UserError(f"--out {self.root} is a file; expected a directory for the dataset")
         if (self.root / "meta" / "info.json").exists():
             raise UserError(f"{self.root} already holds a dataset; choose another --out")
         for name in ("observation.state", "action"):

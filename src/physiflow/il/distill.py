@@ -11,7 +11,6 @@ is refit with the text's L2 loss.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,14 +18,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physiflow import __version__
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
-from physiflow.il.train_bc import finish_run
-from physiflow.rl.evaluate import load_policy
-from physiflow.rl.optim import Adam
-from physiflow.utils.logging import MetricsLogger
+from physiflow.utils.loaders import load_policy
+from physiflow.utils.optim import adamw, optimizer_state
+from physiflow.utils.run import Run, config_dict
 from physiflow.utils.seeding import seed_everything
 
 
@@ -50,6 +47,8 @@ class DistillConfig:
     epochs_per_iteration: int = 3
     batch_size: int = 512
     lr: float = 1e-3
+    weight_decay: float = 0.0
+    """AdamW's decoupled weight decay on weight matrices (biases and norms never decay)."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     max_buffer: int = 500_000
     progress: bool = True
@@ -72,24 +71,30 @@ class History:
 
 
 def distill(cfg: DistillConfig) -> dict:
-    if cfg.teacher is None or cfg.out is None:
+    if cfg.teacher is None:
         raise UserError("train distill needs --teacher DIR and --out DIR")
-    if (cfg.out / "config.json").exists():
-        raise UserError(f"{cfg.out} already holds a run; choose another --out")
     torch.set_num_threads(1)
     gen = seed_everything(cfg.seed)
-    teacher, tc = load_policy(cfg.teacher)
-    env_name = cfg.env or tc.meta["env"]
+    loaded = load_policy(cfg.teacher, expect=("ppo",))
+    teacher, tc = loaded.model, loaded.checkpoint
+    env_name = cfg.env or loaded.env
     env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed)
+    loaded.check_env(env.spec, env_name)
+    run = Run(cfg.out, config_dict(cfg), tensorboard=False, keep=1, device="cpu")
+    try:
+        return _dagger(cfg, run, env, env_name, teacher, tc, gen)
+    finally:
+        run.close()
+        env.close()
+
+
+def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) -> dict:
     obs_dim = env.spec.obs_shapes["policy"][0]
     action_dim = env.spec.action_space.dim
     spec = BCSpec(obs_dim * cfg.history, action_dim, hidden_sizes=cfg.hidden_sizes)
     student = BCPolicy(spec)
-    opt = Adam(student.parameters(), lr=cfg.lr)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    config = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    (cfg.out / "config.json").write_text(json.dumps(config, indent=2))
-    logger = MetricsLogger(cfg.out, tensorboard=False)
+    opt = adamw([student], cfg.lr, cfg.weight_decay)
+    run.begin()
 
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
@@ -133,7 +138,7 @@ def distill(cfg: DistillConfig) -> dict:
                 total += float(loss.detach())
                 batches += 1
                 step += 1
-        logger.log(
+        run.log(
             {
                 "step": step,
                 "iteration": it + 1,
@@ -144,16 +149,12 @@ def distill(cfg: DistillConfig) -> dict:
                 "falls_per_episode": falls / max(episodes, 1) if episodes else None,
             }
         )
-    logger.close()
-    env.close()
     meta = {
         "kind": "student",
-        "step": step,
         "env": env_name,
         "bc_spec": dataclasses.asdict(spec),
         "history": cfg.history,
         "teacher": str(tc.path),
-        "physiflow_version": __version__,
     }
     summary = {
         "final_step": step,
@@ -161,20 +162,5 @@ def distill(cfg: DistillConfig) -> dict:
         "buffer": len(X),
         "wall_s": round(time.perf_counter() - start, 3),
     }
-    return finish_run(cfg.out, step, config, student, opt, meta, summary)
-
-
-def student_actor(model: BCPolicy, history: int):
-    """obs dict -> action for ``evaluate``: the student with its observation history."""
-    state = {"hist": None}
-
-    @torch.no_grad()
-    def act(obs: dict[str, np.ndarray]) -> np.ndarray:
-        p = obs["policy"]
-        if state["hist"] is None or state["hist"].buf.shape[0] != len(p):
-            state["hist"] = History(len(p), p.shape[1], history)
-            state["hist"].reset(p)
-        x = state["hist"].push(p)
-        return model(torch.from_numpy(x))[:, 0].numpy()
-
-    return act
+    run.save(step, model=student.state_dict(), trainer=optimizer_state(opt), meta=meta)
+    return run.finish(summary)

@@ -1,25 +1,28 @@
-"""``physiflow train bc``: behaviour cloning from a dataset, with the run-directory and
-checkpoint contracts of ``train ppo``."""
+"""``physiflow train bc``: behaviour cloning from a dataset, in the run directory every trainer
+writes (``physiflow.utils.run``); one process or several under ``torchrun`` (DDP: each rank
+fits a shard of every epoch and gradients are averaged, so the effective batch is
+``--batch-size`` whatever the number of ranks)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor, nn
 
-from physiflow import __version__
 from physiflow.envs import make
 from physiflow.errors import UserError
-from physiflow.il.bc import BCPolicy, BCSpec, TemporalEnsembler, bc_loss
+from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
 from physiflow.il.dataset import Dataset
-from physiflow.rl.optim import Adam
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.logging import MetricsLogger
+from physiflow.utils.distributed import wrap_ddp
+from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
+from physiflow.utils.run import Run, config_dict, saved_config
 from physiflow.utils.seeding import seed_everything
 
 
@@ -31,10 +34,15 @@ class BCConfig:
     env: str | None = None
     """Env the policy acts in (its ``policy`` observation must match observation.state)."""
     out: Path | None = None
+    resume: Path | None = None
+    """Continue the run in this directory from its latest checkpoint (an epoch boundary)."""
     seed: int = 0
     epochs: int = 30
     batch_size: int = 256
+    """Samples per gradient step, summed over ranks under torchrun."""
     lr: float = 1e-3
+    weight_decay: float = 0.0
+    """AdamW's decoupled weight decay on weight matrices (biases and norms never decay)."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     activation: str = "relu"
     """To initialise PPO from this policy later, use the PPO preset's sizes and activation."""
@@ -43,23 +51,48 @@ class BCConfig:
     ensemble_m: float = 0.01
     max_episodes: int | None = None
     """Train on the first N episodes only (for learning curves over dataset size)."""
+    device: str = "cpu"
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.lr <= 0:
+        if not (self.lr > 0 and math.isfinite(self.lr)):
             raise UserError(f"--lr must be > 0, got {self.lr}")
+        if self.weight_decay < 0:
+            raise UserError(f"--weight-decay must be >= 0, got {self.weight_decay}")
         if self.epochs < 1 or self.batch_size < 1 or self.chunk < 1:
             raise UserError("--epochs, --batch-size and --chunk must be >= 1")
 
 
+class _Objective(nn.Module):
+    """L_BC as a module, so DDP (which synchronises gradients of its ``forward``) wraps it."""
+
+    def __init__(self, policy: BCPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs: Tensor, target: Tensor, keep: Tensor) -> Tensor:
+        return bc_loss(self.policy.normalized(obs) * keep, target * keep)
+
+
+def resumed(cfg: BCConfig) -> BCConfig:
+    """``--resume RUN``: the run's saved config, with this invocation's ``--epochs``."""
+    if cfg.resume is None:
+        return cfg
+    saved = saved_config(cfg.resume)
+    fields = {f.name for f in dataclasses.fields(BCConfig)}
+    d = {k: v for k, v in saved.items() if k in fields}
+    for key in ("dataset", "out", "resume"):
+        d[key] = None if d.get(key) is None else Path(d[key])
+    d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    d.update(epochs=cfg.epochs, resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
+    return BCConfig(**d)
+
+
 def train_bc(cfg: BCConfig) -> dict:
-    if cfg.dataset is None or cfg.env is None or cfg.out is None:
-        raise UserError("train bc needs --dataset, --env and --out")
-    if (cfg.out / "config.json").exists():
-        raise UserError(f"{cfg.out} already holds a run; choose another --out")
-    torch.set_num_threads(1)
-    gen = seed_everything(cfg.seed)
-    data = Dataset(cfg.dataset)
+    cfg = resumed(cfg)
+    if cfg.dataset is None or cfg.env is None:
+        raise UserError("train bc needs --dataset, --env and --out (or --resume RUN)")
+    data = Dataset(cfg.dataset)  # before the run directory: a bad dataset leaves nothing
     env = make(cfg.env, num_envs=1)
     if env.spec.action_space.kind != "continuous":
         raise UserError(
@@ -69,11 +102,25 @@ def train_bc(cfg: BCConfig) -> dict:
     env.close()
     data.check_env(obs_dim, action_dim, cfg.env)
 
+    torch.set_num_threads(1)
+    seed_everything(cfg.seed)
+    config = config_dict(dataclasses.replace(cfg, resume=None))
+    run = Run(
+        cfg.out, config, resume=cfg.resume is not None, device=cfg.device, tensorboard=False, keep=1
+    )
+    try:
+        return _fit(cfg, run, data, obs_dim, action_dim)
+    finally:
+        run.close()
+
+
+def _fit(cfg: BCConfig, run: Run, data: Dataset, obs_dim: int, action_dim: int) -> dict:
+    from torch.utils.data.distributed import DistributedSampler
+
     n_eps = (
         data.num_episodes if cfg.max_episodes is None else min(cfg.max_episodes, data.num_episodes)
     )
     end = data.episodes[n_eps - 1]["dataset_to_index"]
-    indices = np.arange(end)
     spec = BCSpec(
         obs_dim,
         action_dim,
@@ -83,99 +130,71 @@ def train_bc(cfg: BCConfig) -> dict:
     )
     model = BCPolicy(spec)
     model.set_normalization(*data.normalization("observation.state"), *data.normalization("action"))
-    opt = Adam(model.parameters(), lr=cfg.lr)
+    model.to(run.device)
+    objective = wrap_ddp(_Objective(model), run.world)
+    opt = adamw([model], cfg.lr, cfg.weight_decay)
+    epoch = step = 0
+    wall_before = 0.0
+    c = run.latest()
+    if c is not None:
+        ckpt.load_into(model, c.model, c.path)
+        load_optimizer_state(opt, c.trainer)
+        epoch, step = int(c.trainer_extra["epoch"]), int(c.meta["step"])
+        wall_before = float(c.trainer_extra["wall_s"])
+    run.begin()
 
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    config = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    (cfg.out / "config.json").write_text(json.dumps(config, indent=2))
-    logger = MetricsLogger(cfg.out, tensorboard=False)
-    from tqdm import tqdm
-
-    start = time.perf_counter()
-    step = 0
-    for epoch in tqdm(range(cfg.epochs), desc="bc", disable=not cfg.progress):
-        perm = torch.randperm(len(indices), generator=gen).numpy()
-        total, batches = 0.0, 0
-        for b in range(0, len(perm), cfg.batch_size):
-            w = data.windows(indices[perm[b : b + cfg.batch_size]], horizon=cfg.chunk)
-            obs = torch.from_numpy(w["observation.state"][:, -1])
-            target = model.normalize_action(torch.from_numpy(w["action"]))
-            keep = torch.from_numpy(~w["action_is_pad"]).float()[..., None]
-            pred = model.normalized(obs)
-            loss = bc_loss(pred * keep, target * keep)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach())
-            batches += 1
-            step += 1
-        logger.log(
-            {
-                "step": step,
-                "epoch": epoch + 1,
-                "wall_s": round(time.perf_counter() - start, 3),
-                "loss/bc": total / max(batches, 1),
-            }
-        )
-    logger.close()
+    # Every rank sees a disjoint shard of each epoch's permutation (seeded by seed and epoch,
+    # so a resumed run draws the permutations the uninterrupted one would have).
+    sampler = DistributedSampler(
+        range(int(end)), num_replicas=run.world_size, rank=run.rank, shuffle=True, seed=cfg.seed
+    )
+    per_rank = max(1, cfg.batch_size // run.world_size)
     meta = {
         "kind": "bc",
-        "step": step,
         "env": cfg.env,
         "bc_spec": dataclasses.asdict(spec),
         "episodes": n_eps,
         "frames": int(end),
-        "physiflow_version": __version__,
     }
+    start = time.perf_counter()
+    total = batches = 0
+    with run.progress(cfg.epochs, epoch, desc="bc", unit="epoch", enabled=cfg.progress) as bar:
+        while epoch < cfg.epochs:
+            sampler.set_epoch(epoch)
+            order = np.fromiter(iter(sampler), dtype=np.int64)
+            losses = []
+            for b in range(0, len(order), per_rank):
+                w = data.windows(order[b : b + per_rank], horizon=cfg.chunk)
+                obs = torch.from_numpy(w["observation.state"][:, -1]).to(run.device)
+                target = model.normalize_action(torch.from_numpy(w["action"]).to(run.device))
+                keep = torch.from_numpy(~w["action_is_pad"]).float()[..., None].to(run.device)
+                loss = objective(obs, target, keep)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(loss.detach())
+                step += 1
+            epoch += 1
+            total, batches = float(torch.stack(losses).sum()), len(losses)
+            wall = wall_before + time.perf_counter() - start
+            run.log(
+                {"step": step, "epoch": epoch, "wall_s": round(wall, 3), "loss/bc": total / batches}
+            )
+            run.save(
+                step,
+                model=model.state_dict(),
+                trainer=optimizer_state(opt),
+                extra={"epoch": epoch, "wall_s": wall},
+                meta=meta,
+            )
+            bar.update(1)
     summary = {
         "final_step": step,
         "epochs": cfg.epochs,
         "episodes": n_eps,
         "frames": int(end),
         "final_loss": total / max(batches, 1),
-        "wall_s": round(time.perf_counter() - start, 3),
+        "wall_s": round(wall_before + time.perf_counter() - start, 3),
+        "world_size": run.world_size,
     }
-    return finish_run(cfg.out, step, config, model, opt, meta, summary)
-
-
-def finish_run(out: Path, step: int, config: dict, model, opt, meta: dict, summary: dict) -> dict:
-    """The final checkpoint and summary.json of a supervised run (BC, distillation)."""
-    ckpt.save_checkpoint(
-        out / "checkpoints",
-        str(step),
-        config=config,
-        model=model.state_dict(),
-        trainer=opt.state_tensors(),
-        trainer_extra={},
-        meta=meta,
-        keep=1,
-    )
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
-
-
-def load_bc(c: ckpt.Checkpoint) -> BCPolicy:
-    d = dict(c.meta["bc_spec"])
-    d["hidden_sizes"] = tuple(d["hidden_sizes"])
-    model = BCPolicy(BCSpec(**d))
-    ckpt.load_into(model, c.model, c.path)
-    return model.eval()
-
-
-def bc_actor(model: BCPolicy, num_envs: int, m: float = 0.01):
-    """obs dict -> action for ``evaluate``; chunked policies run through a TemporalEnsembler."""
-    ensembler = None
-
-    @torch.no_grad()
-    def act(obs: dict[str, np.ndarray]) -> np.ndarray:
-        nonlocal ensembler
-        chunk = model(torch.from_numpy(obs["policy"]))
-        if model.spec.chunk == 1:
-            return chunk[:, 0].numpy()
-        if ensembler is None or ensembler.buffer.shape[1] != chunk.shape[0]:
-            ensembler = TemporalEnsembler(
-                chunk.shape[0], model.spec.chunk, model.spec.action_dim, m
-            )
-        return ensembler(chunk).numpy()
-
-    return act
+    return run.finish(summary)

@@ -1,4 +1,7 @@
-"""Load a trained policy from a run or checkpoint directory and measure it."""
+"""Measure a policy: full episodes in batched envs, and a rendered episode.
+
+Policies come from checkpoints through ``physiflow.utils.loaders.load_policy``; here they are
+any ``obs dict -> actions`` callable (or a factory of one per env, with ``bind_to_env``)."""
 
 from __future__ import annotations
 
@@ -10,36 +13,6 @@ import torch
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.rl.models import ActorCritic, ModelSpec
-from physiflow.utils import checkpoint as ckpt
-
-
-def resolve_checkpoint(path: Path) -> Path:
-    """A run directory means its latest checkpoint; a checkpoint directory means itself."""
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path} does not exist; expected a run directory or a checkpoint")
-    if (path / "checkpoints").is_dir():
-        latest = ckpt.latest_checkpoint(path / "checkpoints")
-        if latest is None:
-            raise UserError(f"run directory {path} has no complete checkpoint yet")
-        return latest
-    if path.is_dir() and any((path / f).exists() for f in ckpt.FILES):
-        return path
-    raise UserError(
-        f"{path} is neither a run directory (with checkpoints/) nor a checkpoint directory "
-        f"(with {', '.join(ckpt.FILES)})"
-    )
-
-
-def load_policy(path: Path, device: str = "cpu") -> tuple[ActorCritic, ckpt.Checkpoint]:
-    c = ckpt.load_checkpoint(resolve_checkpoint(path))
-    try:
-        spec = ModelSpec.from_dict(c.meta["model_spec"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"checkpoint {c.path}: meta.json has no valid model_spec ({e})") from None
-    model = ActorCritic(spec)
-    ckpt.load_into(model, c.model, c.path)
-    return model.to(device).eval(), c
 
 
 @torch.no_grad()
@@ -56,7 +29,7 @@ def evaluate_policy(
     act = policy_actor(model, deterministic)
 
     def check(env_spec) -> None:
-        _check_spec(model.spec, env_spec, env_name)
+        check_spec(model.spec, env_spec, env_name)
 
     return evaluate(act, env_name, episodes, seed, max_parallel, check, env_kwargs=env_kwargs)
 
@@ -149,42 +122,37 @@ def evaluate(
     return result
 
 
-def _check_spec(spec: ModelSpec, env_spec, env_name: str) -> None:
+def check_spec(spec: ModelSpec, env_spec, env_name: str) -> None:
+    """A one-line error unless an actor-critic of ``spec`` can drive ``env_name``."""
+    from physiflow.utils.loaders import check_actions, check_obs
+
     for g in spec.actor_obs:
-        if env_spec.obs_shapes.get(g) != spec.obs_shapes[g]:
-            raise UserError(
-                f"policy expects observation {g!r} of shape {spec.obs_shapes[g]}, "
-                f"but {env_name} gives {env_spec.obs_shapes.get(g)}"
-            )
-    if env_spec.action_space.dim != spec.action_space.dim:
-        raise UserError(
-            f"policy outputs {spec.action_space.dim} actions, {env_name} expects "
-            f"{env_spec.action_space.dim}"
-        )
+        check_obs(env_spec, env_name, g, spec.obs_shapes[g], "policy")
+    check_actions(env_spec, env_name, spec.action_space.dim, "policy")
 
 
 @torch.no_grad()
 def record_video(
-    model: ActorCritic,
+    actor,
     env_name: str,
     path: Path,
     seed: int = 10_000,
     env_kwargs: dict | None = None,
 ) -> int:
-    """Render one deterministic episode to ``path`` (mp4 or gif); returns the frame count."""
+    """Render one episode of ``actor`` (a factory ``env -> act``, as a loaded policy's
+    ``actor``) to ``path`` (mp4 or gif); returns the frame count."""
     import imageio.v2 as imageio
 
     env = make(env_name, num_envs=1, seed=seed, render_mode="rgb_array", **(env_kwargs or {}))
     if not hasattr(env, "render"):
         raise UserError(f"env {env_name} cannot render; --video needs an env with render()")
-    device = next(model.parameters()).device
     obs = env.reset()
+    act = actor(env)
     control_fps = 1.0 / env.spec.control_dt if env.spec.control_dt > 0 else 50.0
     skip = max(1, round(control_fps / 25.0))  # software rendering is slow: at most ~25 fps
     frames = [env.render()]
     for t in range(env.spec.max_episode_steps):
-        action = model.policy({g: torch.from_numpy(x).to(device) for g, x in obs.items()})
-        obs, _, terminated, truncated, _ = env.step(action.cpu().numpy())
+        obs, _, terminated, truncated, _ = env.step(act(obs))
         if terminated[0] or truncated[0]:
             break
         if (t + 1) % skip == 0:

@@ -29,6 +29,13 @@ class DeployedPolicy(nn.Module):
 
 
 def export_onnx(model: ActorCritic, path: Path, opset: int = 17) -> Path:
+    import importlib.util
+
+    if importlib.util.find_spec("onnx") is None:
+        raise UserError(
+            "ONNX export needs the onnx package, which is not installed; "
+            "pip install 'physiflow[export]'"
+        )
     policy = DeployedPolicy(model.cpu().eval())
     dim = model.spec.in_dim(("policy",))
     example = torch.zeros(1, dim)

@@ -1,14 +1,12 @@
 """The PPO runner: steps batched envs, hands transitions to PPO, logs, and checkpoints.
 
-A run directory holds ``config.json``, ``metrics.jsonl``, ``tensorboard/``,
-``checkpoints/<step>/`` with ``checkpoints/latest``, and ``summary.json`` at the end.
-``resume`` continues from the latest checkpoint: model, optimizer, RNG streams, normalisers,
-the env's own state where it can give it, and the observation the rollout had reached.
+The run directory is ``physiflow.utils.run.Run``'s. ``resume`` continues from the latest
+checkpoint: model, optimizer, RNG streams, normalisers, the env's own state where it can give
+it, and the observation the rollout had reached.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections import deque
@@ -18,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physiflow import __version__
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.rl.config import TrainConfig, to_dict
@@ -27,22 +24,10 @@ from physiflow.rl.normalizer import RewardScaler
 from physiflow.rl.ppo import PPO
 from physiflow.rl.storage import RolloutStorage
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.logging import MetricsLogger, truncate_metrics
+from physiflow.utils.distributed import broadcast_parameters, parameter_checksum
+from physiflow.utils.loaders import warm_start
+from physiflow.utils.run import Run
 from physiflow.utils.seeding import seed_everything
-
-
-def resolve_device(name: str, rank: int = 0) -> torch.device:
-    if name == "auto":
-        if not torch.cuda.is_available():
-            return torch.device("cpu")
-        return torch.device("cuda", rank % torch.cuda.device_count())
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise UserError(f"unknown device {name!r}; expected auto, cpu or cuda[:i]") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"device {name!r} requested but CUDA is not available; use --device cpu")
-    return device
 
 
 def build_model(cfg: TrainConfig, spec) -> ActorCritic:
@@ -65,10 +50,24 @@ def build_model(cfg: TrainConfig, spec) -> ActorCritic:
 class PPORunner:
     def __init__(self, cfg: TrainConfig, out: Path, resume: bool = False):
         self.cfg, self.out = cfg, Path(out)
-        p = cfg.ppo
         torch.set_num_threads(cfg.torch_threads)
-        self.rank, self.world = init_distributed(cfg.device)
-        self.device = resolve_device(cfg.device, self.rank)
+        self.run = Run(
+            out,
+            {**to_dict(cfg), "resume": None},
+            resume=resume,
+            device=cfg.device,
+            tensorboard=cfg.tensorboard,
+            keep=cfg.keep_checkpoints,
+        )
+        try:
+            self._build(resume)
+        except BaseException:
+            self.run.close()
+            raise
+
+    def _build(self, resume: bool) -> None:
+        cfg, p = self.cfg, self.cfg.ppo
+        self.rank, self.world, self.device = self.run.rank, self.run.world_size, self.run.device
         self.generator = seed_everything(cfg.seed)
 
         self.env = make(
@@ -82,15 +81,14 @@ class PPORunner:
                 f"groups {sorted(spec.obs_shapes)}"
             )
         self.model = build_model(cfg, spec).to(self.device)
+        # Observation groups whose statistics stay as the warm start loaded them (saved with
+        # checkpoints, so a resumed run keeps them frozen too).
+        self.frozen_norms: tuple[str, ...] = ()
         if cfg.init_actor is not None and not resume:
-            init_actor(self.model, cfg.init_actor)
-        # A behaviour-cloned actor keeps the observation statistics it was fitted with: if they
-        # drifted with the states PPO's exploration visits, the cloned skill would decay
-        # before the actor had been updated once.
-        self.frozen_norms = _bc_groups(cfg)
+            self.frozen_norms = warm_start(cfg.init_actor, self.model)
         if self.world > 1:
             # Same weights everywhere; then each rank samples its own actions.
-            _broadcast_parameters(self.model)
+            broadcast_parameters(self.model)
             torch.manual_seed(cfg.seed + 7919 * self.rank)
         groups = sorted(set(self.model.spec.actor_obs) | set(self.model.spec.critic_obs))
         self.groups = groups
@@ -138,9 +136,8 @@ class PPORunner:
         self.term_count = 0
         self.success_sum = self.success_count = 0
         self.obs = self._to_torch(self.env.reset())
-        self.lock = ckpt.RunLock(self.out).acquire() if self.is_main else None
-        if resume:
-            self._load_latest()
+        self._load_latest()
+        self.run.begin()
 
     # -- helpers ------------------------------------------------------------------------------
     def _to_torch(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -148,7 +145,7 @@ class PPORunner:
 
     @property
     def is_main(self) -> bool:
-        return self.rank == 0
+        return self.run.is_main
 
     # -- sampling -----------------------------------------------------------------------------
     def _rollout(self) -> None:
@@ -222,17 +219,9 @@ class PPORunner:
     # -- main loop ----------------------------------------------------------------------------
     def train(self, callback: Callable[[PPORunner], bool] | None = None) -> dict:
         cfg = self.cfg
-        logger = None
-        if self.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            # A resume may override flags (a smaller lr, a new loss term): the file always
-            # says what the run continues with, so a second resume keeps the overrides.
-            config_path = self.out / "config.json"
-            config = json.loads(json.dumps({**to_dict(cfg), "resume": None}))
-            if not config_path.exists() or json.loads(config_path.read_text()) != config:
-                ckpt.write_json_atomic(config_path, config)
-            logger = MetricsLogger(self.out, tensorboard=cfg.tensorboard)
-        bar = _progress(cfg, self.global_step, enabled=cfg.progress and self.is_main)
+        bar = self.run.progress(
+            cfg.total_steps, self.global_step, desc=f"ppo {cfg.env}", enabled=cfg.progress
+        )
         start = time.perf_counter()
         last_log_time, last_log_step = start, self.global_step
         try:
@@ -265,7 +254,7 @@ class PPORunner:
                     }
                     if self.success_count:
                         row["success_rate"] = self.success_sum / self.success_count
-                    logger.log(row)
+                    self.run.log(row)
                     self.interval_returns = []
                     self.term_sums, self.term_count = {}, 0
                     self.success_sum = self.success_count = 0
@@ -280,8 +269,6 @@ class PPORunner:
                     break
         finally:
             bar.close()
-            if logger is not None:
-                logger.close()
         wall = self.wall_offset + time.perf_counter() - start
         summary = {
             "final_step": self.global_step,
@@ -294,15 +281,11 @@ class PPORunner:
             summary.update(
                 rank=self.rank, world=self.world, param_checksum=parameter_checksum(self.model)
             )
-        if self.is_main:
-            (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
-        self.close()
-        return summary
+        return self.run.finish(summary)
 
     def close(self) -> None:
         """Release the run directory (training is over, or this runner is discarded)."""
-        if self.lock is not None:
-            self.lock.release()
+        self.run.close()
 
     # -- checkpoints --------------------------------------------------------------------------
     def save(self, wall_s: float) -> Path:
@@ -332,34 +315,23 @@ class PPORunner:
             "recent_lengths": list(self.recent_lengths),
             "interval_returns": self.interval_returns,
             "env_state": self.env.state_dict() if hasattr(self.env, "state_dict") else None,
+            "frozen_norms": list(self.frozen_norms),
         }
         meta = {
             "kind": "ppo",
-            "step": self.global_step,
             "iteration": self.iteration,
             "env": self.cfg.env,
             "model_spec": self.model.spec.to_dict(),
-            "physiflow_version": __version__,
-            "torch_version": torch.__version__,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }
-        return ckpt.save_checkpoint(
-            self.out / "checkpoints",
-            str(self.global_step),
-            config=to_dict(self.cfg),
-            model=self.model.state_dict(),
-            trainer=trainer,
-            trainer_extra=extra,
-            meta=meta,
-            keep=self.cfg.keep_checkpoints,
+        return self.run.save(
+            self.global_step, model=self.model.state_dict(), trainer=trainer, extra=extra, meta=meta
         )
 
     def _load_latest(self) -> None:
-        path = ckpt.latest_checkpoint(self.out / "checkpoints")
-        if path is None:
-            truncate_metrics(self.out / "metrics.jsonl", 0)
+        c = self.run.latest()
+        if c is None:
             return
-        c = ckpt.load_checkpoint(path)
+        path = c.path
         ckpt.load_into(self.model, c.model, path)
         t, extra = c.trainer, c.trainer_extra
         try:
@@ -395,176 +367,8 @@ class PPORunner:
         self.recent_returns.extend(extra["recent_returns"])
         self.recent_lengths.extend(extra["recent_lengths"])
         self.interval_returns = list(extra["interval_returns"])
-        truncate_metrics(self.out / "metrics.jsonl", self.global_step)
+        self.frozen_norms = tuple(extra.get("frozen_norms", ()))
 
 
 def _mean(values) -> float | None:
     return float(np.mean(values)) if len(values) else None
-
-
-def _progress(cfg: TrainConfig, initial: int, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(
-        total=cfg.total_steps,
-        initial=initial,
-        unit="step",
-        unit_scale=True,
-        disable=not enabled,
-        dynamic_ncols=True,
-        desc=f"ppo {cfg.env}",
-    )
-
-
-def _bc_groups(cfg: TrainConfig) -> tuple[str, ...]:
-    """The actor's observation groups when it starts from a behaviour-cloning run."""
-    if cfg.init_actor is None:
-        return ()
-    from physiflow.rl.evaluate import resolve_checkpoint
-
-    meta = json.loads((resolve_checkpoint(cfg.init_actor) / "meta.json").read_text())
-    return tuple(cfg.ppo.actor_obs) if meta.get("kind") == "bc" else ()
-
-
-def init_actor(model: ActorCritic, path: Path) -> None:
-    """``--init-actor``: start from a behaviour-cloning run or from a PPO run."""
-    from physiflow.rl.evaluate import resolve_checkpoint
-
-    c = ckpt.load_checkpoint(resolve_checkpoint(path))
-    if c.meta.get("kind") == "bc":
-        init_actor_from_bc(model, c)
-    elif "model_spec" in c.meta:
-        init_from_ppo(model, c)
-    else:
-        raise UserError(
-            f"--init-actor {path}: expected a behaviour-cloning or PPO run, "
-            f"got a {c.meta.get('kind', 'unknown')!r} checkpoint"
-        )
-
-
-def init_from_ppo(model: ActorCritic, c: ckpt.Checkpoint, adapt_count: float = 1e4) -> None:
-    """Warm-start from a PPO checkpoint on a task whose observations extend the old ones:
-    the old actor's groups come first in the new actor, and each old group is a prefix of
-    the new group of that name (``g1-stand``'s ``policy`` is a prefix of ``g1-balance``'s,
-    which appends the arm references; a ``policy`` actor may become ``policy`` +
-    ``privileged``). First-layer weights of the new input columns start at zero, so actor
-    and critic compute exactly the old outputs on the old inputs; the rest is copied. The
-    normalisers keep their statistics but their count is capped at ``adapt_count`` so the
-    statistics adapt to the new task's observation distribution within a few rollouts."""
-    old = ModelSpec.from_dict(c.meta["model_spec"])
-    m = model.spec
-
-    def prefix(old_groups, new_groups) -> bool:
-        return tuple(new_groups[: len(old_groups)]) == tuple(old_groups) and all(
-            len(old.obs_shapes[g]) == len(m.obs_shapes[g]) == 1
-            and old.obs_shapes[g][0] <= m.obs_shapes[g][0]
-            for g in old_groups
-        )
-
-    body = (old.layout, old.hidden_sizes, old.activation, old.action_space.dim)
-    if (
-        m.layout != "separate"
-        or body != (m.layout, m.hidden_sizes, m.activation, m.action_space.dim)
-        or not prefix(old.actor_obs, m.actor_obs)
-    ):
-        raise UserError(
-            f"--init-actor {c.path}: PPO actor (layout, hidden, activation, actions) = {body} "
-            f"reading {old.actor_obs} {[old.obs_shapes[g] for g in old.actor_obs]} cannot "
-            f"start {(m.layout, m.hidden_sizes, m.activation, m.action_space.dim)} reading "
-            f"{m.actor_obs}: the body must match and the old groups must come first"
-        )
-    state, own = c.model, model.state_dict()
-
-    def columns(groups, spec) -> dict[str, int]:
-        out, at = {}, 0
-        for g in groups:
-            out[g], at = at, at + spec.obs_shapes[g][0]
-        return out
-
-    with torch.no_grad():
-        for net, old_groups, new_groups in (
-            ("actor", old.actor_obs, m.actor_obs),
-            ("critic", old.critic_obs, m.critic_obs),
-        ):
-            if net == "critic" and not prefix(old_groups, new_groups):
-                continue  # a critic reading other groups starts fresh
-            for key in [k for k in state if k.startswith(f"{net}.")]:
-                if key == f"{net}.0.weight":
-                    w = torch.zeros_like(own[key])
-                    src, dst = columns(old_groups, old), columns(new_groups, m)
-                    for g in old_groups:
-                        d = old.obs_shapes[g][0]
-                        w[:, dst[g] : dst[g] + d] = state[key][:, src[g] : src[g] + d]
-                    own[key].copy_(w)
-                else:
-                    own[key].copy_(state[key])
-        if "log_std" in state and "log_std" in own:
-            own["log_std"].copy_(state["log_std"])
-        for g, norm in model.obs_norm.items():
-            if f"obs_norm.{g}.mean" not in state:
-                continue
-            d = min(norm.mean.shape[0], state[f"obs_norm.{g}.mean"].shape[0])
-            norm.mean[:d] = state[f"obs_norm.{g}.mean"][:d]
-            norm.var[:d] = state[f"obs_norm.{g}.var"][:d]
-            norm.count.fill_(min(float(state[f"obs_norm.{g}.count"]), adapt_count))
-
-
-def init_actor_from_bc(model: ActorCritic, c: ckpt.Checkpoint) -> None:
-    """Copy a behaviour-cloning policy (its loaded checkpoint) into the PPO actor exactly: the
-    BC network's layers become the actor's, its action de-normalisation is folded into the
-    last layer, and its observation statistics become the actor's observation normaliser."""
-    from physiflow.il.train_bc import load_bc
-
-    bc = load_bc(c)
-    s, m = bc.spec, model.spec
-    want = (m.in_dim(m.actor_obs), m.action_space.dim, m.hidden_sizes, m.activation)
-    got = (s.obs_dim, s.action_dim, tuple(s.hidden_sizes), s.activation)
-    if m.layout != "separate" or s.chunk != 1 or want != got:
-        raise UserError(
-            f"--init-actor {c.path}: BC policy (obs, action, hidden, activation) = {got}, "
-            f"chunk {s.chunk}; the PPO actor needs {want}, chunk 1, separate layout"
-        )
-    with torch.no_grad():
-        bc_linears = [l for l in bc.net if isinstance(l, torch.nn.Linear)]
-        actor_linears = [l for l in model.actor if isinstance(l, torch.nn.Linear)]
-        for src, dst in zip(bc_linears, actor_linears, strict=True):
-            dst.weight.copy_(src.weight)
-            dst.bias.copy_(src.bias)
-        last = actor_linears[-1]
-        last.weight.mul_(bc.action_std[:, None])
-        last.bias.mul_(bc.action_std).add_(bc.action_mean)
-        if len(m.actor_obs) != 1 or "policy" not in model.obs_norm:
-            raise UserError("--init-actor needs --normalize-obs and an actor that reads 'policy'")
-        norm = model.obs_norm["policy"]
-        norm.mean.copy_(bc.obs_mean.double())
-        norm.var.copy_((bc.obs_std.double() ** 2) - norm.eps)
-        norm.count.fill_(1e6)
-
-
-def init_distributed(device: str) -> tuple[int, int]:
-    """(rank, world size). Under ``torchrun`` (WORLD_SIZE > 1) this joins the process group:
-    NCCL when the ranks have GPUs, gloo on CPU."""
-    import os
-
-    import torch.distributed as dist
-
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and not dist.is_initialized():
-        use_cuda = torch.cuda.is_available() and device != "cpu"
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def _broadcast_parameters(model: torch.nn.Module) -> None:
-    import torch.distributed as dist
-
-    for tensor in [*model.parameters(), *model.buffers()]:
-        dist.broadcast(tensor.data, src=0)
-
-
-def parameter_checksum(model: torch.nn.Module) -> float:
-    """A number that differs when any weight differs (for checking that ranks agree)."""
-    with torch.no_grad():
-        return float(sum((p.double() * (i + 1)).sum() for i, p in enumerate(model.parameters())))

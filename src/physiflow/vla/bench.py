@@ -3,11 +3,27 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 
 from physiflow.vla.model import VLA, VLAConfig
+
+
+@dataclass(frozen=True)
+class Args:
+    """Latency of one action chunk (50 steps) at the default VLA size, batch 1."""
+
+    head: Literal["flow", "tokens"] = "flow"
+    repeats: int = 30
+    threads: int | None = None
+
+
+def run(args: Args) -> dict:
+    return bench_vla(args.head, args.repeats, args.threads)
+
 
 # The default g1-reach sizes: 14 arm joints' worth of actions per step, a 64x64 camera.
 DEFAULT = dict(state_dim=34, action_dim=14, chunk=50, image_size=64, lang_tokens=12)

@@ -15,11 +15,14 @@ token loss trains the backbone); with the flow head alone it must, and does.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import torch
+import tyro
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from physiflow.errors import UserError
 from physiflow.vla.blocks import Block, sinusoidal
 from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
 
@@ -28,10 +31,14 @@ IMAGE, LANGUAGE, STATE, ACTION = range(4)
 
 @dataclass(frozen=True)
 class VLAConfig:
-    state_dim: int
-    action_dim: int
+    """The VLA's architecture. The four fields fixed by the data (state and action widths,
+    image size, language feature width) are filled in by the trainer, not set by flags."""
+
+    state_dim: Annotated[int, tyro.conf.Suppress] = 0
+    action_dim: Annotated[int, tyro.conf.Suppress] = 0
     chunk: int = 50
-    image_size: int = 64
+    """H: actions per chunk."""
+    image_size: Annotated[int, tyro.conf.Suppress] = 64
     patch: int = 8
     width: int = 96
     heads: int = 4
@@ -40,16 +47,18 @@ class VLAConfig:
     chunk under 15 ms on a 2-core laptop CPU (10.8-13.0 ms measured over two sessions;
     13-18 ms at width 128)."""
     vit_depth: int = 2
-    lang_dim: int = 768
+    lang_dim: Annotated[int, tyro.conf.Suppress] = 768
     """Width of the language features fed in (MiniLM: layer-0 and layer-6 token features,
     384 each)."""
-    head: str = "flow"
-    """``flow``, ``tokens`` or ``both``."""
+    head: Literal["flow", "tokens", "both"] = "flow"
+    """``flow`` (pi0.5 action expert), ``tokens`` (OpenVLA) or ``both``."""
     bins: int = 256
     flow_steps: int = 10
     alpha: float = 10.0
     """L = CE + alpha * L_flow."""
     insulate: bool = True
+    """Stop the flow expert's gradient at the prefix (knowledge insulation; head ``both``
+    only: with the flow head alone the expert is what trains the backbone)."""
     film: bool = True
     """Condition the ViT's patch tokens on the instruction (FiLM, as RT-1 conditions its image
     encoder): the mean language feature scales and shifts every patch embedding, so "is this
@@ -58,9 +67,18 @@ class VLAConfig:
 
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):
-            raise ValueError(f"head must be flow, tokens or both, got {self.head!r}")
+            raise UserError(f"--head must be flow, tokens or both, got {self.head!r}")
         if self.image_size % self.patch:
-            raise ValueError("image_size must be a multiple of patch")
+            raise UserError(
+                f"image size {self.image_size} must be a multiple of --patch {self.patch}"
+            )
+        for name in ("chunk", "patch", "width", "heads", "depth", "vit_depth", "bins"):
+            if getattr(self, name) < 1:
+                raise UserError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.width % self.heads:
+            raise UserError(f"--width {self.width} must be a multiple of --heads {self.heads}")
 
     @property
     def num_patches(self) -> int:
@@ -70,6 +88,8 @@ class VLAConfig:
 class VLA(nn.Module):
     def __init__(self, cfg: VLAConfig):
         super().__init__()
+        if cfg.state_dim < 1 or cfg.action_dim < 1:
+            raise ValueError(f"VLAConfig needs state_dim and action_dim >= 1, got {cfg}")
         self.cfg = c = cfg
         w = c.width
         self.patch_embed = nn.Conv2d(3, w, c.patch, stride=c.patch)  # ViT patchify + project

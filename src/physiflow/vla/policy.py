@@ -12,6 +12,7 @@ import torch
 from physiflow.envs.g1.reach import TEMPLATES
 from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.loaders import DEFAULT_OPTIONS, ActOptions, check_actions, check_obs
 from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding
 from physiflow.vla.model import VLA, VLAConfig
 from physiflow.vla.tokenizer import ActionTokenizer
@@ -94,7 +95,16 @@ def vla_actor(model: VLA, language, meta: dict, replan: int = 10):
 def read_templates(path: Path) -> dict[str, tuple[str, ...]]:
     """One template a line with {color} and {hand}; a line with "point" is a pointing
     instruction, one with "raise" a raising one, every other line a touching one."""
-    lines = [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise UserError(
+            f"--instructions {path} is not UTF-8 text (byte {e.start}); expected one "
+            "instruction template a line, UTF-8 encoded"
+        ) from None
+    except OSError as e:
+        raise UserError(f"--instructions {path} cannot be read ({e.strerror})") from None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise UserError(f"--instructions {path} has no templates")
     out: dict[str, list[str]] = {}
@@ -106,3 +116,36 @@ def read_templates(path: Path) -> dict[str, tuple[str, ...]]:
             raise UserError(f"--instructions {path}: template {ln!r} has no {{color}}")
         out.setdefault(kind, []).append(ln)
     return {k: tuple(v) for k, v in out.items() if k in TEMPLATES}
+
+
+class VLALoaded:
+    """A VLA checkpoint (kind ``vla``): it reads the env's head camera and instructions."""
+
+    kind = "vla"
+    eval_batch = 32  # episodes side by side: each renders a camera
+
+    def __init__(self, c: ckpt.Checkpoint, device: str = "cpu"):
+        self.checkpoint = c
+        self.model, self.language = load_vla(c)
+
+    @property
+    def env(self) -> str | None:
+        return self.checkpoint.meta.get("env")
+
+    def check_env(self, spec, env_name: str) -> None:
+        if "image_shape" not in spec.extras:
+            raise UserError(
+                f"{self.checkpoint.path} is a VLA: it needs an env with a head camera and "
+                f"language instructions (g1-reach), and {env_name} has neither"
+            )
+        size = self.model.cfg.image_size
+        if tuple(spec.extras["image_shape"]) != (size, size, 3):
+            raise UserError(
+                f"VLA expects {size}x{size} head-camera images, {env_name} renders "
+                f"{tuple(spec.extras['image_shape'])}"
+            )
+        check_obs(spec, env_name, "policy", (self.model.cfg.state_dim,), "VLA")
+        check_actions(spec, env_name, self.model.cfg.action_dim, "VLA")
+
+    def actor(self, env, options: ActOptions = DEFAULT_OPTIONS):
+        return vla_actor(self.model, self.language, self.checkpoint.meta, options.replan)(env)

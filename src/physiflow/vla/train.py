@@ -3,22 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
+from torch import nn
 
-from physiflow import __version__
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
-from physiflow.rl.optim import Adam, clip_grad_norm
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.logging import MetricsLogger, truncate_metrics
+from physiflow.utils.distributed import wrap_ddp
+from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
+from physiflow.utils.run import Run, config_dict, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding, words
 from physiflow.vla.model import VLA, VLAConfig
@@ -29,38 +29,77 @@ IMAGE_KEY = "observation.images.head"
 
 @dataclass(frozen=True)
 class VLATrainConfig:
-    """Train a VLA: ``flow`` (pi0.5 action expert), ``tokens`` (OpenVLA) or ``both``."""
+    """Train a VLA: ``flow`` (pi0.5 action expert), ``tokens`` (OpenVLA) or ``both``; one
+    process or several under ``torchrun`` (DDP)."""
 
     dataset: Path | None = None
     out: Path | None = None
     resume: Path | None = None
-    head: Literal["flow", "tokens", "both"] = "flow"
+    """Continue the run in this directory (its saved config; new --steps / --minutes apply)."""
     seed: int = 0
     steps: int = 4000
     minutes: float | None = None
     """Also stop once this much training time has passed (summed over resumed sessions)."""
     batch_size: int = 32
+    """Samples per gradient step, summed over ranks under torchrun."""
     lr: float = 3e-4
     lr_schedule: Literal["constant", "cosine"] = "cosine"
     """Cosine decay to 10 % of ``lr`` over the run (its steps, or its --minutes when that
     ends it first), after a 200-step linear warm-up."""
-    chunk: int = VLAConfig.chunk
-    width: int = VLAConfig.width
-    depth: int = VLAConfig.depth
-    heads: int = VLAConfig.heads
-    vit_depth: int = VLAConfig.vit_depth
-    patch: int = VLAConfig.patch
+    weight_decay: float = 0.0
+    """AdamW's decoupled weight decay on weight matrices (biases, norms and embeddings never
+    decay)."""
     language: Literal["minilm", "learned"] = "minilm"
     token_pretrain_steps: int = 0
     """The text's hybrid schedule (head ``both``): token loss alone for these steps first."""
-    insulate: bool = True
-    """Stop the flow expert's gradient at the prefix (knowledge insulation; head ``both``
-    only: with the flow head alone the expert is what trains the backbone)."""
-    film: bool = VLAConfig.film
-    """FiLM-condition the ViT's patches on the instruction (see ``VLAConfig.film``)."""
     save_every: int = 500
     log_every: int = 50
+    device: str = "cpu"
     progress: bool = True
+    model: VLAConfig = field(default_factory=VLAConfig)
+    """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UserError(f"--lr must be > 0, got {self.lr}")
+        if self.weight_decay < 0:
+            raise UserError(f"--weight-decay must be >= 0, got {self.weight_decay}")
+        for name in ("steps", "batch_size", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise UserError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.minutes is not None and not self.minutes > 0:
+            raise UserError(f"--minutes must be > 0, got {self.minutes}")
+
+    @staticmethod
+    def from_dict(d: dict) -> VLATrainConfig:
+        """A saved ``config.json`` (also of runs whose architecture fields were flat)."""
+        arch = {f.name for f in dataclasses.fields(VLAConfig)}
+        own = {f.name for f in dataclasses.fields(VLATrainConfig)} - {"model"}
+        model = dict(d.get("model") or {})
+        model.update({k: v for k, v in d.items() if k in arch and k not in own})
+        model.setdefault("film", False)  # runs from before FiLM conditioning
+        if "insulate" in d and "model" not in d:
+            model["insulate"] = d["insulate"]
+        kw = {k: v for k, v in d.items() if k in own}
+        for key in ("dataset", "out", "resume"):
+            kw[key] = None if kw.get(key) is None else Path(kw[key])
+        return VLATrainConfig(**kw, model=VLAConfig(**model))
+
+
+class _Objective(nn.Module):
+    """The VLA's loss as a module (with the learned word embedding, when there is one), so DDP
+    synchronises the gradients of everything it trains."""
+
+    def __init__(self, model: VLA, words: nn.Module | None):
+        super().__init__()
+        self.model, self.words = model, words
+
+    def forward(self, batch: dict, tokens, use_flow: bool, generator: torch.Generator) -> dict:
+        if self.words is not None:
+            batch["lang"], batch["lang_mask"] = self.words(batch["texts"])
+        return self.model.loss(batch, tokens, use_flow=use_flow, generator=generator)
 
 
 class VLAData:
@@ -98,19 +137,11 @@ class VLAData:
 def build(
     cfg: VLATrainConfig, state_dim: int, action_dim: int, image_size: int, vocabulary: list[str]
 ):
-    vcfg = VLAConfig(
+    vcfg = dataclasses.replace(
+        cfg.model,
         state_dim=state_dim,
         action_dim=action_dim,
-        chunk=cfg.chunk,
         image_size=image_size,
-        patch=cfg.patch,
-        width=cfg.width,
-        heads=cfg.heads,
-        depth=cfg.depth,
-        vit_depth=cfg.vit_depth,
-        head=cfg.head,
-        insulate=cfg.insulate,
-        film=cfg.film,
         lang_dim=MINILM_DIM,
     )
     model = VLA(vcfg)
@@ -127,27 +158,67 @@ def learning_rate(cfg: VLATrainConfig, step: int, time_fraction: float) -> float
     return cfg.lr * warm * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
+def step_generator(seed: int, rank: int, step: int) -> torch.Generator:
+    """The randomness of one training step (flow noise and tau) on one rank: seeded by
+    (seed, rank, step), so a resumed run draws exactly what the uninterrupted one would
+    have, on any number of ranks, without saving generator states."""
+    return torch.Generator().manual_seed((seed * 1_000_003 + rank) * 1_000_033 + step)
+
+
+class Batches:
+    """Each rank's share of every epoch's permutation (DistributedSampler, seeded by seed and
+    epoch), ``per_rank`` samples a step; ``at(step)`` is a pure function of the step."""
+
+    def __init__(self, n: int, per_rank: int, world: int, rank: int, seed: int):
+        from torch.utils.data.distributed import DistributedSampler
+
+        self.sampler = DistributedSampler(
+            range(n), num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True
+        )
+        self.per_rank = min(per_rank, len(self.sampler))
+        self.per_epoch = len(self.sampler) // self.per_rank
+        self._epoch, self._order = -1, np.zeros(0, dtype=np.int64)
+
+    def at(self, step: int) -> np.ndarray:
+        epoch, k = divmod(step, self.per_epoch)
+        if epoch != self._epoch:
+            self.sampler.set_epoch(epoch)
+            self._epoch, self._order = epoch, np.fromiter(iter(self.sampler), dtype=np.int64)
+        return self._order[k * self.per_rank : (k + 1) * self.per_rank]
+
+
 def train_vla(cfg: VLATrainConfig) -> dict:
     resume = cfg.resume is not None
     if resume:
-        saved = json.loads((cfg.resume / "config.json").read_text())
-        saved.setdefault("film", False)  # runs from before FiLM conditioning
-        saved.update(
-            steps=cfg.steps, minutes=cfg.minutes, resume=str(cfg.resume), out=str(cfg.resume)
+        saved = VLATrainConfig.from_dict(saved_config(cfg.resume))
+        cfg = dataclasses.replace(
+            saved,
+            steps=cfg.steps,
+            minutes=cfg.minutes,
+            progress=cfg.progress,
+            resume=cfg.resume,
+            out=cfg.resume,
         )
-        cfg = VLATrainConfig(
-            **{
-                k: (Path(v) if k in ("dataset", "out", "resume") and v else v)
-                for k, v in saved.items()
-            }
-        )
-    if cfg.dataset is None or cfg.out is None:
+    if cfg.dataset is None:
         raise UserError("train vla needs --dataset and --out (or --resume RUN)")
-    if not resume and (cfg.out / "config.json").exists():
-        raise UserError(f"{cfg.out} already holds a run; pass --resume {cfg.out} to continue it")
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    gen = seed_everything(cfg.seed)
-    data = VLAData(cfg.dataset, cfg.chunk)
+    seed_everything(cfg.seed)
+    data = VLAData(cfg.dataset, cfg.model.chunk)  # before the run directory: bad data, no run
+    run = Run(
+        cfg.out,
+        config_dict(dataclasses.replace(cfg, resume=None)),
+        resume=resume,
+        device=cfg.device,
+        tensorboard=False,
+        keep=2,
+    )
+    try:
+        return _fit(cfg, run, data)
+    finally:
+        run.close()
+
+
+def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     ds = data.ds
     vocab = sorted({w for t in ds.tasks.values() for w in words(t)})
     model, word_emb = build(
@@ -157,34 +228,36 @@ def train_vla(cfg: VLATrainConfig) -> dict:
         data.images.shape[1],
         vocab,
     )
-    params = list(model.parameters()) + (list(word_emb.parameters()) if word_emb else [])
-    opt = Adam(params, lr=cfg.lr)
+    modules = [model] + ([word_emb] if word_emb is not None else [])
+    for m in modules:
+        m.to(run.device)
+    objective = wrap_ddp(
+        _Objective(model, word_emb), run.world, find_unused=cfg.model.head == "both"
+    )
+    opt = adamw(modules, cfg.lr, cfg.weight_decay)
+    params = [p for m in modules for p in m.parameters()]
     language = word_emb if word_emb is not None else MiniLM()
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
     step, wall_before = 0, 0.0
-    if resume:
-        path = ckpt.latest_checkpoint(cfg.out / "checkpoints")
-        if path is not None:
-            c = ckpt.load_checkpoint(path)
+    c = run.latest()
+    if c is not None:
+        ckpt.load_into(
+            model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path
+        )
+        if word_emb is not None:
             ckpt.load_into(
-                model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, path
+                word_emb, {k[6:]: v for k, v in c.model.items() if k.startswith("words.")}, c.path
             )
-            if word_emb is not None:
-                ckpt.load_into(
-                    word_emb, {k[6:]: v for k, v in c.model.items() if k.startswith("words.")}, path
-                )
-            opt.load_state_tensors(c.trainer)
-            gen.set_state(c.trainer["shuffle_rng"])
-            torch.set_rng_state(c.trainer["torch_rng"])
-            step = int(c.trainer["step"])
-            if "wall_s" in c.trainer:
-                wall_before = float(c.trainer["wall_s"])
-        truncate_metrics(cfg.out / "metrics.jsonl", step)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    config = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    (cfg.out / "config.json").write_text(json.dumps(config, indent=2))
-    logger = MetricsLogger(cfg.out, tensorboard=False)
-    from tqdm import tqdm
+        load_optimizer_state(opt, c.trainer)
+        step, wall_before = int(c.meta["step"]), float(c.trainer_extra["wall_s"])
+    run.begin()
+    batches = Batches(
+        len(ds), max(1, cfg.batch_size // run.world_size), run.world_size, run.rank, cfg.seed
+    )
+    start = time.perf_counter()
+
+    def wall() -> float:  # training seconds, over every session of this run
+        return wall_before + time.perf_counter() - start
 
     saved = {"step": step}
 
@@ -195,7 +268,6 @@ def train_vla(cfg: VLATrainConfig) -> dict:
             state.update({f"words.{k}": v for k, v in word_emb.state_dict().items()})
         meta = {
             "kind": "vla",
-            "step": step,
             "env": "g1-reach",
             "vla_config": dataclasses.asdict(model.cfg),
             "language": cfg.language,
@@ -204,70 +276,55 @@ def train_vla(cfg: VLATrainConfig) -> dict:
             "state_std": data.state_std.tolist(),
             "q01": data.q01.tolist(),
             "q99": data.q99.tolist(),
-            "physiflow_version": __version__,
         }
-        trainer = {
-            **opt.state_tensors(),
-            "step": torch.tensor(step),
-            "wall_s": torch.tensor(wall(), dtype=torch.float64),
-            "shuffle_rng": gen.get_state(),
-            "torch_rng": torch.get_rng_state(),
-        }
-        ckpt.save_checkpoint(
-            cfg.out / "checkpoints",
-            str(step),
-            config=config,
-            model=state,
-            trainer=trainer,
-            trainer_extra={},
-            meta=meta,
-            keep=2,
+        run.save(
+            step, model=state, trainer=optimizer_state(opt), extra={"wall_s": wall()}, meta=meta
         )
-
-    start = time.perf_counter()
-
-    def wall() -> float:  # training seconds, over every session of this run
-        return wall_before + time.perf_counter() - start
 
     limit = float("inf") if cfg.minutes is None else cfg.minutes * 60.0
-    sums: dict[str, float] = {}
+    sums: dict[str, torch.Tensor] = {}
     # With a time budget the bar counts training seconds (the step limit may be far away).
     timed = cfg.minutes is not None
-    bar = tqdm(
-        total=round(limit) if timed else cfg.steps,
-        initial=round(wall()) if timed else step,
+    bar = run.progress(
+        round(limit) if timed else cfg.steps,
+        round(wall()) if timed else step,
+        desc=f"vla {cfg.model.head}",
         unit="s" if timed else "it",
-        desc=f"vla {cfg.head}",
-        disable=not cfg.progress,
+        enabled=cfg.progress,
     )
     while step < cfg.steps and wall() < limit:
-        idx = torch.randint(0, len(ds), (cfg.batch_size,), generator=gen).numpy()
+        idx = batches.at(step)
         b = data.batch(idx)
-        b["lang"], b["lang_mask"] = language(b["texts"])
+        if word_emb is None:
+            b["lang"], b["lang_mask"] = language(b["texts"])
+        b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}
         tokens = (
-            tokenizer.encode(b["actions"]).reshape(len(idx), -1) if cfg.head != "flow" else None
+            tokenizer.encode(b["actions"].cpu()).reshape(len(idx), -1).to(run.device)
+            if cfg.model.head != "flow"
+            else None
         )
         use_flow = step >= cfg.token_pretrain_steps
-        out = model.loss(b, tokens, use_flow=use_flow, generator=gen)
+        out = objective(b, tokens, use_flow, step_generator(cfg.seed, run.rank, step))
         opt.zero_grad()
         out["loss"].backward()
-        clip_grad_norm(opt.params, 1.0)
-        opt.lr = learning_rate(cfg, step, wall() / limit)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        set_lr(opt, learning_rate(cfg, step, wall() / limit))
         opt.step()
         step += 1
         for k, v in out.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach())
+            sums[k] = sums.get(k, 0.0) + v.detach()
         if step % cfg.log_every == 0 or step == cfg.steps:
             n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
-            logger.log(
+            means = {k: float(v) / n for k, v in sums.items()}
+            run.log(
                 {
                     "step": step,
                     "wall_s": round(wall(), 3),
-                    "lr": opt.lr,
-                    **{f"loss/{k}": v / n for k, v in sums.items()},
+                    "lr": opt.param_groups[0]["lr"],
+                    **{f"loss/{k}": v for k, v in means.items()},
                 }
             )
-            bar.set_postfix(step=step, loss=f"{sums['loss'] / n:.3f}")
+            bar.set_postfix(step=step, loss=f"{means['loss']:.3f}")
             sums = {}
         if step % cfg.save_every == 0 or step == cfg.steps:
             save()
@@ -275,7 +332,6 @@ def train_vla(cfg: VLATrainConfig) -> dict:
     if saved["step"] != step:
         save()  # stopped by the time limit between saves
     bar.close()
-    logger.close()
-    summary = {"final_step": step, "wall_s": round(wall(), 1)}
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return run.finish(
+        {"final_step": step, "wall_s": round(wall(), 1), "world_size": run.world_size}
+    )

@@ -1,31 +1,121 @@
 """Task options from the command line: ``--env-option push.force_n=30,120``.
 
 Each option is ``PATH=VALUE``, where ``PATH`` names a field of the task's config dataclass
-(dots descend into nested configs such as ``push`` or ``randomization``) and ``VALUE`` is
-parsed by the field's type: numbers, ``true``/``false``, strings, and comma-separated tuples.
-The config's own checks then run on the result, so an out-of-range value is the same
-one-line error as in Python.
+(dots descend into nested configs such as ``push`` or ``randomization``). The options become
+tyro arguments against the config's own dataclass (``push.force_n=30,120`` is
+``--push.force-n 30 120``), so values are parsed by the fields' types: numbers,
+``true``/``false`` (or ``1``/``0``), strings, and comma-separated tuples. The config's own
+checks then run on the result, so an out-of-range value is the same one-line error as in
+Python; every other mistake is a one-line error too, never a help screen.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import math
 import typing
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
+import tyro
+from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec, PrimitiveTypeInfo
+
 from physiflow.errors import UserError
+
+_REGISTRY = ConstructorRegistry()
+_TRUE, _FALSE = ("true", "1"), ("false", "0")
+
+
+@_REGISTRY.primitive_rule
+def _bool_rule(info: PrimitiveTypeInfo) -> PrimitiveConstructorSpec | None:
+    """Booleans spelled as on a command line (tyro's own rule takes only True and False)."""
+    if info.type is not bool:
+        return None
+
+    def parse(args: list[str]) -> bool:
+        text = args[0].lower()
+        if text not in _TRUE + _FALSE:
+            raise ValueError(f"{args[0]!r} is not a bool")
+        return text in _TRUE
+
+    return PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="{true,false}",
+        instance_from_str=parse,
+        is_instance=lambda x: isinstance(x, bool),
+        str_from_instance=lambda x: ["true" if x else "false"],
+    )
 
 
 def apply_options(config: Any, options: Sequence[str]) -> Any:
     """``config`` with each ``PATH=VALUE`` of ``options`` set (a new frozen dataclass)."""
+    if not options:
+        return config
+    args, parsed = [], []
     for option in options:
         path, sep, value = option.partition("=")
         if not sep or not path:
             raise UserError(f"--env-option {option!r}: expected PATH=VALUE, e.g. push.enabled=0")
-        config = _set(config, path.split("."), value, option)
-    return config
+        kind = _field_type(config, path.split("."), option)
+        tokens = _tokens("--" + path.replace("_", "-"), value, kind)
+        args += tokens
+        parsed.append((option, value, kind, tokens))
+    try:
+        return _cli(config, args)
+    except SystemExit:
+        # tyro refuses a value without saying which in a form worth passing on: find the
+        # option it refuses on its own, and name it and the type it expects.
+        for option, value, kind, tokens in parsed:
+            try:
+                _cli(config, tokens)
+            except SystemExit:
+                raise UserError(_bad_value(option, value, kind)) from None
+            except UserError:
+                pass
+        raise UserError(f"--env-option {' '.join(options)!r}: not a valid set of options") from None
+
+
+def _cli(config: Any, args: list[str]) -> Any:
+    """tyro against the config's dataclass, with ``config`` as the defaults; it prints nothing
+    (a bad value raises SystemExit) and the config's ``__post_init__`` checks run."""
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        return tyro.cli(
+            type(config),
+            default=config,
+            args=args,
+            console_outputs=False,
+            add_help=False,
+            config=(tyro.conf.FlagConversionOff,),
+            registry=_REGISTRY,
+        )
+
+
+def _tokens(flag: str, value: str, kind: Any) -> list[str]:
+    """tyro's arguments for one option: a tuple's items one by one; any other value joined to
+    its flag, so that one starting with a dash is still a value."""
+    if typing.get_origin(kind) is tuple:
+        return [flag, *(t.strip() for t in value.split(","))]
+    return [f"{flag}={value}"]
+
+
+def _bad_value(option: str, value: str, kind: Any) -> str:
+    if typing.get_origin(kind) is tuple:
+        args = typing.get_args(kind)
+        if len(args) == 2 and args[1] is Ellipsis:
+            expected = f"comma-separated values ({_type_name(args[0])}, ...)"
+        else:
+            names = ", ".join(_type_name(a) for a in args)
+            expected = f"{len(args)} comma-separated values ({names})"
+        return f"--env-option {option!r}: expected {expected}, got {value!r}"
+    return f"--env-option {option!r}: {value!r} is not a {_type_name(kind)}"
+
+
+def _type_name(kind: Any) -> str:
+    return getattr(kind, "__name__", str(kind))
 
 
 def option_names(config: Any, prefix: str = "") -> list[str]:
@@ -40,7 +130,9 @@ def option_names(config: Any, prefix: str = "") -> list[str]:
     return names
 
 
-def _set(config: Any, path: list[str], value: str, option: str) -> Any:
+def _field_type(config: Any, path: list[str], option: str) -> Any:
+    """The type of the field ``path`` names in ``config``, or a one-line error naming the
+    options there are."""
     fields = {f.name: f for f in dataclasses.fields(config)}
     name = path[0]
     if name not in fields:
@@ -52,34 +144,10 @@ def _set(config: Any, path: list[str], value: str, option: str) -> Any:
     if dataclasses.is_dataclass(current):
         if len(path) == 1:
             raise UserError(f"--env-option {option!r}: {name} is a group; set one of its fields")
-        new = _set(current, path[1:], value, option)
-    elif len(path) > 1:
+        return _field_type(current, path[1:], option)
+    if len(path) > 1:
         raise UserError(f"--env-option {option!r}: {name} has no fields")
-    else:
-        kind = typing.get_type_hints(type(config))[name]
-        new = _parse(value, kind, option)
-    return dataclasses.replace(config, **{name: new})
-
-
-def _parse(text: str, kind: Any, option: str) -> Any:
-    if typing.get_origin(kind) is tuple:
-        args = typing.get_args(kind)
-        items = [t.strip() for t in text.split(",")]
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_parse(t, args[0], option) for t in items)
-        if len(items) != len(args):
-            raise UserError(f"--env-option {option!r}: expected {len(args)} comma-separated values")
-        return tuple(_parse(t, a, option) for t, a in zip(items, args, strict=True))
-    try:
-        if kind is bool:
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError
-            return text.lower() in ("true", "1")
-        if kind in (int, float, str):
-            return kind(text)
-    except ValueError:
-        raise UserError(f"--env-option {option!r}: {text!r} is not a {kind.__name__}") from None
-    raise UserError(f"--env-option {option!r}: options of type {kind} cannot be set here")
+    return typing.get_type_hints(type(config))[name]
 
 
 # -- checks the task configs run on themselves -----------------------------------------------

@@ -342,3 +342,18 @@ def test_nan_actions_name_the_env_and_step_and_leave_the_state(name):
     np.testing.assert_array_equal(env.sim.state, before)  # nothing was stepped
     with pytest.raises(UserError, match=r"action has shape \(3, 2\), expected \(3, "):
         env.step(np.zeros((3, 2)))
+
+
+def test_sensor_readings_after_a_reset_do_not_depend_on_the_scratch_data():
+    """A reset computes the new state's sensor readings in an MjData that threaded rollouts
+    also step, so what it held before depends on which thread stepped which env. The contact
+    solver warm-starts from it: unless it starts clean, the foot forces right after a reset
+    (in ``privileged``) differ from run to run."""
+    env = G1Stand(num_envs=2, seed=0, config=CALM)
+    env.reset()
+    qpos, qvel = env.sim.qpos.copy(), env.sim.qvel.copy()
+    fresh = env.sim.sensordata.copy()
+    scratch = env.sim._datas[0]
+    scratch.qacc_warmstart[:] = np.random.default_rng(0).normal(0.0, 50.0, scratch.model.nv)
+    env.sim.set_state(np.arange(2), qpos, qvel)
+    np.testing.assert_array_equal(env.sim.sensordata, fresh)

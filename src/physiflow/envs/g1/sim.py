@@ -69,6 +69,10 @@ class BatchedSim:
         self.state[idx, self._qvel0 : self._qvel0 + self.model.nv] = qvel
         d = self._datas[0]
         for i in idx:
+            # A clean slate first: the constraint solver warm-starts from whatever this MjData
+            # last held, which after a threaded rollout depends on which thread stepped which
+            # env, and the contact-force sensors would differ from run to run.
+            mujoco.mj_resetData(self.models[i], d)
             mujoco.mj_setState(self.models[i], d, self.state[i], FULL)
             mujoco.mj_forward(self.models[i], d)
             self.sensordata[i] = d.sensordata

@@ -5,11 +5,9 @@ import torch
 
 from physiflow.core import (
     clipped_surrogate,
-    clipped_surrogate_and_grad,
     importance_ratio,
     reinforce_surrogate,
     value_loss,
-    value_loss_and_grad,
 )
 
 
@@ -60,54 +58,3 @@ def test_value_loss_and_its_clip():
     # Old value 0, eps 0.5: the clipped prediction is 0.5, error 1.5^2 > 1^2, so it counts.
     clipped = value_loss(torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([0.0]), 0.5)
     assert clipped.item() == pytest.approx(2.25)
-
-
-def test_clipped_surrogate_grad_by_hand_and_against_autograd():
-    # r = 0.5, 1.0, 1.5 with A = 1, -1, 1 and eps 0.2: the first keeps its gradient (A > 0 and
-    # r below the range: the min takes the unclipped term), the second is inside the range,
-    # the third is locked (A > 0, r > 1 + eps). dL/dr = A / n = 1/3, -1/3, 0 with n = 3, and
-    # dL/d log r = r dL/dr = 0.5/3, -1/3, 0.
-    log_ratio = torch.log(torch.tensor([0.5, 1.0, 1.5])).requires_grad_()
-    adv = torch.tensor([1.0, -1.0, 1.0])
-    expected = torch.tensor([0.5, -1.0, 0.0]) / 3
-    objective, grad = clipped_surrogate_and_grad(log_ratio.detach().exp(), adv, 0.2)
-    torch.testing.assert_close(grad, expected)
-    reference = clipped_surrogate(log_ratio.exp(), adv, 0.2)
-    torch.testing.assert_close(objective, reference.detach())
-    reference.backward()
-    torch.testing.assert_close(log_ratio.grad, expected)
-    lr = torch.randn(1000).requires_grad_()
-    a = torch.randn(1000)
-    reference = clipped_surrogate(lr.exp(), a, 0.2)
-    reference.backward()
-    objective, grad = clipped_surrogate_and_grad(lr.detach().exp(), a, 0.2)
-    torch.testing.assert_close(grad, lr.grad)
-    torch.testing.assert_close(objective, reference.detach())
-
-
-def test_value_loss_grad_by_hand_and_against_autograd():
-    # V = 1, R = 0: 2 (V - R) / n = 1 with n = 2. With old values 0.5 and clip 0.2 the clipped
-    # value is 0.7; (1 - 0)^2 > 0.7^2, so the unclipped error is kept. Second sample V = 0,
-    # R = 1, V_old = 0.5: clipped value 0.3, error 0.7^2 < 1, unclipped kept: 2 (0 - 1) / 2.
-    values = torch.tensor([1.0, 0.0])
-    returns = torch.tensor([0.0, 1.0])
-    torch.testing.assert_close(value_loss_and_grad(values, returns)[1], torch.tensor([1.0, -1.0]))
-    old = torch.tensor([0.5, 0.5])
-    torch.testing.assert_close(
-        value_loss_and_grad(values, returns, old, 0.2)[1], torch.tensor([1.0, -1.0])
-    )
-    # V = 1 moved away from V_old = 0 towards R = 2: the clipped value 0.2 errs more and is
-    # held at its bound, so no gradient.
-    torch.testing.assert_close(
-        value_loss_and_grad(torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([0.0]), 0.2)[1],
-        torch.tensor([0.0]),
-    )
-    v = torch.randn(1000, requires_grad=True)
-    ret, vold = torch.randn(1000), torch.randn(1000)
-    for old_values in (None, vold):
-        v.grad = None
-        loss = value_loss(v, ret, old_values, 0.2)
-        loss.backward()
-        ours, grad = value_loss_and_grad(v.detach(), ret, old_values, 0.2)
-        torch.testing.assert_close(grad, v.grad)
-        torch.testing.assert_close(ours, loss.detach())

@@ -1,5 +1,7 @@
 """Distributions, models, optimizer and normaliser against torch's reference implementations."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ from physiflow.envs.base import ActionSpace
 from physiflow.rl.distributions import Categorical, DiagGaussian
 from physiflow.rl.models import ActorCritic, ModelSpec
 from physiflow.rl.normalizer import RunningNorm
-from physiflow.rl.optim import Adam, clip_grad_norm
+from physiflow.rl.optim import Adam
 
 
 def test_categorical_matches_torch():
@@ -76,54 +78,51 @@ def test_asymmetric_critic_reads_privileged_obs():
     assert model.critic[0].in_features == 8 and model.actor[0].in_features == 3
 
 
-@pytest.mark.parametrize("fused", [True, False])
-def test_adam_matches_torch_adam(fused):
+def _train_steps(net, opt, steps, seed, bias_waits=0):
+    gen = torch.Generator().manual_seed(seed)
+    for t in range(steps):
+        x = torch.randn(8, 4, generator=gen)
+        opt.zero_grad()
+        out = net(x) if t >= bias_waits else x @ net.weight.T
+        (out**2).mean().backward()
+        opt.step()
+
+
+def test_adam_state_round_trips_for_an_exact_resume():
+    """Saving after 5 steps (the bias has not stepped yet: it waits, as the actor does in the
+    critic warm-up) and loading into a fresh optimizer continues exactly as the original."""
     torch.manual_seed(0)
     a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    opt_a = Adam(a.parameters(), lr=1e-2, eps=1e-5)
+    _train_steps(a, opt_a, 5, seed=1, bias_waits=10)
+    state = {k: v.clone() for k, v in opt_a.state_tensors().items()}
+    assert float(state["adam.step.0"]) == 5 and float(state["adam.step.1"]) == 0
+    assert int(state["adam.steps"]) == 5
     b.load_state_dict(a.state_dict())
-    ours = Adam(a.parameters(), lr=1e-2, eps=1e-5)
-    ours.fused = fused and ours.fused
-    ref = torch.optim.Adam(b.parameters(), lr=1e-2, eps=1e-5)
-    for _ in range(20):
-        x = torch.randn(8, 4)
-        for net, opt in ((a, ours), (b, ref)):
-            opt.zero_grad()
-            (net(x) ** 2).mean().backward()
-            opt.step()
+    opt_b = Adam(b.parameters(), lr=1e-2, eps=1e-5)
+    opt_b.load_state_tensors(state)
+    for net, opt in ((a, opt_a), (b, opt_b)):
+        _train_steps(net, opt, 20, seed=2, bias_waits=3)
     for p, q in zip(a.parameters(), b.parameters(), strict=True):
-        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+        assert torch.equal(p, q)
 
 
-@pytest.mark.parametrize("fused", [True, False])
-def test_adam_skips_parameters_without_gradients_like_torch(fused):
-    """A parameter that waits (the actor during the critic warm-up) and then joins takes the
-    steps torch's Adam takes: its own step count, no decayed moments."""
-    torch.manual_seed(0)
-    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
-    b.load_state_dict(a.state_dict())
-    ours = Adam(a.parameters(), lr=1e-2)
-    ours.fused = fused and ours.fused
-    ref = torch.optim.Adam(b.parameters(), lr=1e-2)
-    for t in range(30):
-        x = torch.randn(8, 4)
-        for net, opt in ((a, ours), (b, ref)):
-            opt.zero_grad()
-            out = net(x) if t >= 20 else x @ net.weight.T  # the bias waits 20 steps
-            (out**2).mean().backward()
-            opt.step()
-        if t == 19:
-            torch.testing.assert_close(a.bias, b.bias)  # untouched so far
-    for p, q in zip(a.parameters(), b.parameters(), strict=True):
-        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
-
-
-def test_clip_grad_norm_matches_torch():
-    p = torch.nn.Parameter(torch.zeros(3))
-    q = torch.nn.Parameter(torch.zeros(3))
-    p.grad, q.grad = torch.tensor([3.0, 0.0, 0.0]), torch.tensor([3.0, 0.0, 0.0])
-    clip_grad_norm([p], 1.0)
-    torch.nn.utils.clip_grad_norm_([q], 1.0)
-    torch.testing.assert_close(p.grad, q.grad)
+def test_adam_loads_checkpoints_with_one_shared_step_count():
+    """Checkpoints from before per-parameter counts hold only ``adam.steps``: every moment
+    resumes with that count, so the next step's bias correction is that of step 4."""
+    p = torch.nn.Parameter(torch.zeros(2))
+    opt = Adam([p], lr=0.1)
+    m, v = torch.tensor([0.1, -0.2]), torch.tensor([0.01, 0.04])
+    opt.load_state_tensors(
+        {"adam.steps": torch.tensor(3), "adam.exp_avg.0": m, "adam.exp_avg_sq.0": v}
+    )
+    p.grad = torch.tensor([1.0, 1.0])
+    opt.step()
+    # step 4: m = 0.9 m + 0.1 g, v = 0.999 v + 0.001 g^2, p -= lr m/(1 - 0.9^4) /
+    # (sqrt(v/(1 - 0.999^4)) + eps)
+    m4, v4 = 0.9 * m + 0.1, 0.999 * v + 0.001
+    expected = -0.1 * (m4 / (1 - 0.9**4)) / ((v4 / (1 - 0.999**4)).sqrt() + 1e-8)
+    torch.testing.assert_close(p.detach(), expected)
 
 
 def test_running_norm_matches_numpy():
@@ -155,11 +154,11 @@ def test_init_from_ppo_widens_the_actor_exactly(tmp_path):
     from pathlib import Path
 
     from physiflow.rl.config import preset
-    from physiflow.rl.evaluate import load_policy
     from physiflow.rl.runner import PPORunner
+    from physiflow.utils.loaders import load_policy
 
     shipped = Path(__file__).parents[2] / "checkpoints" / "g1-stand"
-    old, _ = load_policy(shipped)
+    old = load_policy(shipped).model
     base = preset("g1-stand", "g1-stand")
     cfg = dataclasses.replace(
         base,
@@ -176,7 +175,7 @@ def test_init_from_ppo_widens_the_actor_exactly(tmp_path):
     assert new.actor[0].weight.shape[1] > old.actor[0].weight.shape[1]
     with pytest.raises(Exception, match="the body must match"):
         bad = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, hidden_sizes=(32,)))
-        PPORunner(bad, tmp_path)
+        PPORunner(bad, tmp_path / "bad")
 
 
 def test_mirror_loss_makes_the_deployed_policy_symmetric():
@@ -194,7 +193,7 @@ def test_mirror_loss_makes_the_deployed_policy_symmetric():
         normalize_obs=True,
     )
     model = ActorCritic(spec)
-    _orthogonal(model.actor._linears[-1], 1.0)  # outputs of order 1, so asymmetry shows
+    _orthogonal(model.actor[-1], 1.0)  # outputs of order 1, so asymmetry shows
     scale, shift = torch.tensor([1.0, 2.0, 3.0, 0.5]), torch.tensor([1.0, -1.0, 0.5, 2.0])
     model.obs_norm["policy"].observe(torch.randn(4096, 4) * scale + shift)
     model.obs_norm["policy"].commit()
@@ -269,8 +268,17 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
         init_log_std=-0.3,
     )
     model = ActorCritic(spec)
-    cfg = PPOConfig(num_envs=1, num_steps=32, minibatch_size=32, value_coef=0.7, **options)
+    cfg = PPOConfig(
+        num_envs=1,
+        num_steps=32,
+        minibatch_size=32,
+        value_coef=0.7,
+        critic_warmup_iterations=1 if warming_up else 0,
+        **options,
+    )
     algo = PPO(model, cfg, storage=None, num_updates=1, generator=torch.Generator())
+    assert algo.closed_form is not None  # "auto" picks the closed form for these
+    closed_form = algo.closed_form
     n = 32
     obs = {g: torch.randn(n, *s) * 2 for g, s in shapes.items()}
     with torch.no_grad():
@@ -286,9 +294,10 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
         returns=torch.randn(n),
     )
     results = {}
-    for name, fn in (("autograd", algo._autograd_grads), ("analytic", algo._analytic_grads)):
+    for name, path in (("autograd", None), ("analytic", closed_form)):
+        algo.closed_form = path
         model.zero_grad(set_to_none=True)
-        out = fn(mb, 0.2, warming_up)
+        out = algo._gradients(mb, 0.2, algo.active_terms())
         results[name] = (
             [None if p.grad is None else p.grad.clone() for p in model.parameters()],
             out,
@@ -300,8 +309,12 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
         assert (a is None) == (b is None), name
         if a is not None:
             torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6, msg=name)
-    for a, b in zip(auto_out[:4], our_out, strict=True):
-        torch.testing.assert_close(b.detach(), a.detach())
+    torch.testing.assert_close(our_out[0], auto_out[0])
+    assert our_out[1].keys() == auto_out[1].keys()
+    for name, value in auto_out[1].items():
+        torch.testing.assert_close(our_out[1][name], value, msg=name)
+    if warming_up:  # the actor waits: autograd leaves it without gradients, and so must we
+        assert all(p.grad is None for p in model.actor.parameters())
 
 
 def test_running_norm_follows_every_change_of_its_statistics():
@@ -329,3 +342,27 @@ def test_running_norm_follows_every_change_of_its_statistics():
     torch.testing.assert_close(norm(x), reference(norm))
     norm.count.fill_(0.0)
     torch.testing.assert_close(norm(x), x)
+
+
+def test_configs_from_before_the_merged_advantage_norm_still_load():
+    """Old config.json files hold ``normalize_advantages`` beside ``advantage_norm`` and
+    ``gradients: analytic``, which then meant "closed form unless a term needs autograd"."""
+    from pathlib import Path
+
+    from physiflow.rl.config import from_dict, preset, to_dict
+
+    def old(**ppo):
+        d = to_dict(preset("debug"))
+        d["ppo"] = {k: v for k, v in d["ppo"].items() if k != "advantage_norm"} | ppo
+        return from_dict(d).ppo
+
+    p = old(normalize_advantages=False, advantage_norm="minibatch", gradients="analytic")
+    assert (p.advantage_norm, p.gradients) == ("none", "auto")
+    assert old(normalize_advantages=True, advantage_norm="running").advantage_norm == "running"
+    assert old(normalize_advantages=True).advantage_norm == "rollout"  # the old default
+    assert old(gradients="analytic").gradients == "analytic"  # a new config means it
+    assert from_dict(to_dict(preset("default"))) == preset("default")
+    for run in ("g1-stand", "g1-balance"):
+        path = Path(__file__).parents[2] / "checkpoints" / run / "config.json"
+        cfg = from_dict(json.loads(path.read_text()))
+        assert cfg.ppo.advantage_norm == "rollout" and cfg.ppo.gradients == "auto"

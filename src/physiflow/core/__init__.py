@@ -5,11 +5,9 @@ Every function is time-major (``[T, ...]``) and documented with the equation it 
 
 from physiflow.core.objectives import (
     clipped_surrogate,
-    clipped_surrogate_and_grad,
     importance_ratio,
     reinforce_surrogate,
     value_loss,
-    value_loss_and_grad,
 )
 from physiflow.core.returns import discounted_returns, gae, td_error, td_target
 from physiflow.core.tabular import (
@@ -24,7 +22,6 @@ from physiflow.core.tabular import (
 __all__ = [
     "TabularMDP",
     "clipped_surrogate",
-    "clipped_surrogate_and_grad",
     "discounted_returns",
     "gae",
     "importance_ratio",
@@ -37,5 +34,4 @@ __all__ = [
     "td_target",
     "v_from_q",
     "value_loss",
-    "value_loss_and_grad",
 ]

@@ -46,15 +46,14 @@ class PPOConfig:
     """Weight of L^VF in the loss."""
     entropy_coef: float = 0.0
     """Weight of the entropy bonus."""
-    normalize_advantages: bool = True
-    """Normalise advantages to zero mean and unit std, or a running scale (see advantage_norm)."""
-    advantage_norm: Literal["rollout", "minibatch", "running"] = "rollout"
-    """Over the whole rollout once (rsl_rl's default), over each minibatch (SB3, CleanRL), or
-    ``running``: centred per rollout but scaled by the mean advantage variance of all rollouts
-    so far. Once a policy stops failing, a rollout's advantages are only the critic's noise, and
-    scaling them to unit variance turns it into full-size policy steps that can undo a solved
-    task (CartPole with --normalize-obs: 2 of 24 final policies collapsed; 1 of 24 with
-    ``running``, none with it and --max-grad-norm 0.25)."""
+    advantage_norm: Literal["none", "rollout", "minibatch", "running"] = "rollout"
+    """How GAE advantages are normalised: ``none``; to zero mean and unit std over the whole
+    rollout once (rsl_rl's default) or over each minibatch (SB3, CleanRL); or ``running``:
+    centred per rollout but scaled by the mean advantage variance of all rollouts so far. Once
+    a policy stops failing, a rollout's advantages are only the critic's noise, and scaling them
+    to unit variance turns it into full-size policy steps that can undo a solved task
+    (CartPole with --normalize-obs: 2 of 24 final policies collapsed; 1 of 24 with ``running``,
+    none with it and --max-grad-norm 0.25). ``mc`` advantages are never normalised."""
 
     lr: float = 3e-4
     """Adam learning rate."""
@@ -71,10 +70,11 @@ class PPOConfig:
     """K: passes over each rollout."""
     minibatch_size: int | None = 256
     """Samples per gradient step; None uses the whole rollout."""
-    gradients: Literal["analytic", "autograd"] = "analytic"
-    """How the update differentiates the loss: ``analytic``, the closed-form chain rule through
-    the MLPs (1.8x faster on CartPole's 64x64 networks), or ``autograd`` (always used with the
-    mirror loss). Both give the same gradients to rounding."""
+    gradients: Literal["auto", "autograd", "analytic"] = "auto"
+    """How the update differentiates the loss: ``autograd``; ``analytic``, the closed-form
+    chain rule of ``physiflow.rl.analytic`` (faster on small MLPs; an error where a loss term or
+    a layer has no closed form, e.g. the mirror loss); ``auto``: analytic where it applies, else
+    autograd. Both give the same gradients to rounding."""
     max_grad_norm: float | None = 0.5
     """Clip the global gradient norm; None disables."""
     adam_eps: float = 1e-5
@@ -215,6 +215,13 @@ def from_dict(d: dict) -> TrainConfig:
     for key in ("hidden_sizes", "critic_obs", "actor_obs"):
         if key in ppo:
             ppo[key] = tuple(ppo[key])
+    if "normalize_advantages" in ppo:
+        # Configs from before advantage_norm took "none": a switch and a mode. There,
+        # gradients "analytic" (the default) meant "closed form unless a term needs autograd".
+        if not ppo.pop("normalize_advantages"):
+            ppo["advantage_norm"] = "none"
+        if ppo.get("gradients") == "analytic":
+            ppo["gradients"] = "auto"
     known = {f.name for f in dataclasses.fields(PPOConfig)}
     unknown = set(ppo) - known
     if unknown:
@@ -268,7 +275,7 @@ def _seed() -> TrainConfig:
             clip_eps=0.2,
             value_coef=0.5,
             entropy_coef=0.01,
-            normalize_advantages=False,
+            advantage_norm="none",
             lr=0.002,
             lr_schedule="constant",
             epochs=4,

@@ -37,32 +37,6 @@ class Categorical:
     def mode(logits: Tensor) -> Tensor:
         return logits.argmax(-1)
 
-    @staticmethod
-    def log_prob_entropy(logits: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(log pi(a|s), entropy, log-softmax, softmax) from one log-softmax; the last two are
-        what ``backward`` needs."""
-        log_p = torch.log_softmax(logits, dim=-1)
-        p = log_p.exp()
-        log_prob = log_p.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-        return log_prob, -(p * log_p).sum(-1), log_p, p
-
-    @staticmethod
-    def backward(
-        log_p: Tensor,
-        p: Tensor,
-        actions: Tensor,
-        g_log_prob: Tensor,
-        g_entropy: Tensor | None = None,
-    ) -> Tensor:
-        """d/d logits of sum_i g_log_prob_i log pi(a_i|s_i) + g_entropy_i H_i, from the
-        log-softmax and softmax: d log pi(a)/dz = onehot(a) - p, dH/dz = -p (log p + H)."""
-        grad = p * -g_log_prob.unsqueeze(-1)
-        grad.scatter_add_(-1, actions.long().unsqueeze(-1), g_log_prob.unsqueeze(-1))
-        if g_entropy is not None:
-            entropy = -(p * log_p).sum(-1, keepdim=True)
-            grad -= p * (log_p + entropy) * g_entropy.unsqueeze(-1)
-        return grad
-
 
 class DiagGaussian:
     """pi(a|s) = N(mean(s), diag(exp(log_std))^2), with a state-independent log_std."""
@@ -84,23 +58,3 @@ class DiagGaussian:
     @staticmethod
     def mode(mean: Tensor) -> Tensor:
         return mean
-
-    @staticmethod
-    def backward(
-        mean: Tensor,
-        log_std: Tensor,
-        actions: Tensor,
-        g_log_prob: Tensor,
-        g_entropy: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """(d/d mean, d/d log_std) of sum_i g_log_prob_i log pi(a_i|s_i) + g_entropy_i H_i:
-        d log pi/d mean = z / sigma, d log pi/d log_std = z^2 - 1 with z = (a - mean) / sigma,
-        dH/d log_std = 1."""
-        inv_std = torch.exp(-log_std)
-        z = (actions - mean) * inv_std
-        g = g_log_prob.unsqueeze(-1)
-        g_mean = g * z * inv_std
-        g_log_std = (g * (z * z - 1.0)).sum(0)
-        if g_entropy is not None:
-            g_log_std = g_log_std + g_entropy.sum()
-        return g_mean, g_log_std

@@ -73,12 +73,7 @@ class ModelSpec:
 class MLP(nn.Sequential):
     """Linear layers with an activation between them, orthogonally initialised: sqrt(2) on
     hidden layers, ``out_gain`` on the output layer (0.01 for the policy so that it starts near
-    uniform, 1 for the value).
-
-    The parameters live in an ``nn.Sequential`` (the usual state-dict names), but ``forward``
-    calls the functional ops directly: in a rollout loop with small batches, the per-module
-    call overhead is a large share of the network's cost.
-    """
+    uniform, 1 for the value)."""
 
     def __init__(
         self,
@@ -97,57 +92,6 @@ class MLP(nn.Sequential):
         if final_activation:
             layers.append(ACTIVATIONS[act]())
         super().__init__(*layers)
-        self._act = _FUNCTIONAL[act]
-        self._act_grad = _GRADIENTS[act]
-        self._final = final_activation
-        self._linears = [m for m in self if isinstance(m, nn.Linear)]
-        # (weight, bias) of each layer, fetched once: a Module attribute lookup costs about as
-        # much as a small layer's arithmetic. The Parameter objects stay the same through
-        # .to(), load_state_dict() and the optimizer's in-place updates.
-        self._weights = [(m.weight, m.bias) for m in self._linears]
-
-    def forward(self, x: Tensor) -> Tensor:
-        last = len(self._weights) - 1
-        for i, (weight, bias) in enumerate(self._weights):
-            x = nn.functional.linear(x, weight, bias)
-            if i < last or self._final:
-                x = self._act(x)
-        return x
-
-    def forward_cached(self, x: Tensor) -> list[Tensor]:
-        """The input and every layer's output (after its activation), for ``backward``."""
-        outs = [x]
-        last = len(self._weights) - 1
-        for i, (weight, bias) in enumerate(self._weights):
-            x = nn.functional.linear(x, weight, bias)
-            if i < last or self._final:
-                x = self._act(x)
-            outs.append(x)
-        return outs
-
-    def backward(self, outs: list[Tensor], grad: Tensor, input_grad: bool = False):
-        """Backpropagate ``grad`` (d/d the output) through the cached pass ``outs``: sets each
-        parameter's ``.grad`` and returns d/d the input if ``input_grad``."""
-        last = len(self._weights) - 1
-        for i in range(last, -1, -1):
-            weight, bias = self._weights[i]
-            if i < last or self._final:
-                grad = self._act_grad(grad, outs[i + 1])
-            weight.grad = grad.t().mm(outs[i])
-            bias.grad = grad.sum(0)
-            if i > 0 or input_grad:
-                grad = grad.mm(weight)
-        return grad if input_grad else None
-
-
-_FUNCTIONAL = {"tanh": torch.tanh, "relu": torch.relu, "elu": nn.functional.elu}
-# d activation, from the activation's output y: tanh' = 1 - y^2, relu' = [y > 0],
-# elu' = 1 for y > 0 and y + 1 below (alpha = 1).
-_GRADIENTS = {
-    "tanh": lambda g, y: torch.ops.aten.tanh_backward(g, y),
-    "relu": lambda g, y: torch.ops.aten.threshold_backward(g, y, 0.0),
-    "elu": lambda g, y: torch.ops.aten.elu_backward(g, 1.0, 1.0, 1.0, True, y),
-}
 
 
 def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -213,7 +157,7 @@ class ActorCritic(nn.Module):
         return torch.cat([obs[g].flatten(1) for g in groups], dim=-1)
 
     # -- heads ------------------------------------------------------------------------------
-    def _heads(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def heads(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """(actor output, value) in one pass; the actor output is logits or the Gaussian mean."""
         if self.trunk is not None:
             h = self.trunk(self._cat(obs, self.spec.actor_obs))
@@ -228,84 +172,26 @@ class ActorCritic(nn.Module):
 
     def act(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         """Sample a ~ pi(.|s); return (action, log pi(a|s), V(s))."""
-        out, value = self._heads(obs)
+        out, value = self.heads(obs)
         if self.discrete:
             action = Categorical.sample(out)
             return action, Categorical.log_prob(out, action), value
         action = DiagGaussian.sample(out, self.log_std)
         return action, DiagGaussian.log_prob(out, self.log_std, action), value
 
-    def evaluate(self, obs: dict[str, Tensor], actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(log pi(a|s), entropy of pi(.|s), V(s)) for stored actions, with gradients."""
-        out, value = self._heads(obs)
+    def log_prob_entropy(self, out: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
+        """(log pi(a|s), entropy of pi(.|s)) from the actor output (logits or the mean)."""
         if self.discrete:
-            return Categorical.log_prob(out, actions), Categorical.entropy(out), value
+            return Categorical.log_prob(out, actions), Categorical.entropy(out)
         return (
             DiagGaussian.log_prob(out, self.log_std, actions),
             DiagGaussian.entropy(out, self.log_std),
-            value,
         )
 
-    @torch.no_grad()
-    def evaluate_cached(
-        self, obs: dict[str, Tensor], actions: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, dict]:
-        """``evaluate`` without autograd, plus what ``backward`` needs to differentiate it."""
-        cache: dict = {"actions": actions}
-        if self.trunk is not None:
-            cache["trunk"] = self.trunk.forward_cached(self._cat(obs, self.spec.actor_obs))
-            h = cache["trunk"][-1]
-            out = nn.functional.linear(h, self.actor.weight, self.actor.bias)
-            value = nn.functional.linear(h, self.critic.weight, self.critic.bias).squeeze(-1)
-        else:
-            cache["actor"] = self.actor.forward_cached(self._cat(obs, self.spec.actor_obs))
-            cache["critic"] = self.critic.forward_cached(self._cat(obs, self.spec.critic_obs))
-            out, value = cache["actor"][-1], cache["critic"][-1].squeeze(-1)
-        if self.discrete:
-            log_prob, entropy, cache["log_p"], cache["p"] = Categorical.log_prob_entropy(
-                out, actions
-            )
-        else:
-            cache["mean"] = out
-            log_prob = DiagGaussian.log_prob(out, self.log_std, actions)
-            entropy = DiagGaussian.entropy(out, self.log_std)
-        return log_prob, entropy, value, cache
-
-    @torch.no_grad()
-    def backward(
-        self,
-        cache: dict,
-        g_log_prob: Tensor | None,
-        g_entropy: Tensor | None,
-        g_value: Tensor,
-    ) -> None:
-        """Set every parameter's ``.grad`` to d/d theta of sum_i g_log_prob_i log pi(a_i|s_i)
-        + g_entropy_i H_i + g_value_i V(s_i) for the pass in ``cache`` (from
-        ``evaluate_cached``); with ``g_log_prob`` None the actor's parameters get no gradient,
-        as when autograd differentiates a loss that does not involve them."""
-        g_out = None
-        if g_log_prob is not None:
-            if self.discrete:
-                g_out = Categorical.backward(
-                    cache["log_p"], cache["p"], cache["actions"], g_log_prob, g_entropy
-                )
-            else:
-                g_out, self.log_std.grad = DiagGaussian.backward(
-                    cache["mean"], self.log_std, cache["actions"], g_log_prob, g_entropy
-                )
-        g_v = g_value.unsqueeze(-1)
-        if self.trunk is None:
-            if g_out is not None:
-                self.actor.backward(cache["actor"], g_out)
-            self.critic.backward(cache["critic"], g_v)
-            return
-        h = cache["trunk"][-1]
-        self.critic.weight.grad, self.critic.bias.grad = g_v.t().mm(h), g_v.sum(0)
-        g_h = g_v.mm(self.critic.weight)
-        if g_out is not None:
-            self.actor.weight.grad, self.actor.bias.grad = g_out.t().mm(h), g_out.sum(0)
-            g_h = g_h.addmm_(g_out, self.actor.weight)
-        self.trunk.backward(cache["trunk"], g_h)
+    def evaluate(self, obs: dict[str, Tensor], actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(log pi(a|s), entropy of pi(.|s), V(s)) for stored actions, with gradients."""
+        out, value = self.heads(obs)
+        return *self.log_prob_entropy(out, actions), value
 
     def actor_output(self, obs: dict[str, Tensor]) -> Tensor:
         """The actor head alone (logits or the Gaussian mean) for normalised observations."""

@@ -1,29 +1,28 @@
-"""Adam and global-norm gradient clipping over parameter lists.
+"""PPO's optimizer: ``torch.optim.Adam`` with a settable learning rate (the schedules set it
+every update) and its state as named tensors for ``trainer_state.safetensors``, in the layout
+PPO checkpoints have always used, so older runs resume exactly.
 
-Why not ``torch.optim.Adam``: constructing any ``torch.optim.Optimizer`` imports TorchDynamo
-(about 1.5 s of start-up on this CPU, longer than training CartPole), and its per-step
-bookkeeping costs more than the small networks of RL (measured here for an actor-critic of
-two 64x64 MLPs: 200 us per step for torch's foreach Adam, 70 us for its fused one, 28 us for
-the fused kernel called directly). This is the same update rule (Kingma & Ba 2015,
-https://arxiv.org/abs/1412.6980, with torch's placement of eps), through torch's fused kernel
-where the build has one and a few ``torch._foreach`` calls otherwise; a test checks both
-against ``torch.optim.Adam``.
+Constructing any ``torch.optim`` optimizer imports TorchDynamo (``add_param_group`` is wrapped
+in ``torch._disable_dynamo``): 1.3 to 2.5 s of start-up on a 2-core CPU, a sixth of a CartPole
+run. A hand-written Adam in public tensor ops avoids it but steps 3x slower than the fused
+kernel (360-500 against 120-260 us for CartPole's two 64x64 MLPs), which takes back most of the
+start-up it saves, so the library's optimizer it is.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 
 import torch
 from torch import Tensor, nn
 
 
-class Adam:
-    """Adam over a list of parameters. As in ``torch.optim.Adam``, a parameter without a
-    gradient is skipped entirely and each parameter counts its own steps, so a part of the
-    network that waits (the actor during PPO's critic warm-up) starts with correct bias
-    corrections; with one shared count its first steps would be several times ``lr``."""
+class Adam(torch.optim.Adam):
+    """``torch.optim.Adam(fused=True)`` over the parameters that require gradients.
+
+    As in any ``torch.optim.Adam``, a parameter without a gradient is skipped entirely and each
+    parameter counts its own steps, so a part of the network that waits (the actor during
+    PPO's critic warm-up) starts with correct bias corrections."""
 
     def __init__(
         self,
@@ -33,98 +32,52 @@ class Adam:
         eps: float = 1e-8,
     ):
         self.params = [p for p in params if p.requires_grad]
-        self.lr, self.betas, self.eps = lr, betas, eps
-        self.exp_avg = [torch.zeros_like(p) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        self.fused = hasattr(torch, "_fused_adam_")
-        self._counts = [0] * len(self.params)  # per-parameter step counts
+        super().__init__(self.params, lr=lr, betas=betas, eps=eps, fused=True)
+
+    @property
+    def lr(self) -> float:
+        return self.param_groups[0]["lr"]
+
+    @lr.setter
+    def lr(self, value: float) -> None:
+        for group in self.param_groups:
+            group["lr"] = value
 
     @property
     def steps(self) -> int:
         """Steps taken by the most-updated parameter."""
-        return max(self._counts, default=0)
-
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
-
-    def grads(self) -> list[Tensor]:
-        """The gradients that exist (parameters that took part in the loss)."""
-        return [p.grad for p in self.params if p.grad is not None]
-
-    @torch.no_grad()
-    def step(self) -> None:
-        live = [i for i, p in enumerate(self.params) if p.grad is not None]
-        # Parameters with equal step counts share bias corrections: update them together.
-        groups: dict[int, list[int]] = {}
-        for i in live:
-            self._counts[i] += 1
-            groups.setdefault(self._counts[i], []).append(i)
-        for count, idx in groups.items():
-            self._update(idx, count)
-
-    def _update(self, idx: list[int], count: int) -> None:
-        beta1, beta2 = self.betas
-        params = [self.params[i] for i in idx]
-        grads = [p.grad for p in params]
-        exp_avg = [self.exp_avg[i] for i in idx]
-        exp_avg_sq = [self.exp_avg_sq[i] for i in idx]
-        if self.fused:
-            # The kernel reads each parameter's step count from a 0-d tensor; one serves all.
-            step = torch.full((), float(count), device=params[0].device)
-            torch._fused_adam_(
-                params,
-                grads,
-                exp_avg,
-                exp_avg_sq,
-                [],
-                [step] * len(params),
-                lr=self.lr,
-                beta1=beta1,
-                beta2=beta2,
-                weight_decay=0.0,
-                eps=self.eps,
-                amsgrad=False,
-                maximize=False,
-            )
-            return
-        torch._foreach_lerp_(exp_avg, grads, 1.0 - beta1)
-        torch._foreach_mul_(exp_avg_sq, beta2)
-        torch._foreach_addcmul_(exp_avg_sq, grads, grads, 1.0 - beta2)
-        bias1 = 1.0 - beta1**count
-        bias2 = 1.0 - beta2**count
-        denom = torch._foreach_sqrt(exp_avg_sq)
-        torch._foreach_div_(denom, math.sqrt(bias2))
-        torch._foreach_add_(denom, self.eps)
-        torch._foreach_addcdiv_(params, exp_avg, denom, -self.lr / bias1)
+        return max((int(s["step"]) for s in self.state.values()), default=0)
 
     def state_tensors(self) -> dict[str, Tensor]:
+        """The moments and step count of every parameter, by its index; a parameter that has
+        not stepped yet saves zeros (what Adam would start it from)."""
+        state = self.state_dict()["state"]
         out = {"adam.steps": torch.tensor(self.steps)}
-        for i, (m, v) in enumerate(zip(self.exp_avg, self.exp_avg_sq, strict=True)):
-            out[f"adam.exp_avg.{i}"] = m
-            out[f"adam.exp_avg_sq.{i}"] = v
-            out[f"adam.step.{i}"] = torch.tensor(float(self._counts[i]))
+        for i, p in enumerate(self.params):
+            s = state.get(i)
+            out[f"adam.exp_avg.{i}"] = s["exp_avg"] if s else torch.zeros_like(p)
+            out[f"adam.exp_avg_sq.{i}"] = s["exp_avg_sq"] if s else torch.zeros_like(p)
+            out[f"adam.step.{i}"] = torch.tensor(float(s["step"]) if s else 0.0)
         return out
 
     def load_state_tensors(self, state: dict[str, Tensor]) -> None:
+        per_param = {}
         for i, p in enumerate(self.params):
-            for name, buf in (("exp_avg", self.exp_avg[i]), ("exp_avg_sq", self.exp_avg_sq[i])):
+            for name in ("exp_avg", "exp_avg_sq"):
                 saved = state[f"adam.{name}.{i}"]
                 if saved.shape != p.shape:
                     raise ValueError(
                         f"adam.{name}.{i} has shape {tuple(saved.shape)}, "
                         f"parameter has {tuple(p.shape)}"
                     )
-                buf.copy_(saved)
             # Checkpoints from before per-parameter counts hold one shared count.
-            self._counts[i] = int(state.get(f"adam.step.{i}", state["adam.steps"]))
-
-
-@torch.no_grad()
-def clip_grad_norm(params: list[nn.Parameter], max_norm: float) -> Tensor:
-    """Scale all gradients so their joint L2 norm is at most ``max_norm``; returns the norm."""
-    grads = [p.grad for p in params if p.grad is not None]
-    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
-    scale = torch.clamp(max_norm / (total + 1e-6), max=1.0)
-    torch._foreach_mul_(grads, scale)
-    return total
+            step = float(state.get(f"adam.step.{i}", state["adam.steps"]))
+            if step > 0:
+                per_param[i] = {
+                    "step": torch.tensor(step),
+                    # copies: the optimizer updates its state in place
+                    "exp_avg": state[f"adam.exp_avg.{i}"].clone(),
+                    "exp_avg_sq": state[f"adam.exp_avg_sq.{i}"].clone(),
+                }
+        full = self.state_dict()
+        self.load_state_dict({"state": per_param, "param_groups": full["param_groups"]})

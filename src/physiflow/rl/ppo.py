@@ -3,25 +3,80 @@
 The algorithm owns the model, optimizer and storage: ``act`` during sampling,
 ``process_env_step`` after each env step, ``compute_returns`` (GAE, step 2 of the text's flow)
 and ``update`` (steps 3 and 4: maximise L^CLIP, minimise L^VF) once per rollout.
+
+The loss is ``ppo_loss_terms``: -L^CLIP + c_v L^VF - c_e H (+ c_s times the mirror loss), one
+named term each, summed and differentiated by autograd. Where every term and every layer has a
+closed form, ``physiflow.rl.analytic`` computes the same gradient faster (``--gradients``).
 """
 
 from __future__ import annotations
 
-import torch
-from torch import Tensor
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
-from physiflow.core import (
-    clipped_surrogate,
-    clipped_surrogate_and_grad,
-    importance_ratio,
-    value_loss,
-    value_loss_and_grad,
-)
+import torch
+from torch import Tensor, nn
+
+from physiflow.core import clipped_surrogate, importance_ratio, value_loss
 from physiflow.envs.base import Mirror
+from physiflow.errors import UserError
+from physiflow.rl import analytic
 from physiflow.rl.config import PPOConfig
 from physiflow.rl.models import ActorCritic
-from physiflow.rl.optim import Adam, clip_grad_norm
-from physiflow.rl.storage import RolloutStorage
+from physiflow.rl.optim import Adam
+from physiflow.rl.storage import Batch, RolloutStorage
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LossInputs:
+    """What a loss term reads: a minibatch and the model's outputs for it."""
+
+    batch: Batch
+    actor_out: Tensor
+    """The actor head: logits, or the Gaussian mean."""
+    log_probs: Tensor
+    """log pi_theta(a_t|s_t) of the stored actions."""
+    entropy: Tensor
+    """H(pi_theta(.|s_t))."""
+    values: Tensor
+    """V(s_t)."""
+    advantages: Tensor
+    """A_t, normalised as --advantage-norm says."""
+    clip_eps: float
+    old_values: Tensor | None
+    """V(s_t) at collection time, for the value clip; None without it."""
+
+
+@dataclass(frozen=True)
+class LossTerm:
+    """One term of the loss: ``weight * fn(inputs)``, logged as ``loss/<name>``."""
+
+    name: str
+    weight: float
+    fn: Callable[[LossInputs], Tensor]
+    actor: bool = True
+    """Whether the term trains the policy; such terms wait out the critic warm-up."""
+    closed_form: Callable[[LossInputs], tuple[Tensor, analytic.Grads]] | None = None
+    """(the term, its derivative in the model's outputs), for ``physiflow.rl.analytic``."""
+
+
+def clip_objective(x: LossInputs) -> Tensor:
+    """L^CLIP, the objective to maximise."""
+    ratio = importance_ratio(x.log_probs, x.batch.log_probs)
+    return clipped_surrogate(ratio, x.advantages, x.clip_eps)
+
+
+def value_error(x: LossInputs) -> Tensor:
+    """L^VF = E[(V(s_t) - R_t)^2], clipped around the collection-time values if asked."""
+    return value_loss(x.values, x.batch.returns, x.old_values, x.clip_eps)
+
+
+def mean_entropy(x: LossInputs) -> Tensor:
+    """H, the exploration bonus."""
+    return x.entropy.mean()
 
 
 def mirror_loss(model: ActorCritic, obs: dict[str, Tensor], mirror: Mirror) -> Tensor:
@@ -30,6 +85,34 @@ def mirror_loss(model: ActorCritic, obs: dict[str, Tensor], mirror: Mirror) -> T
     out = model.actor_output(obs)
     mirrored = model.actor_output(model.mirror_obs(obs, mirror))
     return ((mirrored - mirror.action(out)) ** 2).mean()
+
+
+def ppo_loss_terms(
+    cfg: PPOConfig, model: ActorCritic, mirror: Mirror | None = None
+) -> list[LossTerm]:
+    """total = -L^CLIP + c_v L^VF - c_e H (+ c_s L^sym)."""
+    terms = [
+        LossTerm("policy", -1.0, clip_objective, closed_form=analytic.clipped_surrogate),
+        LossTerm(
+            "value", cfg.value_coef, value_error, actor=False, closed_form=analytic.value_loss
+        ),
+        LossTerm("entropy", -cfg.entropy_coef, mean_entropy, closed_form=analytic.mean_entropy),
+    ]
+    if cfg.symmetry_coef > 0:
+
+        def symmetry(x: LossInputs) -> Tensor:
+            return mirror_loss(model, x.batch.obs, mirror)
+
+        terms.append(LossTerm("symmetry", cfg.symmetry_coef, symmetry))
+    return terms
+
+
+def total_loss(active: Sequence[LossTerm], values: dict[str, Tensor]) -> Tensor | None:
+    """The loss: the sum of each active term's value times its weight (None if none is)."""
+    loss = None
+    for t in active:
+        loss = t.weight * values[t.name] if loss is None else loss + t.weight * values[t.name]
+    return loss
 
 
 class PPO:
@@ -41,9 +124,12 @@ class PPO:
         num_updates: int,
         generator: torch.Generator,
         mirror: Mirror | None = None,
+        extra_terms: Sequence[LossTerm] = (),
     ):
+        """``mirror`` is the env's left-right symmetry, for the mirror loss; ``extra_terms``
+        are added to the loss as they are."""
         self.model, self.cfg, self.storage = model, cfg, storage
-        self.mirror = mirror  # the env's left-right symmetry, for the mirror loss
+        self.terms = [*ppo_loss_terms(cfg, model, mirror), *extra_terms]
         self.optimizer = Adam(model.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
         self.num_updates = max(num_updates, 1)
         self.generator = generator
@@ -52,8 +138,22 @@ class PPO:
         self.updates_done = 0
         self.adv_var, self.adv_var_count = 0.0, 0  # for advantage_norm="running"
         self.world = 1  # ranks whose gradients are averaged (torchrun)
-        # Closed-form gradients unless a loss term needs autograd (the mirror loss).
-        self.analytic = cfg.gradients == "analytic" and cfg.symmetry_coef == 0
+        self.closed_form = self._closed_form()
+
+    def _closed_form(self) -> analytic.ClosedForm | None:
+        """The accelerator if --gradients allows it and it covers this loss and model."""
+        mode = self.cfg.gradients
+        reason = analytic.unsupported(self.model, self.terms)
+        if mode == "analytic" and reason is not None:
+            raise UserError(
+                f"--gradients analytic: {reason}; use --gradients auto (autograd where the "
+                "closed form does not apply) or autograd"
+            )
+        if mode == "autograd" or reason is not None:
+            log.info("PPO gradients: autograd%s", "" if reason is None else f" ({reason})")
+            return None
+        log.info("PPO gradients: closed form (physiflow.rl.analytic)")
+        return analytic.ClosedForm(self.model)
 
     # -- sampling -----------------------------------------------------------------------------
     @torch.no_grad()
@@ -75,8 +175,6 @@ class PPO:
         else:
             last_values = self.model.value(last_obs)
             self.storage.compute_gae(last_values, self.cfg.gamma, self.cfg.gae_lambda)
-            if not self.cfg.normalize_advantages:
-                return
             if self.cfg.advantage_norm == "rollout":
                 self.storage.normalize_advantages()
             elif self.cfg.advantage_norm == "running":
@@ -100,32 +198,22 @@ class PPO:
         cfg = self.cfg
         self._schedule()
         clip_eps = max(self.clip_eps, 1e-8)
-        device = self.storage.values.device
-        zero = torch.zeros((), device=device)
-        losses = []  # per minibatch: policy objective, value loss, entropy, mirror loss
+        losses = []  # per minibatch: every term's value
         epoch_stats = []  # per epoch: approx KL, clip fraction
-        warming_up = self.updates_done < cfg.critic_warmup_iterations  # the critic alone
+        active = self.active_terms()
         for _ in range(cfg.epochs):
             log_ratios = []
             for mb in self.storage.minibatches(cfg.minibatch_size, self.generator):
                 self.optimizer.zero_grad()
-                if self.analytic:
-                    log_probs, policy_obj, v_loss, ent = self._analytic_grads(
-                        mb, clip_eps, warming_up
-                    )
-                    sym = zero
-                else:
-                    log_probs, policy_obj, v_loss, ent, sym = self._autograd_grads(
-                        mb, clip_eps, warming_up
-                    )
+                log_probs, values = self._gradients(mb, clip_eps, active)
                 self._all_reduce_grads()
                 if cfg.max_grad_norm is not None:
-                    clip_grad_norm(self.optimizer.params, cfg.max_grad_norm)
+                    nn.utils.clip_grad_norm_(self.optimizer.params, cfg.max_grad_norm)
                 self.optimizer.step()
                 # Statistics are reduced once per epoch: per minibatch they would cost as
                 # much as a layer's gradient.
-                losses.append(torch.stack([policy_obj, v_loss, ent, sym]))
-                log_ratios.append(log_probs.detach() - mb.log_probs)
+                losses.append(torch.stack([values[t.name] for t in self.terms]))
+                log_ratios.append(log_probs - mb.log_probs)
             with torch.no_grad():
                 log_ratio = torch.cat(log_ratios)
                 ratio_1 = log_ratio.exp() - 1.0
@@ -141,20 +229,21 @@ class PPO:
                 dist.all_reduce(epoch_kl)
                 epoch_kl = epoch_kl / self.world
             mean_kl = float(epoch_kl)
-            if cfg.lr_schedule == "kl" and not warming_up:
+            if cfg.lr_schedule == "kl" and not self.warming_up:
                 # During the critic warm-up the actor does not move, so KL = 0 would only
                 # inflate the step size for the first real update.
                 self._adapt_lr(mean_kl)
             if cfg.target_kl is not None and mean_kl > cfg.target_kl:
                 break
         self.updates_done += 1
-        loss_means = torch.stack(losses).mean(0).tolist()
+        names = [t.name for t in self.terms]
+        means = dict(zip(names, torch.stack(losses).mean(0).tolist(), strict=True))
         kl, clip_frac = torch.stack(epoch_stats).mean(0).tolist()
-        extra = {"loss/symmetry": loss_means[3]} if cfg.symmetry_coef > 0 else {}
-        return extra | {
-            "loss/policy": -loss_means[0],
-            "loss/value": loss_means[1],
-            "entropy": loss_means[2],
+        stats = {f"loss/{name}": value for name, value in means.items()}
+        # logged as they always were: the policy's loss -L^CLIP, and the entropy itself
+        stats["loss/policy"] = -means["policy"]
+        stats["entropy"] = stats.pop("loss/entropy")
+        return stats | {
             "approx_kl": kl,
             "clip_fraction": clip_frac,
             "epochs": float(len(epoch_stats)),
@@ -162,57 +251,52 @@ class PPO:
             "clip_eps": clip_eps,
         }
 
-    def _advantages(self, mb, values: Tensor) -> Tensor:
+    def active_terms(self) -> list[LossTerm]:
+        """The terms of this update's loss: those with a weight, and during the critic warm-up
+        (the actor waits for a useful critic) only those that do not train the policy."""
+        return [t for t in self.terms if t.weight != 0 and not (self.warming_up and t.actor)]
+
+    @property
+    def warming_up(self) -> bool:
+        return self.updates_done < self.cfg.critic_warmup_iterations
+
+    def _advantages(self, mb: Batch, values: Tensor) -> Tensor:
         if self.cfg.advantage == "mc":
             return mb.returns - values.detach()
         advantages = mb.advantages  # normalised over the rollout, if at all
-        if self.cfg.normalize_advantages and self.cfg.advantage_norm == "minibatch":
+        if self.cfg.advantage_norm == "minibatch":
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
         return advantages
 
-    def _autograd_grads(self, mb, clip_eps: float, warming_up: bool):
-        """The loss -L^CLIP + c_v L^VF - c_e H (+ the mirror loss), differentiated by autograd."""
-        cfg = self.cfg
-        log_probs, entropy, values = self.model.evaluate(mb.obs, mb.actions)
-        advantages = self._advantages(mb, values)
-        ratio = importance_ratio(log_probs, mb.log_probs)
-        policy_obj = clipped_surrogate(ratio, advantages, clip_eps)
-        v_loss = value_loss(values, mb.returns, mb.values if cfg.clip_value else None, clip_eps)
-        ent = entropy.mean()
-        sym = torch.zeros((), device=values.device)
-        if warming_up:
-            loss = cfg.value_coef * v_loss  # the actor waits for a useful critic
-        else:
-            loss = -policy_obj + cfg.value_coef * v_loss - cfg.entropy_coef * ent
-            if cfg.symmetry_coef > 0:
-                sym = mirror_loss(self.model, mb.obs, self.mirror)
-                loss = loss + cfg.symmetry_coef * sym
-        loss.backward()
-        return log_probs, policy_obj.detach(), v_loss.detach(), ent.detach(), sym.detach()
+    def _inputs(self, mb: Batch, clip_eps: float, out, log_probs, entropy, values) -> LossInputs:
+        return LossInputs(
+            batch=mb,
+            actor_out=out,
+            log_probs=log_probs,
+            entropy=entropy,
+            values=values,
+            advantages=self._advantages(mb, values),
+            clip_eps=clip_eps,
+            old_values=mb.values if self.cfg.clip_value else None,
+        )
 
-    @torch.no_grad()
-    def _analytic_grads(self, mb, clip_eps: float, warming_up: bool):
-        """The same loss's gradient in closed form: the chain rule from d loss/d log pi(a|s),
-        d loss/dH and d loss/dV down through the networks. For these small networks autograd's
-        bookkeeping costs more than the arithmetic: on CartPole's 64x64 actor-critic at
-        minibatch 64 this takes about half autograd's time (``tests/rl/test_pieces.py``
-        checks the two agree)."""
-        cfg = self.cfg
-        log_probs, entropy, values, cache = self.model.evaluate_cached(mb.obs, mb.actions)
-        advantages = self._advantages(mb, values)
-        ratio = importance_ratio(log_probs, mb.log_probs)
-        old_values = mb.values if cfg.clip_value else None
-        # d log r / d log pi = 1, so the objective's derivative in log r is the one in log pi
-        policy_obj, g_log_ratio = clipped_surrogate_and_grad(ratio, advantages, clip_eps)
-        v_loss, g_value = value_loss_and_grad(values, mb.returns, old_values, clip_eps)
-        g_value = cfg.value_coef * g_value
-        g_log_prob = g_entropy = None
-        if not warming_up:
-            g_log_prob = -g_log_ratio
-            if cfg.entropy_coef > 0:
-                g_entropy = torch.full_like(entropy, -cfg.entropy_coef / entropy.numel())
-        self.model.backward(cache, g_log_prob, g_entropy, g_value)
-        return log_probs, policy_obj, v_loss, entropy.mean()
+    def _gradients(
+        self, mb: Batch, clip_eps: float, active: list[LossTerm]
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Set every parameter's ``.grad`` to d loss/d theta, loss = the sum of the ``active``
+        terms, each times its weight; return log pi(a|s) and every term's value, detached."""
+        if self.closed_form is not None:
+            return self.closed_form.gradients(
+                mb, self.terms, active, lambda *out: self._inputs(mb, clip_eps, *out)
+            )
+        out, values = self.model.heads(mb.obs)
+        log_probs, entropy = self.model.log_prob_entropy(out, mb.actions)
+        x = self._inputs(mb, clip_eps, out, log_probs, entropy, values)
+        values = {t.name: t.fn(x) for t in self.terms}
+        loss = total_loss(active, values)
+        if loss is not None:
+            loss.backward()
+        return log_probs.detach(), {name: v.detach() for name, v in values.items()}
 
     def _adapt_lr(self, kl: float) -> None:
         # rsl_rl's rule: shrink fast when the policy moved too far, grow when it barely moved.
@@ -227,7 +311,7 @@ class PPO:
             return
         import torch.distributed as dist
 
-        grads = self.optimizer.grads()
+        grads = [p.grad for p in self.optimizer.params if p.grad is not None]
         flat = torch.cat([g.reshape(-1) for g in grads])
         dist.all_reduce(flat)
         flat /= self.world

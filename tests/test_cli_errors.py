@@ -106,3 +106,47 @@ def test_refuses_to_overwrite_a_run(capsys, trained):
 
 def test_unknown_command(capsys):
     assert "unknown command" in _error(capsys, ["fly"])
+
+
+def test_export_without_onnx_names_the_extra(capsys, monkeypatch, trained, tmp_path):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "onnx" else real(name, *a)
+    )
+    err = _error(capsys, ["export", "onnx", str(trained), "-o", str(tmp_path / "p.onnx")])
+    assert "pip install 'physiflow[export]'" in err
+    assert not (tmp_path / "p.onnx").exists()
+
+
+def test_export_of_a_kind_without_export(capsys, tmp_path):
+    err = _error(capsys, ["export", "onnx", "checkpoints/vla-g1-reach-flow", "-o", "x.onnx"])
+    assert "'vla' policy, which has no ONNX export; expected a PPO checkpoint" in err
+
+
+def test_a_policy_on_an_env_it_cannot_drive(capsys):
+    err = _error(capsys, ["eval", "checkpoints/vla-g1-reach-flow", "--env", "g1-stand"])
+    assert "needs an env with a head camera and language instructions (g1-reach)" in err
+    err = _error(capsys, ["eval", "checkpoints/g1-stand", "--env", "CartPole-v1"])
+    assert "policy expects observation 'policy' of shape (" in err
+
+
+def test_instructions_that_are_not_utf8(capsys, tmp_path):
+    bad = tmp_path / "latin1.txt"
+    bad.write_bytes("touch the {color} ball with your {hand} hand, s\xe9\n".encode("latin-1"))
+    err = _error(capsys, ["eval", "checkpoints/vla-g1-reach-flow", "--instructions", str(bad)])
+    assert "is not UTF-8 text" in err
+    err = _error(capsys, ["eval", "checkpoints/g1-stand", "--instructions", str(bad)])
+    assert "--instructions applies to g1-reach only" in err
+
+
+def test_record_out_names_a_file(capsys, tmp_path):
+    target = tmp_path / "existing.txt"
+    target.write_text("keep me")
+    err = _error(
+        capsys,
+        ["record", "--scripted", "g1-reach", "--env", "g1-reach", "--out", str(target)],
+    )
+    assert "is a file; expected a directory for the dataset" in err
+    assert target.read_text() == "keep me"

@@ -144,3 +144,59 @@ def test_cosine_schedule_warms_up_and_ends_at_a_tenth():
     )
     assert learning_rate(cfg, 1000, 0.0) == pytest.approx(1e-4)
     assert learning_rate(cfg, 300, 1.0) == pytest.approx(1e-4)  # the time budget is spent
+
+
+def test_two_ranks_with_torchrun(tmp_path, demos):
+    """``torchrun --nproc_per_node 2 physiflow train vla``: DDP over gloo; both ranks end
+    with the same weights, rank 0 writes the run, and it resumes in one process."""
+    import subprocess
+    import sys
+
+    run = tmp_path / "ddp"
+    args = ["train", "vla", "--dataset", str(demos), "--out", str(run), "--steps", "10"]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29523",
+            "-m",
+            "physiflow",
+            *args,
+            "--language",
+            "learned",
+            *TINY,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert sorted(s["rank"] for s in summaries) == [0, 1]
+    assert summaries[0]["param_checksum"] == summaries[1]["param_checksum"]
+    assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [5, 10]
+    assert main(["train", "vla", "--resume", str(run), "--steps", "15"]) == 0
+    assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [5, 10, 15]
+
+
+def test_resume_is_exact(tmp_path, demos):
+    """Stopped after 10 steps and resumed to 20: the same weights as 20 steps at once (the
+    batches and the flow noise are functions of (seed, rank, step)). A constant lr: the
+    cosine schedule is defined over the run's --steps, which the first session set to 10."""
+    import torch
+
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+
+    base = ["train", "vla", "--dataset", str(demos), "--language", "learned", *TINY]
+    base += ["--lr-schedule", "constant"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--steps", "20"]) == 0
+    assert main([*base, "--out", str(tmp_path / "b"), "--steps", "10"]) == 0
+    assert main(["train", "vla", "--resume", str(tmp_path / "b"), "--steps", "20"]) == 0
+    a, b = (load_checkpoint(latest_checkpoint(tmp_path / r / "checkpoints")) for r in "ab")
+    assert a.meta["step"] == b.meta["step"] == 20
+    for key in a.model:
+        torch.testing.assert_close(a.model[key], b.model[key], rtol=0, atol=0)

@@ -20,7 +20,7 @@ from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
 from physiflow.il.dataset import Dataset
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.distributed import wrap_ddp
+from physiflow.utils.distributed import parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
 from physiflow.utils.run import Run, config_dict, saved_config
 from physiflow.utils.seeding import seed_everything
@@ -197,4 +197,6 @@ def _fit(cfg: BCConfig, run: Run, data: Dataset, obs_dim: int, action_dim: int) 
         "wall_s": round(wall_before + time.perf_counter() - start, 3),
         "world_size": run.world_size,
     }
+    if run.world_size > 1:  # every rank reports its weights' checksum: they must agree
+        summary.update(rank=run.rank, param_checksum=parameter_checksum(model))
     return run.finish(summary)

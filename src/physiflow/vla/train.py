@@ -16,7 +16,7 @@ from torch import nn
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.distributed import wrap_ddp
+from physiflow.utils.distributed import parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
 from physiflow.utils.run import Run, config_dict, saved_config
 from physiflow.utils.seeding import seed_everything
@@ -231,9 +231,11 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     modules = [model] + ([word_emb] if word_emb is not None else [])
     for m in modules:
         m.to(run.device)
-    objective = wrap_ddp(
-        _Objective(model, word_emb), run.world, find_unused=cfg.model.head == "both"
-    )
+    # The flow expert reads only the keys and values of the backbone's last layer, so that
+    # layer's output half gets no gradient; with head "both" the expert also sits out the
+    # token pre-training steps.
+    unused = cfg.model.head != "tokens"
+    objective = wrap_ddp(_Objective(model, word_emb), run.world, find_unused=unused)
     opt = adamw(modules, cfg.lr, cfg.weight_decay)
     params = [p for m in modules for p in m.parameters()]
     language = word_emb if word_emb is not None else MiniLM()
@@ -332,6 +334,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     if saved["step"] != step:
         save()  # stopped by the time limit between saves
     bar.close()
-    return run.finish(
-        {"final_step": step, "wall_s": round(wall(), 1), "world_size": run.world_size}
-    )
+    summary = {"final_step": step, "wall_s": round(wall(), 1), "world_size": run.world_size}
+    if run.world_size > 1:  # every rank reports its weights' checksum: they must agree
+        summary.update(rank=run.rank, param_checksum=parameter_checksum(model))
+    return run.finish(summary)

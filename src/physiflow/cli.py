@@ -29,6 +29,7 @@ commands:
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
   export onnx DIR -o FILE.onnx   the actor and its normaliser as ONNX
+  export checkpoint DIR -o NEW   the checkpoint without its trainer state, to ship
   bench env   env control steps/s against the bare physics rate
   bench vla   action-chunk latency of the VLA (flow or token head)
   bench render  head-camera frames per second of g1-reach
@@ -105,11 +106,13 @@ class RecordArgs:
 
 @dataclass(frozen=True)
 class ExportArgs:
-    """Write the actor (with its observation normaliser) as an ONNX graph: obs -> action."""
+    """``export onnx``: the actor (with its observation normaliser) as an ONNX graph, obs ->
+    action. ``export checkpoint``: the checkpoint without its trainer state (what ships)."""
 
     path: tyro.conf.Positional[Path]
     """A run directory or a checkpoint directory."""
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("policy.onnx")
+    """The .onnx file, or the new checkpoint directory."""
 
 
 @dataclass(frozen=True)
@@ -342,13 +345,21 @@ def _demo(argv: list[str]) -> int:
 
 
 def _export(argv: list[str]) -> int:
-    formats = {"onnx": None}
+    formats = ("checkpoint", "onnx")
     if not argv or argv[0] not in formats:
         got = argv[0] if argv else "nothing"
-        raise UserError(f"`physiflow export` needs a format, one of {sorted(formats)}; got {got}")
-    from physiflow.utils.loaders import export, load_policy
+        raise UserError(f"`physiflow export` needs a format, one of {list(formats)}; got {got}")
+    from physiflow.utils.loaders import export, load_policy, resolve_checkpoint
 
-    args = tyro.cli(ExportArgs, args=argv[1:], prog="physiflow export onnx")
+    args = tyro.cli(ExportArgs, args=argv[1:], prog=f"physiflow export {argv[0]}")
+    if argv[0] == "checkpoint":
+        from physiflow.utils.checkpoint import copy_for_inference
+
+        src = resolve_checkpoint(args.path)
+        load_policy(src)  # a checkpoint that loads: its kind is known and its tensors fit
+        dest = copy_for_inference(src, args.output)
+        print(json.dumps({"checkpoint": str(dest), "source": str(src)}))
+        return 0
     policy = load_policy(args.path)
     export(policy, args.output)
     print(json.dumps({"onnx": str(args.output), "checkpoint": str(policy.checkpoint.path)}))

@@ -138,3 +138,25 @@ def test_a_new_kind_plugs_in_everywhere(tmp_path, capsys):
         assert result["episodes"] == 3 and result["mean_return"] < 12
     finally:
         del loaders._KINDS["always-left"]
+
+
+def test_export_checkpoint_keeps_what_inference_needs(tmp_path, capsys):
+    from physiflow.cli import main
+    from physiflow.utils import checkpoint as ckpt
+
+    run = tmp_path / "run"
+    assert main(["train", "ppo", "--preset", "debug", "--out", str(run), "--no-progress"]) == 0
+    shipped = tmp_path / "shipped"
+    capsys.readouterr()
+    assert main(["export", "checkpoint", str(run), "-o", str(shipped)]) == 0
+    c = ckpt.load_checkpoint(shipped)
+    assert c.trainer == {} and c.trainer_extra == {} and c.meta["inference_only"]
+    full = ckpt.load_checkpoint(ckpt.latest_checkpoint(run / "checkpoints"))
+    assert full.trainer and all(torch.equal(c.model[k], full.model[k]) for k in full.model)
+    results = []
+    for path in (run, shipped):
+        capsys.readouterr()
+        assert main(["eval", str(path), "--episodes", "3"]) == 0
+        results.append(json.loads(capsys.readouterr().out)["mean_return"])
+    assert results[0] == results[1]
+    assert main(["export", "checkpoint", str(run), "-o", str(shipped)]) == 2  # never overwrites

@@ -113,6 +113,9 @@ def test_closed_loop_eval_with_new_instructions(tmp_path, demos, capsys):
     )
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 2 and 0.0 <= result["success_rate"] <= 1.0
+    # the flow expert samples noise: the same --seed must still give the same result
+    main(["eval", str(run), "--episodes", "2", "--instructions", str(templates), "--replan", "4"])
+    assert json.loads(capsys.readouterr().out) == result
 
 
 def test_instruction_files_are_validated(tmp_path):

@@ -74,9 +74,18 @@ def evaluate(
     """Mean and std of the return over ``episodes`` complete episodes, and ``success_rate``
     where the env defines success. Each env in a batch contributes its first episode only,
     so the result does not favour short episodes. With ``bind_to_env``, ``act`` is a factory
-    called with each env it will drive (policies that read the env's camera)."""
+    called with each env it will drive (policies that read the env's camera). The same
+    ``seed`` gives the same result: torch's generator is seeded per batch of episodes (for
+    sampled actions and the flow expert's noise), and restored afterwards."""
     if episodes < 1:
         raise UserError(f"--episodes must be >= 1, got {episodes}")
+    with torch.random.fork_rng(devices=[]):
+        return _evaluate(
+            act, env_name, episodes, seed, max_parallel, check, bind_to_env, env_kwargs
+        )
+
+
+def _evaluate(act, env_name, episodes, seed, max_parallel, check, bind_to_env, env_kwargs):
     returns: list[float] = []
     lengths: list[int] = []
     successes: list[float] = []
@@ -85,6 +94,7 @@ def evaluate(
     batch_seed = seed
     while len(returns) < episodes:
         n = min(episodes - len(returns), max_parallel)
+        torch.manual_seed(batch_seed)
         env = make(env_name, num_envs=n, seed=batch_seed, **(env_kwargs or {}))
         if check is not None:
             check(env.spec)

@@ -114,6 +114,27 @@ def save_checkpoint(
     return final
 
 
+def copy_for_inference(src: Path, dest: Path) -> Path:
+    """Write checkpoint ``src`` to ``dest`` with what inference needs: config, model and meta,
+    and an empty trainer state (no optimizer moments, RNG or rollout state): the form in
+    which checkpoints ship. ``dest`` must not exist."""
+    dest = Path(dest)
+    if dest.exists():
+        raise UserError(f"{dest} already exists; choose a new directory for the checkpoint")
+    c = load_checkpoint(src)
+    meta = {**c.meta, "inference_only": True}
+    return save_checkpoint(
+        dest.parent,
+        dest.name,
+        config=c.config,
+        model=c.model,
+        trainer={},
+        trainer_extra={},
+        meta=meta,
+        link_latest=False,
+    )
+
+
 def list_checkpoints(root: Path) -> list[Path]:
     """Complete checkpoints under ``root``, oldest first (names are step numbers)."""
     if not root.is_dir():

@@ -134,7 +134,7 @@ class _PPOStart:
 
 
 def _train_ppo(argv: list[str]) -> int:
-    from physiflow.rl.config import TrainConfig, from_dict, preset
+    from physiflow.rl.config import from_dict, preset, with_task_flags
     from physiflow.rl.runner import PPORunner
     from physiflow.utils.run import saved_config
 
@@ -153,13 +153,8 @@ def _train_ppo(argv: list[str]) -> int:
         base = dataclasses.replace(base, resume=run, out=run)
     else:
         base = preset(start.preset, start.env)
-    cfg = tyro.cli(
-        TrainConfig,
-        args=argv,
-        default=base,
-        prog="physiflow train ppo",
-        config=(tyro.conf.OmitArgPrefixes,),
-    )
+    base = with_task_flags(base)
+    cfg = tyro.cli(type(base), args=argv, default=base, prog="physiflow train ppo")
     resume = cfg.resume is not None
     if resume and cfg.out != cfg.resume:
         raise UserError(

@@ -202,7 +202,7 @@ def test_every_preset_trains_briefly(tmp, name):
         ["--lr-schedule", "kl", "--target-kl", "0.02"],
         ["--clip-value", "--entropy-coef", "0.01", "--lr-schedule", "constant"],
         ["--env", "Pendulum-v1", "--layout", "shared", "--hidden-sizes", "32"],
-        ["--no-normalize-advantages", "--max-grad-norm", "None"],
+        ["--advantage-norm", "none", "--max-grad-norm", "None"],
     ],
 )
 def test_algorithm_options_train(tmp, flags):

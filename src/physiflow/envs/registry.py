@@ -20,6 +20,12 @@ def register(name: str, factory: Callable[..., BatchedEnv]) -> None:
     _REGISTRY[name] = factory
 
 
+def task_config(name: str) -> type | None:
+    """The config dataclass of a physiflow task (the g1-* envs' ``StandConfig``, ...), or None
+    for envs without one (CartPole, Gymnasium ids)."""
+    return getattr(_REGISTRY.get(name), "config_class", lambda: None)()
+
+
 def registered() -> list[str]:
     """physiflow's own env names (any Gymnasium id works as well)."""
     return sorted(_REGISTRY)
@@ -79,7 +85,13 @@ def _g1_factory(module: str, cls: str, config_cls: str) -> Callable[..., Batched
         config = apply_options(config or getattr(mod, config_cls)(), options)
         return getattr(mod, cls)(num_envs=num_envs, seed=seed, config=config, **kwargs)
 
+    def config_class():
+        import importlib
+
+        return getattr(importlib.import_module(f"physiflow.envs.g1.{module}"), config_cls)
+
     factory.takes_options = True  # type: ignore[attr-defined]
+    factory.config_class = config_class  # type: ignore[attr-defined]
     return factory
 
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
+
+import tyro
 
 from physiflow.errors import UserError
 
@@ -72,9 +74,10 @@ class PPOConfig:
     """Samples per gradient step; None uses the whole rollout."""
     gradients: Literal["auto", "autograd", "analytic"] = "auto"
     """How the update differentiates the loss: ``autograd``; ``analytic``, the closed-form
-    chain rule of ``physiflow.rl.analytic`` (faster on small MLPs; an error where a loss term or
-    a layer has no closed form, e.g. the mirror loss); ``auto``: analytic where it applies, else
-    autograd. Both give the same gradients to rounding."""
+    chain rule of ``physiflow.rl.analytic`` (an error where a loss term or a layer has none, e.g.
+    the mirror loss); ``auto``: analytic where it applies, else autograd. Both give the same
+    gradients to rounding; on CartPole's default networks a minibatch step (optimizer included)
+    takes about 700 us analytic and 1,000-1,150 us with autograd."""
     max_grad_norm: float | None = 0.5
     """Clip the global gradient norm; None disables."""
     adam_eps: float = 1e-5
@@ -165,7 +168,11 @@ class TrainConfig:
     """Env id: a physiflow env or any Gymnasium id."""
     env_option: tuple[str, ...] = ()
     """Task options PATH=VALUE for the g1-* envs, e.g. ``push.force_n=30,120
-    randomization.enabled=false`` (fields of the task's config; dots descend)."""
+    randomization.enabled=false`` (fields of the task's config; dots descend); a shorthand
+    for the ``--task.*`` flags, applied after them."""
+    task: Annotated[Any, tyro.conf.Suppress] = None
+    """The task's config (``StandConfig``, ... for the g1-* envs; None: the task's defaults).
+    On the command line its fields are typed flags, ``--task.push.force-n 30 120``."""
     seed: int = 0
     total_steps: int = 100_000
     """Environment steps to train for (summed over envs and ranks)."""
@@ -192,7 +199,8 @@ class TrainConfig:
     """Start the actor from a behaviour-cloning run (same hidden sizes and activation) or
     from a PPO run (same body; its actor's observation groups first, new ones start at
     zero weight, the critic is copied where it matches)."""
-    ppo: PPOConfig = field(default_factory=PPOConfig)
+    ppo: Annotated[PPOConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=PPOConfig)
+    """PPO's settings (flags without a prefix: ``--lr``, ``--clip-eps``, ...)."""
 
     def __post_init__(self) -> None:
         _check(self.total_steps >= 1, f"--total-steps must be >= 1, got {self.total_steps}")
@@ -202,10 +210,40 @@ class TrainConfig:
         _check(self.torch_threads >= 1, f"--torch-threads must be >= 1, got {self.torch_threads}")
 
 
+def with_task_flags(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` as an instance of a TrainConfig whose ``task`` field has the env's task config
+    type (so that tyro turns its fields into typed ``--task.*`` flags); ``cfg`` itself for
+    envs without a task config."""
+    from physiflow.envs.registry import task_config
+
+    cls = task_config(cfg.env)
+    if cls is None:
+        return cfg
+    typed = dataclasses.make_dataclass(
+        "TrainConfig",
+        [("task", cls, field(default_factory=cls))],
+        bases=(TrainConfig,),
+        frozen=True,
+    )
+    typed.__doc__ = TrainConfig.__doc__
+    task = cfg.task if isinstance(cfg.task, cls) else cls()
+    values = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    return typed(**{**values, "task": task})
+
+
 def to_dict(cfg: TrainConfig) -> dict:
-    d = dataclasses.asdict(cfg)
+    d = json_values(dataclasses.asdict(cfg))
     for key in ("out", "resume", "init_actor"):
         d[key] = None if d[key] is None else str(d[key])
+    return d
+
+
+def json_values(d: Any) -> Any:
+    """Tuples as lists, as JSON writes them (so a saved config compares equal to its source)."""
+    if isinstance(d, dict):
+        return {k: json_values(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [json_values(v) for v in d]
     return d
 
 
@@ -229,6 +267,14 @@ def from_dict(d: dict) -> TrainConfig:
     for key in ("out", "resume", "init_actor"):
         d[key] = None if d.get(key) is None else Path(d[key])
     d["env_option"] = tuple(d.get("env_option", ()))
+    if d.get("task") is not None:
+        from physiflow.envs.registry import task_config
+        from physiflow.utils.config import from_plain
+
+        cls = task_config(d.get("env", TrainConfig.env))
+        if cls is None:
+            raise ConfigError(f"config has a task config, but env {d.get('env')!r} has none")
+        d["task"] = from_plain(cls, d["task"])
     return TrainConfig(**d, ppo=PPOConfig(**ppo))
 
 

@@ -71,7 +71,11 @@ class PPORunner:
         self.generator = seed_everything(cfg.seed)
 
         self.env = make(
-            cfg.env, num_envs=p.num_envs, seed=cfg.seed + 1000 * self.rank, options=cfg.env_option
+            cfg.env,
+            num_envs=p.num_envs,
+            seed=cfg.seed + 1000 * self.rank,
+            options=cfg.env_option,
+            **({"config": cfg.task} if cfg.task is not None else {}),
         )
         spec = self.env.spec
         missing = [g for g in (*p.critic_obs, *p.actor_obs) if g not in spec.obs_shapes]

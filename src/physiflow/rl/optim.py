@@ -2,11 +2,13 @@
 every update) and its state as named tensors for ``trainer_state.safetensors``, in the layout
 PPO checkpoints have always used, so older runs resume exactly.
 
-Constructing any ``torch.optim`` optimizer imports TorchDynamo (``add_param_group`` is wrapped
-in ``torch._disable_dynamo``): 1.3 to 2.5 s of start-up on a 2-core CPU, a sixth of a CartPole
-run. A hand-written Adam in public tensor ops avoids it but steps 3x slower than the fused
-kernel (360-500 against 120-260 us for CartPole's two 64x64 MLPs), which takes back most of the
-start-up it saves, so the library's optimizer it is.
+What the library costs here (2-core CPU, shared while measured): constructing any
+``torch.optim`` optimizer imports TorchDynamo (``add_param_group`` is wrapped in
+``torch._disable_dynamo``), 1.3-2.5 s in a fresh process, and a fused step of CartPole's two
+64x64 MLPs takes 120-150 us against 30-36 us for the bare kernel. The whole default CartPole
+command went from 12.0-12.5 s to 16.3-18.8 s (3 interleaved runs each); the training time that
+time-to-solve counts only by the step cost. An Adam in public tensor ops would skip the import,
+but steps in 360-500 us, which gives back most of what it saves.
 """
 
 from __future__ import annotations

@@ -70,7 +70,7 @@ def run_sb3(seed: int, steps: int) -> dict:
     from stable_baselines3.common.vec_env import VecNormalize
 
     p = preset("Humanoid-v5").ppo
-    if p.normalize_advantages and p.advantage_norm != "minibatch":
+    if p.advantage_norm != "minibatch":
         raise SystemExit("SB3 normalises advantages per minibatch; the preset must too")
     start = time.perf_counter()
     env = VecNormalize(make_vec_env("Humanoid-v5", n_envs=p.num_envs, seed=seed), gamma=p.gamma)

@@ -150,3 +150,13 @@ def test_record_out_names_a_file(capsys, tmp_path):
     )
     assert "is a file; expected a directory for the dataset" in err
     assert target.read_text() == "keep me"
+
+
+def test_training_says_once_which_gradient_path_ppo_takes(capsys, tmp_path):
+    out = tmp_path / "r"
+    assert main(["train", "ppo", "--preset", "debug", "--out", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["physiflow: PPO gradients: closed form (physiflow.rl.analytic)"]
+    args = ["--out", str(out / "b"), "--no-progress", "--gradients", "autograd"]
+    assert main(["train", "ppo", "--preset", "debug", *args]) == 0
+    assert capsys.readouterr().err.strip() == "physiflow: PPO gradients: autograd"

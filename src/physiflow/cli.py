@@ -381,6 +381,22 @@ def _bench(argv: list[str]) -> int:
     return 0
 
 
+def _log_to_stderr() -> None:
+    """physiflow's own log lines (e.g. which gradient path PPO takes) as ``physiflow: ...``."""
+    import logging
+
+    class Stderr(logging.StreamHandler):  # today's sys.stderr (tests and callers swap it)
+        stream = property(lambda self: sys.stderr, lambda self, value: None)
+
+    logger = logging.getLogger("physiflow")
+    if not logger.handlers:
+        handler = Stderr()
+        handler.setFormatter(logging.Formatter("physiflow: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+
+
 COMMANDS = {
     "record": _record,
     "eval": _eval,
@@ -393,6 +409,7 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _log_to_stderr()
     try:
         if not argv or argv[0] in ("-h", "--help"):
             print(USAGE)

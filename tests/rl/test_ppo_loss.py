@@ -1,7 +1,6 @@
 """PPO's loss: its terms by hand, and what happens when a term or a layer has no closed form."""
 
 import dataclasses
-import logging
 
 import pytest
 import torch
@@ -175,18 +174,16 @@ def _l2_term(weight: float) -> LossTerm:
     return LossTerm("actor_l2", weight, lambda x: (x.actor_out**2).mean())
 
 
-def test_a_term_without_closed_form_trains_under_the_default_config(caplog):
+def test_a_term_without_closed_form_trains_under_the_default_config():
     torch.manual_seed(0)
     model = ActorCritic(SPEC)
     _orthogonal(model.actor[-1], 3.0)  # logits of order 1, so the penalty has work to do
     storage, last_obs = _filled_storage(model)
     assert CFG.gradients == "auto"
-    with caplog.at_level(logging.INFO, logger="physiflow.rl.ppo"):
-        cfg = dataclasses.replace(CFG, lr=1e-2)
-        algo = PPO(model, cfg, storage, 100, torch.Generator(), extra_terms=[_l2_term(2.0)])
+    cfg = dataclasses.replace(CFG, lr=1e-2)
+    algo = PPO(model, cfg, storage, 100, torch.Generator(), extra_terms=[_l2_term(2.0)])
     assert algo.closed_form is None
-    lines = [r.getMessage() for r in caplog.records]
-    assert lines == ["PPO gradients: autograd (loss term 'actor_l2' has no closed form)"]
+    assert algo.gradient_path == "autograd (loss term 'actor_l2' has no closed form)"
 
     # the term's gradient is in the parameters: with it, minus without it (the default loss,
     # by the closed form), is 2.0 times the penalty's own gradient
@@ -211,7 +208,7 @@ def test_a_term_without_closed_form_trains_under_the_default_config(caplog):
     assert first > 0.3 and last < 0.5 * first, (first, last)
 
 
-def test_a_layer_without_closed_form_trains_under_the_default_config(caplog):
+def test_a_layer_without_closed_form_trains_under_the_default_config():
     torch.manual_seed(0)
     model = ActorCritic(SPEC)
     norm = nn.LayerNorm(16)
@@ -222,11 +219,9 @@ def test_a_layer_without_closed_form_trains_under_the_default_config(caplog):
         assert torch.allclose(out, out[:1].expand(5, 2))
         norm.weight.fill_(1.0)
     storage, last_obs = _filled_storage(model)
-    with caplog.at_level(logging.INFO, logger="physiflow.rl.ppo"):
-        algo = PPO(model, dataclasses.replace(CFG, lr=1e-2), storage, 100, torch.Generator())
+    algo = PPO(model, dataclasses.replace(CFG, lr=1e-2), storage, 100, torch.Generator())
     assert algo.closed_form is None
-    lines = [r.getMessage() for r in caplog.records]
-    assert lines == ["PPO gradients: autograd (layer LayerNorm in the actor has no closed form)"]
+    assert algo.gradient_path == "autograd (layer LayerNorm in the actor has no closed form)"
     algo.compute_returns(last_obs)
     before = norm.weight.detach().clone()
     first = algo.update()
@@ -243,18 +238,17 @@ def test_a_layer_without_closed_form_trains_under_the_default_config(caplog):
     assert "\n" not in str(err.value)
 
 
-def test_the_closed_form_is_chosen_where_it_applies(caplog):
+def test_the_closed_form_is_chosen_where_it_applies():
     model = ActorCritic(SPEC)
-    with caplog.at_level(logging.INFO, logger="physiflow.rl.ppo"):
-        auto = PPO(model, CFG, None, 1, torch.Generator())
-        forced = PPO(model, dataclasses.replace(CFG, gradients="analytic"), None, 1, None)
-        off = PPO(model, dataclasses.replace(CFG, gradients="autograd"), None, 1, None)
+    auto = PPO(model, CFG, None, 1, torch.Generator())
+    forced = PPO(model, dataclasses.replace(CFG, gradients="analytic"), None, 1, None)
+    off = PPO(model, dataclasses.replace(CFG, gradients="autograd"), None, 1, None)
     assert auto.closed_form is not None and forced.closed_form is not None
     assert off.closed_form is None
-    assert [r.getMessage() for r in caplog.records] == [
-        "PPO gradients: closed form (physiflow.rl.analytic)",
-        "PPO gradients: closed form (physiflow.rl.analytic)",
-        "PPO gradients: autograd",
+    assert [a.gradient_path for a in (auto, forced, off)] == [
+        "closed form (physiflow.rl.analytic)",
+        "closed form (physiflow.rl.analytic)",
+        "autograd",
     ]
     # the mirror loss has no closed form
     with_mirror = dataclasses.replace(CFG, symmetry_coef=0.5)

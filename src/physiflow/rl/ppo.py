@@ -11,7 +11,6 @@ closed form, ``physiflow.rl.analytic`` computes the same gradient faster (``--gr
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -26,8 +25,6 @@ from physiflow.rl.config import PPOConfig
 from physiflow.rl.models import ActorCritic
 from physiflow.rl.optim import Adam
 from physiflow.rl.storage import Batch, RolloutStorage
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -150,9 +147,9 @@ class PPO:
                 "closed form does not apply) or autograd"
             )
         if mode == "autograd" or reason is not None:
-            log.info("PPO gradients: autograd%s", "" if reason is None else f" ({reason})")
+            self.gradient_path = "autograd" + ("" if reason is None else f" ({reason})")
             return None
-        log.info("PPO gradients: closed form (physiflow.rl.analytic)")
+        self.gradient_path = "closed form (physiflow.rl.analytic)"
         return analytic.ClosedForm(self.model)
 
     # -- sampling -----------------------------------------------------------------------------

@@ -7,6 +7,7 @@ it, and the observation the rollout had reached.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections import deque
@@ -28,6 +29,8 @@ from physiflow.utils.distributed import broadcast_parameters, parameter_checksum
 from physiflow.utils.loaders import warm_start
 from physiflow.utils.run import Run
 from physiflow.utils.seeding import seed_everything
+
+log = logging.getLogger(__name__)
 
 
 def build_model(cfg: TrainConfig, spec) -> ActorCritic:
@@ -223,6 +226,8 @@ class PPORunner:
     # -- main loop ----------------------------------------------------------------------------
     def train(self, callback: Callable[[PPORunner], bool] | None = None) -> dict:
         cfg = self.cfg
+        if self.is_main:  # once per run (and per resumed session)
+            log.info("PPO gradients: %s", self.algo.gradient_path)
         bar = self.run.progress(
             cfg.total_steps, self.global_step, desc=f"ppo {cfg.env}", enabled=cfg.progress
         )

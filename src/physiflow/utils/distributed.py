@@ -73,14 +73,15 @@ def broadcast_parameters(module: torch.nn.Module) -> None:
         dist.broadcast(tensor.data, src=0)
 
 
-def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
-    """The mean of ``values`` over ranks (in place; ``values`` itself in a world of one)."""
+def broadcast_float(value: float) -> float:
+    """Rank 0's ``value`` on every rank (``value`` itself in a world of one)."""
     import torch.distributed as dist
 
-    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        dist.all_reduce(values)
-        values /= dist.get_world_size()
-    return values
+    if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        return value
+    t = torch.tensor([value], dtype=torch.float64)
+    dist.broadcast(t, src=0)
+    return float(t)
 
 
 def wrap_ddp(module: torch.nn.Module, world: World, find_unused: bool = False) -> torch.nn.Module:

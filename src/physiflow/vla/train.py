@@ -16,7 +16,7 @@ from torch import nn
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.distributed import parameter_checksum, wrap_ddp
+from physiflow.utils.distributed import broadcast_float, parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
 from physiflow.utils.run import Run, config_dict, saved_config
 from physiflow.utils.seeding import seed_everything
@@ -294,7 +294,12 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         unit="s" if timed else "it",
         enabled=cfg.progress,
     )
-    while step < cfg.steps and wall() < limit:
+
+    def time_used() -> float:  # share of the time budget; rank 0's clock on every rank, so
+        # that all ranks stop at the same step and use the same step size
+        return broadcast_float(wall() / limit)
+
+    while step < cfg.steps and time_used() < 1.0:
         idx = batches.at(step)
         b = data.batch(idx)
         if word_emb is None:
@@ -310,7 +315,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         opt.zero_grad()
         out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
-        set_lr(opt, learning_rate(cfg, step, wall() / limit))
+        set_lr(opt, learning_rate(cfg, step, time_used()))
         opt.step()
         step += 1
         for k, v in out.items():

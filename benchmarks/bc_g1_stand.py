@@ -168,7 +168,9 @@ def init(work: Path, seeds: tuple[int, ...], budget: int, warmup: int) -> None:
             ("bc_init", {"init_actor": bc}),
         ):
             run = work / f"ppo-{name}-{seed}"
-            ppo = base.ppo
+            # The BC policy reads ``policy`` only (the preset's actor also reads ``velocity``);
+            # both runs use that actor so they differ in the start alone.
+            ppo = dataclasses.replace(base.ppo, actor_obs=("policy",))
             if name == "bc_init":
                 ppo = dataclasses.replace(ppo, critic_warmup_iterations=warmup)
             cfg = dataclasses.replace(

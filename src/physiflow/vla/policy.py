@@ -19,23 +19,33 @@ from physiflow.vla.tokenizer import ActionTokenizer
 
 
 def load_vla(c: ckpt.Checkpoint):
+    """The VLA of checkpoint ``c`` and its language encoder."""
+    model = load_vla_model(c)
+    return model, load_language(c, model.cfg)
+
+
+def load_vla_model(c: ckpt.Checkpoint) -> VLA:
     cfg = VLAConfig(**{"film": False, **c.meta["vla_config"]})  # older runs had no FiLM
     model = VLA(cfg)
     ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)
+    return model.eval()
+
+
+def load_language(c: ckpt.Checkpoint, cfg: VLAConfig):
+    """The instruction encoder the VLA was trained with: its learned word embedding, or the
+    frozen MiniLM (loaded from its wheel, a few seconds)."""
     if c.meta["language"] == "learned":
         words = WordEmbedding(c.meta["vocabulary"][1:])
         ckpt.load_into(
             words, {k[6:]: v for k, v in c.model.items() if k.startswith("words.")}, c.path
         )
-        language = words
-    else:
-        if cfg.lang_dim != MINILM_DIM:
-            raise UserError(
-                f"{c.path}: trained on {cfg.lang_dim}-wide language features, this physiflow's "
-                f"MiniLM gives {MINILM_DIM}; retrain it (physiflow train vla)"
-            )
-        language = MiniLM()
-    return model.eval(), language
+        return words
+    if cfg.lang_dim != MINILM_DIM:
+        raise UserError(
+            f"{c.path}: trained on {cfg.lang_dim}-wide language features, this physiflow's "
+            f"MiniLM gives {MINILM_DIM}; retrain it (physiflow train vla)"
+        )
+    return MiniLM()
 
 
 class ChunkQueue:
@@ -126,7 +136,14 @@ class VLALoaded:
 
     def __init__(self, c: ckpt.Checkpoint, device: str = "cpu"):
         self.checkpoint = c
-        self.model, self.language = load_vla(c)
+        self.model = load_vla_model(c)
+        self._language = None  # loaded on first use: checks and refusals need no MiniLM
+
+    @property
+    def language(self):
+        if self._language is None:
+            self._language = load_language(self.checkpoint, self.model.cfg)
+        return self._language
 
     @property
     def env(self) -> str | None:

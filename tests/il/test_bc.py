@@ -8,6 +8,7 @@ import torch
 
 from physiflow.cli import main
 from physiflow.il.bc import BCPolicy, BCSpec, TemporalEnsembler, bc_loss
+from tests.helpers import torchrun_two_ranks
 
 
 def test_bc_loss_is_the_texts_squared_l2():
@@ -219,37 +220,13 @@ def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_
 def test_two_ranks_with_torchrun_fit_like_one(tmp_path, pendulum_demos):
     """``torchrun --nproc_per_node 2 physiflow train bc``: DDP over gloo, both ranks end with
     the same weights, and the fit is as good as one process's (same global batch)."""
-    import subprocess
-    import sys
 
     args = ["train", "bc", "--dataset", str(pendulum_demos), "--env", "Pendulum-v1"]
     args += ["--epochs", "4", "--batch-size", "64", "--no-progress"]
     one = tmp_path / "one"
     assert main([*args, "--out", str(one)]) == 0
     two = tmp_path / "two"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--master_port",
-            "29521",
-            "-m",
-            "physiflow",
-            *args,
-            "--out",
-            str(two),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert sorted(s["rank"] for s in summaries) == [0, 1]
-    assert summaries[0]["param_checksum"] == summaries[1]["param_checksum"]
+    torchrun_two_ranks(*args, "--out", str(two), port=29521, timeout=240)
     single = json.loads((one / "summary.json").read_text())
     double = json.loads((two / "summary.json").read_text())
     # each rank takes half of every batch, so both runs take the same number of steps

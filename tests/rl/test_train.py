@@ -17,6 +17,7 @@ from physiflow.rl.config import PRESETS
 from physiflow.rl.runner import PPORunner
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.logging import read_metrics
+from tests.helpers import torchrun_two_ranks
 
 TIMING_KEYS = {"wall_s", "steps_per_s"}
 
@@ -302,33 +303,8 @@ def test_seed_preset_is_the_texts_algorithm(tmp_path, monkeypatch):
 
 def test_two_ranks_with_torchrun_keep_identical_weights(tmp):
     out = tmp / "ddp"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--master_port",
-            "29517",
-            "-m",
-            "physiflow",
-            "train",
-            "ppo",
-            "--preset",
-            "debug",
-            "--normalize-obs",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert sorted(s["rank"] for s in summaries) == [0, 1]
-    assert summaries[0]["param_checksum"] == summaries[1]["param_checksum"]
+    args = ["train", "ppo", "--preset", "debug", "--normalize-obs", "--out", str(out)]
+    summaries = torchrun_two_ranks(*args, port=29517, timeout=240)
     assert summaries[0]["final_step"] == 2048  # steps of both ranks together
     assert ckpt.latest_checkpoint(out / "checkpoints").name == "2048"
 

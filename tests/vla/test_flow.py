@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from physiflow.vla.flow import euler
-from physiflow.vla.model import VLA, VLAConfig
+from physiflow.vla.model import VLA
+from tests.vla.test_vla import _tiny
 
 
 def _tau_field(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -54,21 +55,7 @@ def test_euler_follows_the_straight_path_to_the_action():
 
 
 def _tiny_flow_model() -> VLA:
-    cfg = VLAConfig(
-        state_dim=5,
-        action_dim=3,
-        chunk=4,
-        image_size=16,
-        patch=8,
-        width=32,
-        heads=2,
-        depth=2,
-        vit_depth=1,
-        lang_dim=8,
-        head="flow",
-    )
-    torch.manual_seed(0)
-    return VLA(cfg).eval()
+    return _tiny("flow")
 
 
 def _batch(b: int = 3) -> dict[str, torch.Tensor]:

@@ -9,6 +9,7 @@ from physiflow.cli import main
 from physiflow.errors import UserError
 from physiflow.utils.logging import read_metrics
 from physiflow.vla.policy import ChunkQueue, read_templates
+from tests.helpers import torchrun_two_ranks
 
 TINY = [
     "--batch-size",
@@ -152,35 +153,10 @@ def test_cosine_schedule_warms_up_and_ends_at_a_tenth():
 def test_two_ranks_with_torchrun(tmp_path, demos):
     """``torchrun --nproc_per_node 2 physiflow train vla``: DDP over gloo; both ranks end
     with the same weights, rank 0 writes the run, and it resumes in one process."""
-    import subprocess
-    import sys
 
     run = tmp_path / "ddp"
     args = ["train", "vla", "--dataset", str(demos), "--out", str(run), "--steps", "10"]
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--master_port",
-            "29523",
-            "-m",
-            "physiflow",
-            *args,
-            "--language",
-            "learned",
-            *TINY,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert sorted(s["rank"] for s in summaries) == [0, 1]
-    assert summaries[0]["param_checksum"] == summaries[1]["param_checksum"]
+    torchrun_two_ranks(*args, "--language", "learned", *TINY, port=29523)
     assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [5, 10]
     assert main(["train", "vla", "--resume", str(run), "--steps", "15"]) == 0
     assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [5, 10, 15]

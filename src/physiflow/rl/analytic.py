@@ -124,44 +124,57 @@ def unsupported(model: nn.Module, terms: list[LossTerm]) -> str | None:
     return None
 
 
-def _forward(layers: list[nn.Module], x: Tensor) -> list[Tensor]:
+# A layer as the closed form runs it: (kind, weight, bias, alpha). Resolved once when the
+# accelerator is built (the layers were checked then), so no module attribute lookups per call.
+Op = tuple[str, "nn.Parameter | None", "nn.Parameter | None", float]
+
+
+def _op(layer: nn.Module) -> Op:
+    if type(layer) is nn.Linear:
+        return ("linear", layer.weight, layer.bias, 0.0)
+    if type(layer) is nn.Tanh:
+        return ("tanh", None, None, 0.0)
+    if type(layer) is nn.ReLU:
+        return ("relu", None, None, 0.0)
+    return ("elu", None, None, float(layer.alpha))
+
+
+def _forward(ops: list[Op], x: Tensor) -> list[Tensor]:
     """The input and every layer's output."""
     outs = [x]
-    for layer in layers:
-        if type(layer) is nn.Linear:
-            x = nn.functional.linear(x, layer.weight, layer.bias)
-        elif type(layer) is nn.Tanh:
+    for kind, weight, bias, alpha in ops:
+        if kind == "linear":
+            x = nn.functional.linear(x, weight, bias)
+        elif kind == "tanh":
             x = torch.tanh(x)
-        elif type(layer) is nn.ReLU:
+        elif kind == "relu":
             x = torch.relu(x)
         else:
-            x = nn.functional.elu(x, layer.alpha)
+            x = nn.functional.elu(x, alpha)
         outs.append(x)
     return outs
 
 
-def _backward(
-    layers: list[nn.Module], outs: list[Tensor], grad: Tensor, input_grad: bool
-) -> Tensor | None:
+def _backward(ops: list[Op], outs: list[Tensor], grad: Tensor, input_grad: bool) -> Tensor | None:
     """Backpropagate ``grad`` (d/d the last output) through the pass ``outs``: sets each
     parameter's ``.grad``; returns d/d the input if ``input_grad``."""
-    for i in range(len(layers) - 1, -1, -1):
-        layer, x, y = layers[i], outs[i], outs[i + 1]
-        if type(layer) is nn.Linear:
-            layer.weight.grad = grad.t().mm(x)
-            if layer.bias is not None:
-                layer.bias.grad = grad.sum(0)
+    for i in range(len(ops) - 1, -1, -1):
+        (kind, weight, bias, alpha), x, y = ops[i], outs[i], outs[i + 1]
+        if kind == "linear":
+            weight.grad = grad.t().mm(x)
+            if bias is not None:
+                bias.grad = grad.sum(0)
             if i == 0 and not input_grad:
                 return None
-            grad = grad.mm(layer.weight)
+            grad = grad.mm(weight)
         # the activations' derivatives from their outputs y: tanh' = 1 - y^2,
         # relu' = [y > 0], elu' = 1 above 0 and y + alpha below
-        elif type(layer) is nn.Tanh:
+        elif kind == "tanh":
             grad = torch.ops.aten.tanh_backward(grad, y)
-        elif type(layer) is nn.ReLU:
+        elif kind == "relu":
             grad = torch.ops.aten.threshold_backward(grad, y, 0.0)
         else:
-            grad = torch.ops.aten.elu_backward(grad, layer.alpha, 1.0, 1.0, True, y)
+            grad = torch.ops.aten.elu_backward(grad, alpha, 1.0, 1.0, True, y)
     return grad
 
 
@@ -170,7 +183,9 @@ class ClosedForm:
 
     def __init__(self, model: ActorCritic):
         self.model = model
-        self.layers = {name: _layers(part) for name, part in _parts(model).items()}
+        self.layers = {
+            name: [_op(layer) for layer in _layers(part)] for name, part in _parts(model).items()
+        }
 
     @torch.no_grad()
     def gradients(

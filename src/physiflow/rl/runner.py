@@ -71,6 +71,7 @@ class PPORunner:
     def _build(self, resume: bool) -> None:
         cfg, p = self.cfg, self.cfg.ppo
         self.rank, self.world, self.device = self.run.rank, self.run.world_size, self.run.device
+        self._on_cpu = self.device.type == "cpu"
         self.generator = seed_everything(cfg.seed)
 
         self.env = make(
@@ -148,7 +149,12 @@ class PPORunner:
 
     # -- helpers ------------------------------------------------------------------------------
     def _to_torch(self, obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return {g: torch.from_numpy(obs[g]).to(self.device) for g in self.groups}
+        return {g: self._tensor(obs[g]) for g in self.groups}
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        """A NumPy array as a tensor on the run's device (shared memory on the CPU)."""
+        t = torch.from_numpy(array)
+        return t if self._on_cpu else t.to(self.device)
 
     @property
     def is_main(self) -> bool:
@@ -172,18 +178,18 @@ class PPORunner:
             self.term_count += len(reward)
             self.ep_return += reward
             self.ep_length += 1
-            reward_t = torch.from_numpy(reward).to(self.device)
-            done_t = torch.from_numpy(done).to(self.device)
+            reward_t = self._tensor(reward)
+            done_t = self._tensor(done)
             if self.reward_scaler is not None:
                 reward_t = self.reward_scaler(reward_t, done_t.cpu()).to(self.device)
-            truncated_t = torch.from_numpy(truncated).to(self.device)
+            truncated_t = self._tensor(truncated)
             t = self.storage.add(
                 obs_n,
                 action,
                 log_prob,
                 value,
                 reward_t,
-                torch.from_numpy(terminated).to(self.device),
+                self._tensor(terminated),
                 truncated_t,
             )
             self.global_step += p.num_envs * self.world

@@ -151,3 +151,26 @@ def test_bench_vla_reports_latency():
     result = bench_vla("flow", repeats=2, threads=1)
     assert result["chunk"] == 50 and result["chunk_latency_ms_median"] > 0
     assert result["chunk_latency_ms_p95"] >= result["chunk_latency_ms_median"]
+
+
+def test_the_cached_expert_samples_exactly_what_the_plain_one_does():
+    """sample_flow reuses the action positions and a prefix-filled key/value buffer across its
+    Euler steps; the chunk must be the one the step-by-step path gives, bit for bit."""
+    from physiflow.vla.flow import euler
+
+    model, batch = _tiny("flow"), _batch()
+    with torch.no_grad():
+        cached = model.sample_flow(
+            batch["image"],
+            batch["lang"],
+            batch["lang_mask"],
+            batch["state"],
+            generator=torch.Generator().manual_seed(3),
+        )
+        kvs, keep = model.encode_prefix(
+            batch["image"], batch["lang"], batch["lang_mask"], batch["state"]
+        )
+        noise = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(3))
+        mask = model._mask(keep, 4, causal=False)  # the batch has a padded instruction
+        plain = euler(lambda x, t: model.velocity(kvs, keep, x, t, mask), noise, 10)
+    assert torch.equal(cached, plain)

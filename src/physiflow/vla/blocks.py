@@ -37,12 +37,23 @@ class Attention(nn.Module):
         return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, H, T, dh]
 
     def forward(
-        self, x: Tensor, mask: Tensor | None = None, extra_kv: tuple[Tensor, Tensor] | None = None
+        self,
+        x: Tensor,
+        mask: Tensor | None = None,
+        extra_kv: tuple[Tensor, Tensor] | None = None,
+        buffer: tuple[Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """Returns the output and this call's own (K, V), for callers that cache them."""
+        """Returns the output and this call's own (K, V), for callers that cache them.
+        ``buffer``: preallocated [B, H, P + T, dh] keys and values whose first P rows already
+        hold ``extra_kv`` (repeated calls against one prefix write only their own rows)."""
         q, k, v = self.project(x)
         own = (k, v)
-        if extra_kv is not None:
+        if buffer is not None:
+            n = k.shape[2]
+            buffer[0][:, :, -n:].copy_(k)
+            buffer[1][:, :, -n:].copy_(v)
+            k, v = buffer
+        elif extra_kv is not None:
             k = torch.cat([extra_kv[0], k], dim=2)
             v = torch.cat([extra_kv[1], v], dim=2)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
@@ -64,8 +75,12 @@ class Block(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(
-        self, x: Tensor, mask: Tensor | None = None, extra_kv: tuple[Tensor, Tensor] | None = None
+        self,
+        x: Tensor,
+        mask: Tensor | None = None,
+        extra_kv: tuple[Tensor, Tensor] | None = None,
+        buffer: tuple[Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        a, kv = self.attn(x, mask, extra_kv)
+        a, kv = self.attn(x, mask, extra_kv, buffer)
         x = self.norm1(x + self.drop(a))
         return self.norm2(x + self.drop(self.ffn(x))), kv

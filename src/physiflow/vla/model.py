@@ -164,25 +164,48 @@ class VLA(nn.Module):
 
     # -- flow expert ----------------------------------------------------------------------
     def velocity(
-        self, kvs, keep: Tensor, x_tau: Tensor, tau: Tensor, mask: Tensor | None = None
+        self,
+        kvs,
+        keep: Tensor,
+        x_tau: Tensor,
+        tau: Tensor,
+        mask: Tensor | None = None,
+        cache: dict | None = None,
     ) -> Tensor:
         """v(a^tau, tau | prefix): [B, H, D] -> [B, H, D]. ``mask`` may be passed in when it
-        is the same for many calls (the 10 Euler steps); None builds it from ``keep``."""
+        is the same for many calls (the 10 Euler steps); None builds it from ``keep``.
+        ``cache`` (inference, from ``expert_cache``) holds what those calls share: the action
+        positions' embedding and per layer a key/value buffer with the prefix filled in."""
         w = self.cfg.width
         a = self.action_in(x_tau)
         t = sinusoidal(tau * 1000.0, w)[:, None].expand_as(a)
         h = self.time_mlp(torch.cat([a, t], -1)) + self.modality.weight[ACTION]
-        h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
+        if cache is not None:
+            h = h + cache["positions"]
+        else:
+            h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
         if mask is None:
             mask = self._mask(keep, h.shape[1], causal=False)
         # Knowledge insulation needs the token loss to train the backbone: with the flow head
         # alone, the expert's gradient is the only thing that trains the prefix.
         insulate = self.cfg.insulate and self.cfg.head == "both"
-        for blk, (k, v) in zip(self.expert, kvs, strict=True):
+        for layer, (blk, (k, v)) in enumerate(zip(self.expert, kvs, strict=True)):
             if insulate:
                 k, v = k.detach(), v.detach()
-            h, _ = blk(h, mask, (k, v))
+            buffer = None if cache is None else cache["kv"][layer]
+            h, _ = blk(h, mask, (k, v), buffer)
         return self.action_out(h)
+
+    def expert_cache(self, kvs, chunk: int) -> dict:
+        """What every Euler step of one chunk shares (see ``velocity``): computed once."""
+        positions = sinusoidal(torch.arange(chunk, device=kvs[0][0].device), self.cfg.width)
+        buffers = []
+        for k, v in kvs:
+            b, heads, p, dh = k.shape
+            kb, vb = k.new_empty(b, heads, p + chunk, dh), v.new_empty(b, heads, p + chunk, dh)
+            kb[:, :, :p], vb[:, :, :p] = k, v
+            buffers.append((kb, vb))
+        return {"positions": positions, "kv": buffers}
 
     def flow_loss(self, kvs, keep, actions: Tensor, generator=None) -> Tensor:
         noise = torch.randn(actions.shape, generator=generator).to(actions)
@@ -199,7 +222,10 @@ class VLA(nn.Module):
         ).to(state)
         # Every key is real (one instruction, no padding): no mask, the fast attention path.
         mask = None if bool(keep.all()) else self._mask(keep, self.cfg.chunk, causal=False)
-        return euler(lambda x, t: self.velocity(kvs, keep, x, t, mask), noise, self.cfg.flow_steps)
+        cache = self.expert_cache(kvs, self.cfg.chunk)
+        return euler(
+            lambda x, t: self.velocity(kvs, keep, x, t, mask, cache), noise, self.cfg.flow_steps
+        )
 
     # -- action tokens --------------------------------------------------------------------
     def _token_inputs(self, tokens_in: Tensor, start: int = 0) -> Tensor:

@@ -103,9 +103,8 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
     hist.reset(obs["policy"])
     x = hist.push(obs["policy"])
     start, step = time.perf_counter(), 0
-    from tqdm import tqdm
-
-    for it in tqdm(range(cfg.iterations), desc="distill", disable=not cfg.progress):
+    bar = run.progress(cfg.iterations, desc="distill", unit="it", enabled=cfg.progress)
+    for it in range(cfg.iterations):
         falls = episodes = 0
         teacher_acts = it < cfg.teacher_iterations
         for _ in range(cfg.steps_per_iteration):
@@ -149,6 +148,8 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
                 "falls_per_episode": falls / max(episodes, 1) if episodes else None,
             }
         )
+        bar.update(1)
+    bar.close()
     meta = {
         "kind": "student",
         "env": env_name,

@@ -1,0 +1,158 @@
+"""The hierarchy's messages between processes and machines: safetensors bytes over ZeroMQ.
+
+A ``Plan``, a ``Chunk`` or an observation travels as one safetensors buffer: its arrays as
+tensors, its scalars in the header's metadata. Nothing is pickled, so a message from another
+machine cannot run code. ``RemoteChannel`` is the real-clock counterpart of the virtual clock's
+``Channel``: ``submit`` sends a request without waiting, ``newest`` collects whatever replies
+have arrived (never blocking) and returns the newest, and ``serve`` answers requests in the
+process (or on the machine) that runs a system.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from safetensors import SafetensorError
+from safetensors.numpy import load as load_tensors
+from safetensors.numpy import save as save_tensors
+
+from physiflow.errors import UserError
+from physiflow.hierarchy.messages import Chunk, Plan
+
+
+def _metadata(data: bytes) -> dict[str, str]:
+    """The ``__metadata__`` of a safetensors buffer (its header is JSON after an 8-byte
+    little-endian length)."""
+    if len(data) < 8:
+        raise UserError(f"a hierarchy message of {len(data)} bytes is not a safetensors buffer")
+    n = int.from_bytes(data[:8], "little")
+    try:
+        header = json.loads(data[8 : 8 + n])
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise UserError("a hierarchy message has no readable safetensors header") from None
+    return header.get("__metadata__", {})
+
+
+def encode(message: Plan | Chunk | dict[str, np.ndarray], t: float | None = None) -> bytes:
+    """A message as bytes. A dict of arrays is an observation (``t``: its time)."""
+    if isinstance(message, Chunk):
+        tensors = {"targets": np.ascontiguousarray(message.targets)}
+        meta = {
+            "kind": "chunk",
+            "t_obs": message.t_obs,
+            "t_release": message.t_release,
+            "dt": message.dt,
+        }
+    elif isinstance(message, Plan):
+        c = message.conditioning
+        arrays = {"conditioning": c} if isinstance(c, np.ndarray) else dict(c or {})
+        tensors = {f"conditioning.{k}": np.ascontiguousarray(v) for k, v in arrays.items()}
+        meta = {
+            "kind": "plan",
+            "t_obs": message.t_obs,
+            "t_release": message.t_release,
+            "step": message.step,
+            "done": message.done,
+            "refused": message.refused,
+            "conditioning": "array" if isinstance(c, np.ndarray) else "dict",
+        }
+    else:
+        tensors = {k: np.ascontiguousarray(v) for k, v in message.items()}
+        meta = {"kind": "observation", "t": t}
+    return save_tensors(tensors, metadata={"physiflow": json.dumps(meta)})
+
+
+def decode(data: bytes) -> tuple[str, Any]:
+    """``(kind, message)`` from ``encode``'s bytes: ``("plan", Plan)``, ``("chunk", Chunk)`` or
+    ``("observation", (t, arrays))``; a one-line error for anything else."""
+    header = _metadata(data)
+    try:
+        meta = json.loads(header["physiflow"])
+        tensors = load_tensors(data)
+    except (KeyError, json.JSONDecodeError, ValueError, SafetensorError) as e:
+        raise UserError(f"not a physiflow hierarchy message ({type(e).__name__})") from None
+    kind = meta.get("kind")
+    if kind == "chunk":
+        return kind, Chunk(meta["t_obs"], meta["t_release"], tensors["targets"], meta["dt"])
+    if kind == "plan":
+        arrays = {k.split(".", 1)[1]: v for k, v in tensors.items()}
+        conditioning = arrays.get("conditioning") if meta["conditioning"] == "array" else arrays
+        plan = Plan(
+            meta["t_obs"],
+            meta["t_release"],
+            conditioning,
+            meta["step"],
+            meta["done"],
+            meta["refused"],
+        )
+        return kind, plan
+    if kind == "observation":
+        return kind, (meta["t"], tensors)
+    raise UserError(f"a hierarchy message of unknown kind {kind!r}; expected plan, chunk or obs")
+
+
+class RemoteChannel:
+    """A system served elsewhere (``serve``), seen from the control loop: requests go out
+    without waiting, replies are collected when they have arrived."""
+
+    def __init__(self, address: str):
+        import zmq
+
+        self.context = zmq.Context.instance()
+        self.socket = self.context.socket(zmq.DEALER)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.connect(address)
+        self.released: Plan | Chunk | None = None
+        self.in_flight = 0
+
+    def submit(self, obs: dict[str, np.ndarray], t: float) -> None:
+        """Send the observation of time ``t`` as a request; returns at once."""
+        self.socket.send(encode(obs, t))
+        self.in_flight += 1
+
+    def newest(self) -> Plan | Chunk | None:
+        """The newest reply received so far (None before the first); never blocks."""
+        import zmq
+
+        while self.socket.poll(0, zmq.POLLIN):
+            _, message = decode(self.socket.recv())
+            self.in_flight -= 1
+            if self.released is None or message.t_obs >= self.released.t_obs:
+                self.released = message
+        return self.released
+
+    def close(self) -> None:
+        self.socket.close()
+
+
+def serve(
+    address: str,
+    compute: Callable[[float, dict[str, np.ndarray]], Plan | Chunk],
+    stop: Callable[[], bool] = lambda: False,
+    poll_ms: int = 50,
+) -> int:
+    """Answer requests at ``address`` (e.g. ``tcp://*:5555``) with ``compute(t, obs)`` until
+    ``stop()``; returns the number of requests answered. Runs a system in its own process or
+    on another machine (a GPU server for System 2)."""
+    import zmq
+
+    socket = zmq.Context.instance().socket(zmq.ROUTER)
+    socket.setsockopt(zmq.LINGER, 0)
+    socket.bind(address)
+    answered = 0
+    try:
+        while not stop():
+            if not socket.poll(poll_ms, zmq.POLLIN):
+                continue
+            client, data = socket.recv_multipart()
+            kind, (t, obs) = decode(data)
+            if kind != "observation":
+                raise UserError(f"a system's server got a {kind}; expected an observation")
+            socket.send_multipart([client, encode(compute(t, obs))])
+            answered += 1
+    finally:
+        socket.close()
+    return answered

@@ -1,0 +1,67 @@
+"""Messages as safetensors bytes (no pickle) and a system served over ZeroMQ."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from physiflow.errors import UserError
+from physiflow.hierarchy import Chunk, Plan
+from physiflow.hierarchy.transport import RemoteChannel, decode, encode, serve
+
+
+def test_messages_round_trip_exactly():
+    chunk = Chunk(1.25, 1.3, np.arange(6, dtype=np.float32).reshape(3, 2), 0.02)
+    kind, back = decode(encode(chunk))
+    assert kind == "chunk" and (back.t_obs, back.t_release, back.dt) == (1.25, 1.3, 0.02)
+    assert np.array_equal(back.targets, chunk.targets) and back.targets.dtype == np.float32
+    plan = Plan(0.5, 0.6, {"k0": np.ones((2, 3)), "v0": np.zeros(4)}, step=1, refused=None)
+    kind, back = decode(encode(plan))
+    assert kind == "plan" and back.step == 1 and not back.done and back.refused is None
+    assert sorted(back.conditioning) == ["k0", "v0"]
+    assert np.array_equal(back.conditioning["k0"], np.ones((2, 3)))
+    kind, (t, obs) = decode(encode({"policy": np.ones((1, 5))}, t=0.04))
+    assert kind == "observation" and t == 0.04 and obs["policy"].shape == (1, 5)
+
+
+def test_garbage_is_a_one_line_error_not_a_crash():
+    with pytest.raises(UserError, match="hierarchy message"):
+        decode(b"\x00\x01")
+    with pytest.raises(UserError, match="hierarchy message"):
+        decode(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all}")
+
+
+def test_a_served_system_answers_while_the_loop_never_waits():
+    import socket
+
+    with socket.socket() as s:  # a free port
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    done = threading.Event()
+
+    def slow_system1(t, obs):  # 50 ms per chunk, as a slow System 1 might take
+        time.sleep(0.05)
+        targets = np.full((4, 1), float(obs["policy"][0, 0]))
+        return Chunk(t, t + 0.05, targets, 0.02)
+
+    server = threading.Thread(
+        target=serve, args=(f"tcp://127.0.0.1:{port}", slow_system1, done.is_set), daemon=True
+    )
+    server.start()
+    remote = RemoteChannel(f"tcp://127.0.0.1:{port}")
+    try:
+        remote.submit({"policy": np.array([[7.0]])}, 0.0)
+        start = time.perf_counter()
+        assert remote.newest() is None  # nothing yet, and asking did not wait
+        assert time.perf_counter() - start < 0.02
+        deadline = time.perf_counter() + 5.0
+        while remote.newest() is None and time.perf_counter() < deadline:
+            time.sleep(0.005)
+        chunk = remote.newest()
+        assert chunk is not None and chunk.t_obs == 0.0 and chunk.targets[0, 0] == 7.0
+        assert remote.in_flight == 0
+    finally:
+        done.set()
+        remote.close()
+        server.join(timeout=2)

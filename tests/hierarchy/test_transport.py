@@ -21,8 +21,11 @@ def test_messages_round_trip_exactly():
     assert kind == "plan" and back.step == 1 and not back.done and back.refused is None
     assert sorted(back.conditioning) == ["k0", "v0"]
     assert np.array_equal(back.conditioning["k0"], np.ones((2, 3)))
-    kind, (t, obs) = decode(encode({"policy": np.ones((1, 5))}, t=0.04))
-    assert kind == "observation" and t == 0.04 and obs["policy"].shape == (1, 5)
+    kind, (t, obs, none) = decode(encode({"policy": np.ones((1, 5))}, t=0.04))
+    assert kind == "observation" and t == 0.04 and obs["policy"].shape == (1, 5) and none is None
+    # a System 1 request: the observation with the plan it follows
+    kind, (t, obs, with_plan) = decode(encode({"policy": np.ones((1, 5))}, 0.06, plan))
+    assert with_plan.step == 1 and np.array_equal(with_plan.conditioning["v0"], np.zeros(4))
 
 
 def test_garbage_is_a_one_line_error_not_a_crash():
@@ -40,7 +43,7 @@ def test_a_served_system_answers_while_the_loop_never_waits():
         port = s.getsockname()[1]
     done = threading.Event()
 
-    def slow_system1(t, obs):  # 50 ms per chunk, as a slow System 1 might take
+    def slow_system1(t, obs, plan):  # 50 ms per chunk, as a slow System 1 might take
         time.sleep(0.05)
         targets = np.full((4, 1), float(obs["policy"][0, 0]))
         return Chunk(t, t + 0.05, targets, 0.02)
@@ -65,3 +68,55 @@ def test_a_served_system_answers_while_the_loop_never_waits():
         done.set()
         remote.close()
         server.join(timeout=2)
+
+
+def test_a_real_clock_episode_with_both_upper_systems_served():
+    """System 2 and System 1 each served on their own port (threads here; processes or other
+    machines in use), System 0 and the physics paced to the wall clock. Timings are not
+    asserted (they belong in benchmarks); the plumbing is: every step is taken, chunks arrive
+    and are used, System 1 gets System 2's plan with its request."""
+    import socket
+
+    from physiflow.hierarchy.runtime import run_episode_realtime
+    from tests.hierarchy.test_runtime import Clock
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    done = threading.Event()
+    seen_plans = []
+
+    def system2(t, obs, plan):
+        return Plan(t, t, np.array([float(obs["policy"][0, 0])]))
+
+    def system1(t, obs, plan):
+        seen_plans.append(plan)
+        return Chunk(t, t, (float(obs["policy"][0, 0]) + 0.02 * np.arange(10))[:, None], 0.02)
+
+    servers = [
+        threading.Thread(
+            target=serve, args=(f"tcp://127.0.0.1:{port}", fn, done.is_set, 5), daemon=True
+        )
+        for port, fn in zip(ports, (system2, system1), strict=True)
+    ]
+    for s in servers:
+        s.start()
+    remote2, remote1 = (RemoteChannel(f"tcp://127.0.0.1:{p}") for p in ports)
+
+    def system0(chunk, t, obs):
+        return np.array([[-1.0 if chunk is None else float(chunk.at(t)[0, 0])]])
+
+    try:
+        episode = run_episode_realtime(Clock(), remote2, remote1, system0)
+    finally:
+        done.set()
+        remote2.close()
+        remote1.close()
+        for s in servers:
+            s.join(timeout=2)
+    assert episode.steps == 30 and len(episode.lateness_s) == 30
+    assert np.isfinite(episode.chunk_age_s).any()  # chunks arrived and System 0 used them
+    assert seen_plans and all(p is not None and p.conditioning.shape == (1,) for p in seen_plans)
+    assert episode.real_time_factor > 0 and episode.missed_deadlines >= 0

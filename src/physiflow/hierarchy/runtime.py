@@ -88,3 +88,77 @@ def run_episode(
     events = sorted(s2.events + s1.events, key=lambda e: (e.t, e.system))
     n = k + 1
     return Episode(events, chunk_age[:n], plan_age[:n], total, n, terminated)
+
+
+@dataclass
+class RealEpisode:
+    """An episode under the real clock: what the virtual ``Episode`` records, plus how well
+    System 0 kept its period."""
+
+    steps: int
+    returns: float
+    terminated: bool
+    chunk_age_s: np.ndarray
+    lateness_s: np.ndarray
+    """Per control step: how late it started against its slot on the wall clock."""
+    work_s: np.ndarray
+    """Per control step: System 0's act and the physics step."""
+    missed_deadlines: int
+    """Steps whose work ended after the next step was due."""
+    real_time_factor: float
+    """Simulated seconds per wall-clock second (1 when the loop keeps up)."""
+
+
+def run_episode_realtime(
+    env,
+    system2,
+    system1,
+    system0: System0,
+    period2_s: float = 0.1,
+    period1_s: float = 0.02,
+    max_steps: int | None = None,
+) -> RealEpisode:
+    """Run one episode with System 0 and the physics paced to the wall clock, System 2 and
+    System 1 served elsewhere (``transport.RemoteChannel``s): each gets a request when its
+    period has come round and it has answered the previous one; System 0 acts every step on
+    the newest chunk that has arrived, whatever the others are doing."""
+    import time
+
+    if env.num_envs != 1:
+        raise ValueError(f"a hierarchical episode drives one env, got num_envs={env.num_envs}")
+    dt = env.spec.control_dt
+    steps = max_steps or env.spec.max_episode_steps
+    lateness, work, age = np.zeros(steps), np.zeros(steps), np.full(steps, np.nan)
+    obs, total, terminated, missed, k = env.reset(), 0.0, False, 0, 0
+    next2 = next1 = 0.0
+    start = time.perf_counter()
+    for k in range(steps):
+        due = start + k * dt
+        while (now := time.perf_counter()) < due:  # sleep most of the wait, spin the end
+            if due - now > 0.002:
+                time.sleep(due - now - 0.001)
+        lateness[k] = now - due
+        t = k * dt
+        if t + 1e-9 >= next2 and system2.in_flight == 0:
+            system2.submit(obs, t)
+            next2 = t + period2_s
+        plan = system2.newest()
+        if plan is not None and t + 1e-9 >= next1 and system1.in_flight == 0:
+            system1.submit(obs, t, plan)
+            next1 = t + period1_s
+        chunk = system1.newest()
+        if chunk is not None:
+            age[k] = t - chunk.t_obs
+        obs, reward, term, trunc, _ = env.step(system0(chunk, t, obs))
+        total += float(reward[0])
+        end = time.perf_counter()
+        work[k] = end - now
+        missed += int(end > due + dt)
+        if term[0] or trunc[0]:
+            terminated = bool(term[0])
+            break
+    n = k + 1
+    wall = time.perf_counter() - start
+    return RealEpisode(
+        n, total, terminated, age[:n], lateness[:n], work[:n], missed, n * dt / max(wall, 1e-9)
+    )

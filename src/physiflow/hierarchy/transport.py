@@ -36,8 +36,11 @@ def _metadata(data: bytes) -> dict[str, str]:
     return header.get("__metadata__", {})
 
 
-def encode(message: Plan | Chunk | dict[str, np.ndarray], t: float | None = None) -> bytes:
-    """A message as bytes. A dict of arrays is an observation (``t``: its time)."""
+def encode(
+    message: Plan | Chunk | dict[str, np.ndarray], t: float | None = None, plan: Plan | None = None
+) -> bytes:
+    """A message as bytes. A dict of arrays is an observation (``t``: its time), optionally
+    with the ``plan`` a System 1 request conditions on."""
     if isinstance(message, Chunk):
         tensors = {"targets": np.ascontiguousarray(message.targets)}
         meta = {
@@ -60,9 +63,17 @@ def encode(message: Plan | Chunk | dict[str, np.ndarray], t: float | None = None
             "conditioning": "array" if isinstance(c, np.ndarray) else "dict",
         }
     else:
-        tensors = {k: np.ascontiguousarray(v) for k, v in message.items()}
-        meta = {"kind": "observation", "t": t}
+        tensors = {f"obs.{k}": np.ascontiguousarray(v) for k, v in message.items()}
+        meta = {"kind": "observation", "t": t, "plan": None}
+        if plan is not None:
+            plan_tensors, plan_meta = _split(encode(plan))
+            tensors.update({f"plan.{k}": v for k, v in plan_tensors.items()})
+            meta["plan"] = plan_meta
     return save_tensors(tensors, metadata={"physiflow": json.dumps(meta)})
+
+
+def _split(data: bytes) -> tuple[dict[str, np.ndarray], dict]:
+    return load_tensors(data), json.loads(_metadata(data)["physiflow"])
 
 
 def decode(data: bytes) -> tuple[str, Any]:
@@ -90,7 +101,12 @@ def decode(data: bytes) -> tuple[str, Any]:
         )
         return kind, plan
     if kind == "observation":
-        return kind, (meta["t"], tensors)
+        obs = {k[4:]: v for k, v in tensors.items() if k.startswith("obs.")}
+        plan = None
+        if meta.get("plan") is not None:
+            own = {k[5:]: v for k, v in tensors.items() if k.startswith("plan.")}
+            plan = decode(save_tensors(own, metadata={"physiflow": json.dumps(meta["plan"])}))[1]
+        return kind, (meta["t"], obs, plan)
     raise UserError(f"a hierarchy message of unknown kind {kind!r}; expected plan, chunk or obs")
 
 
@@ -108,9 +124,10 @@ class RemoteChannel:
         self.released: Plan | Chunk | None = None
         self.in_flight = 0
 
-    def submit(self, obs: dict[str, np.ndarray], t: float) -> None:
-        """Send the observation of time ``t`` as a request; returns at once."""
-        self.socket.send(encode(obs, t))
+    def submit(self, obs: dict[str, np.ndarray], t: float, plan: Plan | None = None) -> None:
+        """Send the observation of time ``t`` (and for System 1 the plan to follow) as a
+        request; returns at once."""
+        self.socket.send(encode(obs, t, plan))
         self.in_flight += 1
 
     def newest(self) -> Plan | Chunk | None:
@@ -130,11 +147,11 @@ class RemoteChannel:
 
 def serve(
     address: str,
-    compute: Callable[[float, dict[str, np.ndarray]], Plan | Chunk],
+    compute: Callable[[float, dict[str, np.ndarray], Plan | None], Plan | Chunk],
     stop: Callable[[], bool] = lambda: False,
     poll_ms: int = 50,
 ) -> int:
-    """Answer requests at ``address`` (e.g. ``tcp://*:5555``) with ``compute(t, obs)`` until
+    """Answer requests at ``address`` (e.g. ``tcp://*:5555``) with ``compute(t, obs, plan)`` until
     ``stop()``; returns the number of requests answered. Runs a system in its own process or
     on another machine (a GPU server for System 2)."""
     import zmq
@@ -148,10 +165,10 @@ def serve(
             if not socket.poll(poll_ms, zmq.POLLIN):
                 continue
             client, data = socket.recv_multipart()
-            kind, (t, obs) = decode(data)
+            kind, request = decode(data)
             if kind != "observation":
                 raise UserError(f"a system's server got a {kind}; expected an observation")
-            socket.send_multipart([client, encode(compute(t, obs))])
+            socket.send_multipart([client, encode(compute(*request))])
             answered += 1
     finally:
         socket.close()

@@ -28,11 +28,22 @@ def test_messages_round_trip_exactly():
     assert with_plan.step == 1 and np.array_equal(with_plan.conditioning["v0"], np.zeros(4))
 
 
+def test_torch_tensors_travel_as_arrays():
+    import torch
+
+    plan = Plan(0.0, 0.1, {"k0": torch.ones(1, 2, 3), "v0": torch.zeros(1, 2, 3)})
+    _, back = decode(encode(plan))
+    assert isinstance(back.conditioning["k0"], np.ndarray)
+    assert back.conditioning["k0"].shape == (1, 2, 3) and back.conditioning["k0"].sum() == 6.0
+
+
 def test_garbage_is_a_one_line_error_not_a_crash():
     with pytest.raises(UserError, match="hierarchy message"):
         decode(b"\x00\x01")
     with pytest.raises(UserError, match="hierarchy message"):
         decode(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all}")
+    with pytest.raises(UserError, match="not a JSON object"):
+        decode(b"\x02\x00\x00\x00\x00\x00\x00\x00[]")
 
 
 def test_a_served_system_answers_while_the_loop_never_waits():

@@ -33,7 +33,16 @@ def _metadata(data: bytes) -> dict[str, str]:
         header = json.loads(data[8 : 8 + n])
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise UserError("a hierarchy message has no readable safetensors header") from None
-    return header.get("__metadata__", {})
+    if not isinstance(header, dict):
+        raise UserError("a hierarchy message's safetensors header is not a JSON object")
+    return header.get("__metadata__") or {}
+
+
+def _array(value) -> np.ndarray:
+    """NumPy arrays as they are; torch tensors (a VLA's cached prefix) moved to NumPy."""
+    if hasattr(value, "detach"):
+        value = value.detach().cpu().numpy()
+    return np.ascontiguousarray(value)
 
 
 def encode(
@@ -42,7 +51,7 @@ def encode(
     """A message as bytes. A dict of arrays is an observation (``t``: its time), optionally
     with the ``plan`` a System 1 request conditions on."""
     if isinstance(message, Chunk):
-        tensors = {"targets": np.ascontiguousarray(message.targets)}
+        tensors = {"targets": _array(message.targets)}
         meta = {
             "kind": "chunk",
             "t_obs": message.t_obs,
@@ -51,8 +60,9 @@ def encode(
         }
     elif isinstance(message, Plan):
         c = message.conditioning
-        arrays = {"conditioning": c} if isinstance(c, np.ndarray) else dict(c or {})
-        tensors = {f"conditioning.{k}": np.ascontiguousarray(v) for k, v in arrays.items()}
+        single = c is not None and not isinstance(c, dict)
+        arrays = {"conditioning": c} if single else dict(c or {})
+        tensors = {f"conditioning.{k}": _array(v) for k, v in arrays.items()}
         meta = {
             "kind": "plan",
             "t_obs": message.t_obs,
@@ -60,10 +70,10 @@ def encode(
             "step": message.step,
             "done": message.done,
             "refused": message.refused,
-            "conditioning": "array" if isinstance(c, np.ndarray) else "dict",
+            "conditioning": "array" if single else "dict",
         }
     else:
-        tensors = {f"obs.{k}": np.ascontiguousarray(v) for k, v in message.items()}
+        tensors = {f"obs.{k}": _array(v) for k, v in message.items()}
         meta = {"kind": "observation", "t": t, "plan": None}
         if plan is not None:
             plan_tensors, plan_meta = _split(encode(plan))

@@ -1,4 +1,5 @@
-"""One hierarchical episode under the virtual clock.
+"""One hierarchical episode, under the virtual clock (``run_episode``) or paced to the wall
+clock with the upper systems served elsewhere (``run_episode_realtime``).
 
 Every control step (System 0's period, the env's ``control_dt``): System 2 starts a request if
 it is due, System 1 starts one from System 2's newest plan if it is due, and System 0 acts on

@@ -76,19 +76,19 @@ def _register_builtin() -> None:
 def _g1_factory(module: str, cls: str, config_cls: str) -> Callable[..., BatchedEnv]:
     """Imports MuJoCo only when a G1 env is made; ``options`` edit the task's default config."""
 
-    def factory(num_envs: int = 1, seed: int = 0, options=(), config=None, **kwargs):
+    def task_module():
         import importlib
 
-        from physiflow.envs.options import apply_options
-
-        mod = importlib.import_module(f"physiflow.envs.g1.{module}")
-        config = apply_options(config or getattr(mod, config_cls)(), options)
-        return getattr(mod, cls)(num_envs=num_envs, seed=seed, config=config, **kwargs)
+        return importlib.import_module(f"physiflow.envs.g1.{module}")
 
     def config_class():
-        import importlib
+        return getattr(task_module(), config_cls)
 
-        return getattr(importlib.import_module(f"physiflow.envs.g1.{module}"), config_cls)
+    def factory(num_envs: int = 1, seed: int = 0, options=(), config=None, **kwargs):
+        from physiflow.envs.options import apply_options
+
+        config = apply_options(config or config_class()(), options)
+        return getattr(task_module(), cls)(num_envs=num_envs, seed=seed, config=config, **kwargs)
 
     factory.takes_options = True  # type: ignore[attr-defined]
     factory.config_class = config_class  # type: ignore[attr-defined]

@@ -21,9 +21,10 @@ import torch
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
+from physiflow.utils.config import to_plain
 from physiflow.utils.loaders import load_policy
 from physiflow.utils.optim import adamw, optimizer_state
-from physiflow.utils.run import Run, config_dict
+from physiflow.utils.run import Run
 from physiflow.utils.seeding import seed_everything
 
 
@@ -80,7 +81,7 @@ def distill(cfg: DistillConfig) -> dict:
     env_name = cfg.env or loaded.env
     env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed)
     loaded.check_env(env.spec, env_name)
-    run = Run(cfg.out, config_dict(cfg), tensorboard=False, keep=1, device="cpu")
+    run = Run(cfg.out, to_plain(cfg), tensorboard=False, keep=1, device="cpu")
     try:
         return _dagger(cfg, run, env, env_name, teacher, tc, gen)
     finally:

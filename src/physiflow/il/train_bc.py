@@ -20,9 +20,10 @@ from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
 from physiflow.il.dataset import Dataset
 from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.config import to_plain
 from physiflow.utils.distributed import parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
-from physiflow.utils.run import Run, config_dict, saved_config
+from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 
 
@@ -104,7 +105,7 @@ def train_bc(cfg: BCConfig) -> dict:
 
     torch.set_num_threads(1)
     seed_everything(cfg.seed)
-    config = config_dict(dataclasses.replace(cfg, resume=None))
+    config = to_plain(dataclasses.replace(cfg, resume=None))
     run = Run(
         cfg.out, config, resume=cfg.resume is not None, device=cfg.device, tensorboard=False, keep=1
     )

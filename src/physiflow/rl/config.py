@@ -232,19 +232,10 @@ def with_task_flags(cfg: TrainConfig) -> TrainConfig:
 
 
 def to_dict(cfg: TrainConfig) -> dict:
-    d = json_values(dataclasses.asdict(cfg))
-    for key in ("out", "resume", "init_actor"):
-        d[key] = None if d[key] is None else str(d[key])
-    return d
+    """The config as ``config.json`` holds it."""
+    from physiflow.utils.config import to_plain
 
-
-def json_values(d: Any) -> Any:
-    """Tuples as lists, as JSON writes them (so a saved config compares equal to its source)."""
-    if isinstance(d, dict):
-        return {k: json_values(v) for k, v in d.items()}
-    if isinstance(d, list | tuple):
-        return [json_values(v) for v in d]
-    return d
+    return to_plain(cfg)
 
 
 def from_dict(d: dict) -> TrainConfig:

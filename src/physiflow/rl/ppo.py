@@ -289,7 +289,9 @@ class PPO:
         out, values = self.model.heads(mb.obs)
         log_probs, entropy = self.model.log_prob_entropy(out, mb.actions)
         x = self._inputs(mb, clip_eps, out, log_probs, entropy, values)
-        values = {t.name: t.fn(x) for t in self.terms}
+        values = {t.name: t.fn(x) for t in active}
+        with torch.no_grad():  # the others are only logged: no graph for them
+            values.update({t.name: t.fn(x) for t in self.terms if t.name not in values})
         loss = total_loss(active, values)
         if loss is not None:
             loss.backward()

@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from pathlib import Path
 from typing import Any
+
+
+def to_plain(cfg: Any) -> dict[str, Any]:
+    """A config dataclass as plain JSON values (paths as strings, tuples as lists): what
+    ``config.json`` holds, and compares equal to it once read back."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
 def from_plain(cls: type, value: Any) -> Any:

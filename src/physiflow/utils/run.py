@@ -1,7 +1,7 @@
 """A training run: one run directory, created, resumed and written the same way by every
 trainer (PPO, behaviour cloning, distillation, the VLA).
 
-    run = Run(cfg.out, config_dict(cfg), resume=resume, device=cfg.device)
+    run = Run(cfg.out, to_plain(cfg), resume=resume, device=cfg.device)
     c = run.latest()                      # the checkpoint to continue from, when resuming
     run.begin()                           # set-up worked: config.json, metrics
     with run.progress(total, initial=step, desc="bc") as bar:
@@ -19,7 +19,6 @@ touches the directory.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -32,11 +31,6 @@ from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.distributed import World, init_world
 from physiflow.utils.logging import MetricsLogger, truncate_metrics
-
-
-def config_dict(cfg: Any) -> dict[str, Any]:
-    """A config dataclass as plain JSON values (paths as strings, tuples as lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
 def saved_config(run: Path) -> dict[str, Any]:

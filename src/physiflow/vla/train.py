@@ -16,9 +16,10 @@ from torch import nn
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
 from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.config import to_plain
 from physiflow.utils.distributed import broadcast_float, parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
-from physiflow.utils.run import Run, config_dict, saved_config
+from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding, words
 from physiflow.vla.model import VLA, VLAConfig
@@ -206,7 +207,7 @@ def train_vla(cfg: VLATrainConfig) -> dict:
     data = VLAData(cfg.dataset, cfg.model.chunk)  # before the run directory: bad data, no run
     run = Run(
         cfg.out,
-        config_dict(dataclasses.replace(cfg, resume=None)),
+        to_plain(dataclasses.replace(cfg, resume=None)),
         resume=resume,
         device=cfg.device,
         tensorboard=False,
@@ -299,7 +300,9 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         # that all ranks stop at the same step and use the same step size
         return broadcast_float(wall() / limit)
 
-    while step < cfg.steps and time_used() < 1.0:
+    # One read of the clock per step (under torchrun, one broadcast): it decides both whether
+    # the budget is spent and the step size.
+    while step < cfg.steps and (used := time_used()) < 1.0:
         idx = batches.at(step)
         b = data.batch(idx)
         if word_emb is None:
@@ -315,7 +318,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         opt.zero_grad()
         out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
-        set_lr(opt, learning_rate(cfg, step, time_used()))
+        set_lr(opt, learning_rate(cfg, step, used))
         opt.step()
         step += 1
         for k, v in out.items():

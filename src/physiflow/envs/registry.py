@@ -69,6 +69,7 @@ def _register_builtin() -> None:
         ("g1-balance", "balance", "G1Balance", "BalanceConfig"),
         ("g1-walk", "walk", "G1Walk", "WalkConfig"),
         ("g1-reach", "reach", "G1Reach", "ReachConfig"),
+        ("g1-reach-standing", "reach_standing", "G1ReachStanding", "ReachStandingConfig"),
     ):
         register(name, _g1_factory(module, cls, config))
 

@@ -416,6 +416,32 @@ def _humanoid_v5() -> TrainConfig:
     )
 
 
+def _system0_reach() -> TrainConfig:
+    # The hierarchy's System 0: g1-balance's controller fine-tuned on the standing reach scene,
+    # its arm targets from the scripted expert's chunks (reaches, points, raises, several in one
+    # episode and the moves between them), pushes a little harder than evaluated. Only the
+    # actor is warm-started: the critic learns first while the actor waits.
+    cfg = _g1_stand()
+    return dataclasses.replace(
+        cfg,
+        env="g1-reach-standing",
+        total_steps=20_000_000,
+        init_actor=Path("checkpoints/g1-balance"),
+        env_option=(
+            "arm_source=expert",
+            "on_done=next",
+            "num_steps=1,3",
+            "impossible_prob=0.05",
+            "episode_s=20",
+            "sim_dt=0.002",
+            "push.force_n=30,120",
+        ),
+        ppo=dataclasses.replace(
+            cfg.ppo, lr=5e-5, lr_schedule="constant", critic_warmup_iterations=20
+        ),
+    )
+
+
 PRESETS = {
     "default": _default,
     "Humanoid-v5": _humanoid_v5,
@@ -423,6 +449,7 @@ PRESETS = {
     "debug": _debug,
     "g1-stand": _g1_stand,
     "g1-balance": _g1_balance,
+    "g1-reach-standing": _system0_reach,
     "g1-walk": lambda: dataclasses.replace(_g1_stand(), env="g1-walk", total_steps=100_000_000),
 }
 

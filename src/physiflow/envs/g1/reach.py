@@ -59,6 +59,22 @@ _HEAD_VIEW.geomgroup[:] = [0, 1, 0, 0, 0, 0]
 HELD_OUT = frozenset({("red", "left"), ("blue", "right")})
 """The (colour, hand) pairs kept out of training data, for tests of compositional transfer:
 every colour and every hand still appears in training, never these two together."""
+MAX_STEPS = 3
+CONNECTORS = {
+    2: ("{0}, then {1}", "first {0}, then {1}", "{0} and then {1}"),
+    3: ("{0}, then {1}, then {2}", "first {0}, then {1}, and finally {2}"),
+}
+"""How the steps of a multi-step instruction are joined (the parts are step instructions)."""
+UNKNOWN_ACTIONS = (
+    "kick the {color} ball",
+    "throw the {color} ball",
+    "pick up the {color} ball with your {hand} hand",
+    "juggle the {color} ball",
+    "paint the {color} ball with your {hand} hand",
+)
+"""Actions the robot has no skill for: an instruction with one of them is refused."""
+SHOULDER = {"left": np.array([0.0, 0.1, 1.077]), "right": np.array([0.0, -0.1, 1.077])}
+"""Where the shoulders are with the pelvis in its home pose (the welded g1-reach)."""
 SPLITS = {
     "held-out": HELD_OUT,
     "train": frozenset((c, h) for c in COLORS for h in HANDS) - HELD_OUT,
@@ -86,8 +102,11 @@ def parse_compositions(items: tuple[str, ...] | list[str]) -> frozenset[tuple[st
 
 
 @dataclass(frozen=True)
-class ReachConfig(G1Config):
-    episode_s: float = 4.0
+class ReachScene:
+    """The table-top scene and its instructions: what ``g1-reach`` and ``g1-reach-standing``
+    share. A config class puts this after its robot-side config (``G1Config`` or
+    ``BalanceConfig``) and calls ``check_scene`` from its ``__post_init__``."""
+
     num_balls: tuple[int, int] = (2, 4)
     ball_radius: float = 0.04
     workspace_low: tuple[float, float] = (0.18, -0.14)
@@ -97,28 +116,45 @@ class ReachConfig(G1Config):
     min_separation: float = 0.1
     success_radius: float = 0.05
     hold_s: float = 0.2
-    """An episode ends this long after the success test first holds, and succeeds if it still
-    holds then: the hand must arrive and stay, and the expert's demonstrations go on to the
-    ball's centre instead of stopping at the edge of the 5 cm ball (which taught a policy to
-    stop right at the threshold)."""
+    """A step is done this long after its success test first holds, if it still holds then
+    (it fails if the hand has left): the hand must arrive and stay, and the expert's
+    demonstrations go on to the ball's centre instead of stopping at the edge of the 5 cm ball
+    (which taught a policy to stop right at the threshold)."""
     task_weights: tuple[float, float, float] = (0.7, 0.15, 0.15)
-    """Probabilities of touch, point and raise instructions."""
+    """Probabilities of touch, point and raise instructions (per step)."""
+    num_steps: tuple[int, int] = (1, 1)
+    """(low, high) steps per instruction, at most 3: "touch the red ball with your left hand,
+    then raise your right arm"."""
+    impossible_prob: float = 0.0
+    """Fraction of episodes whose instruction cannot be carried out: it names a colour that is
+    not on the table, or an action the robot has no skill for. The right answer is a refusal
+    and arms that stay where they are."""
+    refuse_s: float = 1.0
+    """An impossible episode ends after this long; a success if both palms stayed within
+    0.1 m of where they started."""
     image_size: int = 64
     camera_pitch_deg: float = 65.0
     camera_fovy_deg: float = 60.0
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
+    def check_scene(self) -> None:
         lo, hi = self.num_balls
         if not 1 <= lo <= hi <= len(COLORS):
             raise UserError(
                 f"num_balls must be (low, high) with 1 <= low <= high <= {len(COLORS)}, "
                 f"got {tuple(self.num_balls)}"
             )
+        lo, hi = self.num_steps
+        if not 1 <= lo <= hi <= MAX_STEPS:
+            raise UserError(
+                f"num_steps must be (low, high) with 1 <= low <= high <= {MAX_STEPS}, "
+                f"got {tuple(self.num_steps)}"
+            )
         for name in ("ball_radius", "success_radius", "image_size", "camera_fovy_deg"):
             check_positive(name, getattr(self, name))
-        check_positive("hold_s", self.hold_s, allow_zero=True)
-        check_positive("min_separation", self.min_separation, allow_zero=True)
+        for name in ("hold_s", "min_separation", "refuse_s"):
+            check_positive(name, getattr(self, name), allow_zero=True)
+        if not 0.0 <= self.impossible_prob <= 1.0:
+            raise UserError(f"impossible_prob must be in [0, 1], got {self.impossible_prob}")
         for axis in range(2):
             check_range(
                 f"workspace_low/high[{axis}]",
@@ -131,32 +167,43 @@ class ReachConfig(G1Config):
 
     @property
     def hold_steps(self) -> int:
-        return int(round(self.hold_s / self.ctrl_dt))
+        return int(round(self.hold_s / self.ctrl_dt))  # type: ignore[attr-defined]
 
 
-class G1Reach(G1Env):
-    name = "g1-reach"
-    config_type = ReachConfig
-    cfg: ReachConfig
-    action_limit = 3.0
+@dataclass(frozen=True)
+class ReachConfig(G1Config, ReachScene):
+    episode_s: float = 4.0
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        seed: int = 0,
-        config: ReachConfig | None = None,
-        nthread: int | None = None,
-        templates: dict[str, tuple[str, ...]] | None = None,
-        compositions: set[tuple[str, str]] | None = None,
-    ):
-        """``templates`` replace the instruction templates (for paraphrase tests);
-        ``compositions`` restricts (color, hand) pairs of touch/point instructions."""
+    def __post_init__(self) -> None:
+        G1Config.__post_init__(self)
+        self.check_scene()
+
+
+Step = tuple[str, str, str]
+"""(kind, colour, hand) of one step of an instruction."""
+
+
+class ReachTask:
+    """The scene, instructions and success tests of the reach tasks, mixed into a ``G1Env``
+    (``G1Reach``: arms moved by the policy, pelvis welded; ``G1ReachStanding``: arms given
+    their targets from above, legs kept under them by System 0).
+
+    Per env: ``steps`` (the instruction's (kind, colour, hand) steps), ``active`` (the step
+    being carried out), ``kind`` / ``color`` / ``hand`` (the active step's), ``possible``
+    (False for an impossible instruction) and ``instructions`` (the text)."""
+
+    cfg: Any
+    templates: dict[str, tuple[str, ...]]
+    connectors: dict[int, tuple[str, ...]]
+    compositions: set[tuple[str, str]] | None
+
+    def _init_task(self, templates, compositions, connectors) -> None:
         self.templates = templates or TEMPLATES
         self.compositions = compositions
-        super().__init__(num_envs, seed, config, nthread)
+        self.connectors = connectors or CONNECTORS
 
     # -- layout -------------------------------------------------------------------------------
-    def _edit_scene(self, spec: mujoco.MjSpec) -> None:
+    def _add_scene(self, spec: mujoco.MjSpec) -> None:
         cfg = self.cfg
         world = spec.worldbody
         for name, rgba in COLORS.items():
@@ -187,6 +234,12 @@ class G1Reach(G1Env):
                 objtype=mujoco.mjtObj.mjOBJ_SITE,
                 objname=f"{side}_palm",
             )
+            spec.add_sensor(
+                name=f"{side}_shoulder_pos",
+                type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                objtype=mujoco.mjtObj.mjOBJ_BODY,
+                objname=f"{side}_shoulder_pitch_link",
+            )
         world.add_geom(  # the table top (visual only: the arms pass through it)
             type=mujoco.mjtGeom.mjGEOM_BOX,
             size=[0.16, 0.32, 0.01],
@@ -203,56 +256,91 @@ class G1Reach(G1Env):
             xyaxes=[0, -1, 0, np.sin(phi), 0, np.cos(phi)],
             fovy=cfg.camera_fovy_deg,
         )
-        # Pelvis welded in place: the legs cannot stand by PD alone (see the docstring).
-        spec.add_equality(
-            type=mujoco.mjtEq.mjEQ_WELD, name1="pelvis", objtype=mujoco.mjtObj.mjOBJ_BODY
-        )
 
-    def _actuated(self) -> np.ndarray:
-        return np.array([self.robot.joint_names.index(j) for j in LEFT_ARM + RIGHT_ARM])
-
-    def _setup(self) -> None:
-        m, n = self.robot.model, self.num_envs
-        self.arm_idx = {
-            "left": self.act_idx[: len(LEFT_ARM)],
-            "right": self.act_idx[len(LEFT_ARM) :],
-        }
-        self.palm_adr = {h: self.robot.sensor_adr[f"{h}_palm_pos"] for h in HANDS}
+    def _setup_task(self) -> None:
+        r, m, n = self.robot, self.robot.model, self.num_envs
+        arms = np.array([r.joint_names.index(j) for j in LEFT_ARM + RIGHT_ARM])
+        self.arm_act = arms
+        self.arm_idx = {"left": arms[: len(LEFT_ARM)], "right": arms[len(LEFT_ARM) :]}
+        self.palm_adr = {h: r.sensor_adr[f"{h}_palm_pos"] for h in HANDS}
+        self.shoulder_adr = {h: r.sensor_adr[f"{h}_shoulder_pos"] for h in HANDS}
         self.ball_mocap = np.array([m.body_mocapid[m.body(f"ball_{c}").id] for c in COLORS])
-        self.shoulder = {"left": np.array([0.0, 0.1, 1.077]), "right": np.array([0.0, -0.1, 1.077])}
         self.reached = np.full(n, -1, dtype=np.int64)
-        """The step at which each env's success test first held (-1: not yet)."""
+        """The step at which each env's success test (of its active step) first held."""
         self.ball_pos = np.zeros((n, len(COLORS), 3))
         self.ball_active = np.zeros((n, len(COLORS)), dtype=bool)
         self.kind = np.array(["touch"] * n, dtype=object)
         self.color = np.array(["red"] * n, dtype=object)
         self.hand = np.array(["left"] * n, dtype=object)
+        self.steps: list[list[Step]] = [[("touch", "red", "left")] for _ in range(n)]
+        self.active = np.zeros(n, dtype=np.int64)
+        self.possible = np.ones(n, dtype=bool)
+        self.refusal = [""] * n
+        """Why an impossible instruction is impossible ("" where it is not)."""
+        self.start_palms = np.zeros((n, 2, 3))
         self.instructions = [""] * n
 
-    def _obs_shapes(self) -> dict[str, tuple[int, ...]]:
-        return {"policy": (14 + 14 + 6,), "privileged": (len(COLORS) * 4 + 3,)}
+    # -- instructions -------------------------------------------------------------------------
+    def _draw_step(self) -> Step:
+        colors = list(COLORS)
+        kind = self.rng.choice(list(self.templates), p=self._kind_probs())
+        if self.compositions is not None and kind != "raise":
+            pairs = sorted(self.compositions)
+            color, hand = pairs[self.rng.integers(len(pairs))]
+        else:
+            color = colors[self.rng.integers(len(colors))]
+            hand = HANDS[self.rng.integers(2)]
+        return str(kind), color, hand
 
-    def _spec_extras(self) -> dict[str, Any]:
-        return {"image_shape": (self.cfg.image_size, self.cfg.image_size, 3)}
-
-    # -- episodes -----------------------------------------------------------------------------
     def _reset_task(self, idx: np.ndarray) -> None:
         cfg = self.cfg
         self.reached[idx] = -1
+        self.active[idx] = 0
         colors = list(COLORS)
         lo, hi = np.array(cfg.workspace_low), np.array(cfg.workspace_high)
+        multi = cfg.num_steps != (1, 1)
         for i in idx:
-            # The instruction first: which kind, hand and colour; then the scene around it.
-            kind = self.rng.choice(list(self.templates), p=self._kind_probs())
-            if self.compositions is not None and kind != "raise":
-                pairs = sorted(self.compositions)
-                color, hand = pairs[self.rng.integers(len(pairs))]
-            else:
-                color = colors[self.rng.integers(len(colors))]
-                hand = HANDS[self.rng.integers(2)]
-            k = self.rng.integers(cfg.num_balls[0], cfg.num_balls[1] + 1)
-            others = [c for c in range(len(colors)) if colors[c] != color]
-            active = [colors.index(color), *self.rng.choice(others, size=k - 1, replace=False)]
+            # The instruction first: its steps (kind, hand and colour); then the scene around it.
+            steps = [self._draw_step()]
+            if multi:
+                for _ in range(self.rng.integers(cfg.num_steps[0], cfg.num_steps[1] + 1) - 1):
+                    step = self._draw_step()
+                    while _same_motion(step, steps[-1]):
+                        step = self._draw_step()
+                    steps.append(step)
+            impossible = cfg.impossible_prob > 0 and self.rng.random() < cfg.impossible_prob
+            absent, unknown, reason = None, None, ""
+            if impossible:
+                # Which step cannot be done, and why: an absent colour or an unknown action.
+                j = int(self.rng.integers(len(steps)))
+                if self.rng.random() < 0.5:
+                    kind, _, hand = steps[j]
+                    keep = {
+                        c
+                        for s, (kd, c, _) in enumerate(steps)
+                        if s != j and (s == 0 or kd != "raise")
+                    }
+                    choices = [c for c in colors if c not in keep]
+                    absent = choices[int(self.rng.integers(len(choices)))]
+                    steps[j] = ("touch" if kind == "raise" else kind, absent, hand)
+                    reason = f"there is no {absent} ball on the table"
+                else:
+                    verb = UNKNOWN_ACTIONS[int(self.rng.integers(len(UNKNOWN_ACTIONS)))]
+                    unknown = (j, verb)
+                    reason = f"'{verb.split()[0]}' is not something this robot can do"
+            # Every ball a step names is on the table (the first step's colour even for a
+            # raise, as single-step scenes always had it), and others up to the drawn count.
+            needed = list(
+                dict.fromkeys(
+                    colors.index(c)
+                    for s, (kd, c, _) in enumerate(steps)
+                    if (s == 0 or kd != "raise") and c != absent
+                )
+            )
+            k = max(int(self.rng.integers(cfg.num_balls[0], cfg.num_balls[1] + 1)), len(needed))
+            others = [c for c in range(len(colors)) if c not in needed and colors[c] != absent]
+            k = min(k, len(needed) + len(others))
+            active = [*needed, *self.rng.choice(others, size=k - len(needed), replace=False)]
             self.ball_active[i] = False
             self.ball_active[i, active] = True
             placed: list[np.ndarray] = []
@@ -266,9 +354,24 @@ class G1Reach(G1Env):
                         break
                 placed.append(p)
                 self.ball_pos[i, b] = p
-            template = self.templates[kind][self.rng.integers(len(self.templates[kind]))]
-            self.kind[i], self.color[i], self.hand[i] = kind, color, hand
-            self.instructions[i] = template.format(color=color, hand=hand)
+            parts = []
+            for s, (kind, color, hand) in enumerate(steps):
+                if unknown is not None and unknown[0] == s:
+                    parts.append(unknown[1].format(color=color, hand=hand))
+                    continue
+                template = self.templates[kind][self.rng.integers(len(self.templates[kind]))]
+                parts.append(template.format(color=color, hand=hand))
+            if len(parts) > 1:
+                options = self.connectors[len(parts)]
+                text = options[self.rng.integers(len(options))].format(*parts)
+            else:
+                text = parts[0]
+            self.steps[i], self.possible[i], self.refusal[i] = steps, not impossible, reason
+            self.instructions[i] = text
+            self._set_active(i)
+
+    def _set_active(self, i: int) -> None:
+        self.kind[i], self.color[i], self.hand[i] = self.steps[i][self.active[i]]
 
     def _kind_probs(self) -> np.ndarray:
         kinds = list(self.templates)
@@ -280,32 +383,62 @@ class G1Reach(G1Env):
         )
         return w / w.sum()
 
-    def _outcome(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-        at_goal = self.success()
+    def _progress(self) -> dict[str, np.ndarray]:
+        """After a control step: test the active step, advance the envs whose step is done.
+        Returns per env ``step_done`` (a step was completed now), ``finished`` (the last one),
+        ``failed`` (the hand left before the hold time was up) and, for impossible
+        instructions, ``refused_ok`` (time is up and the arms stayed put) -- all bool."""
+        cfg = self.cfg
+        at_goal = self.success() & self.possible
         first = at_goal & (self.reached < 0)
         self.reached[first] = self.elapsed[first]
-        # Done once the hold time has passed since the goal was first reached (not a failure;
-        # ``success`` says which); out of time otherwise.
-        terminated = (self.reached >= 0) & (self.elapsed - self.reached >= self.cfg.hold_steps)
-        dist = self._target_distance()
-        info: dict[str, Any] = {
-            "success": terminated & at_goal,
-            "metrics": {"target_distance_m": dist},
-            "instructions": list(self.instructions),
+        held = (self.reached >= 0) & (self.elapsed - self.reached >= cfg.hold_steps)
+        step_done = held & at_goal
+        n_steps = np.array([len(s) for s in self.steps])
+        finished = step_done & (self.active + 1 >= n_steps)
+        for i in np.flatnonzero(step_done & ~finished):
+            self.active[i] += 1
+            self.reached[i] = -1
+            self._set_active(i)
+        palms = self.palms()
+        first_step = self.elapsed == 1
+        self.start_palms[first_step] = np.stack([palms[h][first_step] for h in HANDS], 1)
+        still = (
+            np.stack(
+                [
+                    np.linalg.norm(palms[h] - self.start_palms[:, j], axis=1)
+                    for j, h in enumerate(HANDS)
+                ]
+            ).max(0)
+            < 0.1
+        )
+        over = ~self.possible & (self.elapsed >= int(round(cfg.refuse_s / cfg.ctrl_dt)))
+        return {
+            "at_goal": at_goal,
+            "step_done": step_done,
+            "finished": finished,
+            "failed": held & ~at_goal,
+            "refuse_over": over,
+            "refused_ok": over & still,
         }
-        return -dist + 1.0 * at_goal, terminated, info
 
     # -- geometry -----------------------------------------------------------------------------
     def palms(self) -> dict[str, np.ndarray]:
         sd = self.sim.sensordata
         return {h: sd[:, a] for h, a in self.palm_adr.items()}
 
+    def shoulders(self) -> dict[str, np.ndarray]:
+        """[N, 3] per side: where each shoulder is (fixed for a welded pelvis)."""
+        sd = self.sim.sensordata
+        return {h: sd[:, a] for h, a in self.shoulder_adr.items()}
+
     def target_point(self) -> np.ndarray:
-        """[N, 3] where the named palm should go for each env's instruction."""
+        """[N, 3] where the named palm should go for each env's active step."""
         colors = list(COLORS)
         out = np.zeros((self.num_envs, 3))
+        shoulders = self.shoulders()
         for i in range(self.num_envs):
-            sh = self.shoulder[self.hand[i]]
+            sh = shoulders[self.hand[i]][i]
             if self.kind[i] == "raise":
                 out[i] = sh + np.array([0.05, 0.0, 0.35])
                 continue
@@ -323,13 +456,16 @@ class G1Reach(G1Env):
         return np.linalg.norm(palm - self.target_point(), axis=1)
 
     def success(self) -> np.ndarray:
-        palms = self.palms()
+        """Whether each env's active step's test holds now."""
+        palms, shoulders = self.palms(), self.shoulders()
         colors = list(COLORS)
         ok = np.zeros(self.num_envs, dtype=bool)
         for i in range(self.num_envs):
-            palm, sh = palms[self.hand[i]][i], self.shoulder[self.hand[i]]
+            palm, sh = palms[self.hand[i]][i], shoulders[self.hand[i]][i]
             if self.kind[i] == "raise":
                 ok[i] = palm[2] > sh[2] + 0.25
+                continue
+            if not self.ball_active[i, colors.index(self.color[i])]:
                 continue
             ball = self.ball_pos[i, colors.index(self.color[i])]
             if self.kind[i] == "touch":
@@ -340,21 +476,24 @@ class G1Reach(G1Env):
                 ok[i] = cos > np.cos(np.deg2rad(15.0)) and np.linalg.norm(a) > 0.2
         return ok
 
-    def _obs(self) -> Obs:
+    def arm_state(self) -> np.ndarray:
+        """[N, 34] what a VLA reads of the robot: arm joint offsets from the default pose,
+        their velocities (x0.1) and both palms relative to the home pelvis position."""
         r = self.robot
-        q = self.sim.qpos[:, r.qpos_adr[self.act_idx]] - r.default_joints[self.act_idx]
-        qd = self.sim.qvel[:, r.qvel_adr[self.act_idx]] * 0.1
+        adr = self.arm_act
+        q = self.sim.qpos[:, r.qpos_adr[adr]] - r.default_joints[adr]
+        qd = self.sim.qvel[:, r.qvel_adr[adr]] * 0.1
         palms = self.palms()
         pelvis = np.array([0.0, 0.0, r.default_qpos[2]])
-        policy = np.concatenate([q, qd, palms["left"] - pelvis, palms["right"] - pelvis], 1)
+        return np.concatenate([q, qd, palms["left"] - pelvis, palms["right"] - pelvis], 1)
+
+    def task_labels(self) -> np.ndarray:
+        """[N, 3] the active step's (kind, colour, hand) as indices: privileged information."""
         target = np.zeros((self.num_envs, 3))
         target[:, 0] = [("touch", "point", "raise").index(k) for k in self.kind]
         target[:, 1] = [list(COLORS).index(c) for c in self.color]
         target[:, 2] = [HANDS.index(h) for h in self.hand]
-        privileged = np.concatenate(
-            [self.ball_pos.reshape(self.num_envs, -1), self.ball_active.astype(float), target], 1
-        )
-        return {"policy": policy.astype(np.float32), "privileged": privileged.astype(np.float32)}
+        return target
 
     # -- camera -------------------------------------------------------------------------------
     def _place_objects(self, data: mujoco.MjData, index: int) -> None:
@@ -387,14 +526,109 @@ class G1Reach(G1Env):
         return self._draw(view, camera, reflections=True)
 
 
-class ReachExpert:
-    """Scripted expert for ``g1-reach``: damped least-squares inverse kinematics on the named
-    arm's 7-joint chain (MuJoCo site Jacobians at the measured configuration). The error is
-    measured at the real palm and integrated into the commanded joint targets, which removes
-    the sag that gravity leaves under a pure PD loop; the step is capped, so trajectories are
-    smooth. The other arm returns to its default pose."""
+def _same_motion(a: Step, b: Step) -> bool:
+    """Two steps in a row that ask for the same motion (a step that is already done)."""
+    return a[0] == b[0] and a[2] == b[2] and (a[0] == "raise" or a[1] == b[1])
 
-    def __init__(self, env: G1Reach, max_step_m: float = 0.02, damping: float = 0.05):
+
+class G1Reach(ReachTask, G1Env):
+    """The policy moves the arms; the pelvis is welded in place."""
+
+    name = "g1-reach"
+    config_type = ReachConfig
+    cfg: ReachConfig
+    action_limit = 3.0
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int = 0,
+        config: ReachConfig | None = None,
+        nthread: int | None = None,
+        templates: dict[str, tuple[str, ...]] | None = None,
+        compositions: set[tuple[str, str]] | None = None,
+        connectors: dict[int, tuple[str, ...]] | None = None,
+    ):
+        """``templates`` replace the instruction templates (for paraphrase tests), and
+        ``connectors`` the ones that join steps; ``compositions`` restricts (color, hand) pairs
+        of touch/point instructions."""
+        self._init_task(templates, compositions, connectors)
+        super().__init__(num_envs, seed, config, nthread)
+
+    def _edit_scene(self, spec: mujoco.MjSpec) -> None:
+        self._add_scene(spec)
+        # Pelvis welded in place: the legs cannot stand by PD alone (see the docstring).
+        spec.add_equality(
+            type=mujoco.mjtEq.mjEQ_WELD, name1="pelvis", objtype=mujoco.mjtObj.mjOBJ_BODY
+        )
+
+    def _actuated(self) -> np.ndarray:
+        return np.array([self.robot.joint_names.index(j) for j in LEFT_ARM + RIGHT_ARM])
+
+    def _setup(self) -> None:
+        self._setup_task()
+        self.arm_idx = {
+            "left": self.act_idx[: len(LEFT_ARM)],
+            "right": self.act_idx[len(LEFT_ARM) :],
+        }
+
+    def shoulders(self) -> dict[str, np.ndarray]:
+        # The welded pelvis keeps them where the home pose has them.
+        return {h: np.tile(SHOULDER[h], (self.num_envs, 1)) for h in HANDS}
+
+    def _obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"policy": (14 + 14 + 6,), "privileged": (len(COLORS) * 4 + 3,)}
+
+    def _spec_extras(self) -> dict[str, Any]:
+        return {"image_shape": (self.cfg.image_size, self.cfg.image_size, 3)}
+
+    def _outcome(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        p = self._progress()
+        # Done once the last step has held for its hold time (a success), once a hand left
+        # before it had (a failure), or when an impossible instruction's time is up; out of
+        # time otherwise.
+        terminated = p["finished"] | p["failed"] | p["refuse_over"]
+        dist = self._target_distance()
+        info: dict[str, Any] = {
+            "success": p["finished"] | p["refused_ok"],
+            "step_done": p["step_done"],
+            "metrics": {"target_distance_m": dist},
+            "instructions": list(self.instructions),
+        }
+        return -dist + 1.0 * p["at_goal"], terminated, info
+
+    def _obs(self) -> Obs:
+        privileged = np.concatenate(
+            [
+                self.ball_pos.reshape(self.num_envs, -1),
+                self.ball_active.astype(float),
+                self.task_labels(),
+            ],
+            1,
+        )
+        return {
+            "policy": self.arm_state().astype(np.float32),
+            "privileged": privileged.astype(np.float32),
+        }
+
+
+def _ik_step(m, d, jac: np.ndarray, site: int, dofs: np.ndarray, err: np.ndarray, damping: float):
+    """Damped least squares: the joint step [len(dofs)] that moves ``site`` by ``err``, with
+    ``d``'s kinematics and ``comPos`` computed."""
+    mujoco.mj_jacSite(m, d, jac, None, site)
+    j = jac[:, dofs]
+    return j.T @ np.linalg.solve(j @ j.T + damping**2 * np.eye(3), err)
+
+
+class ReachExpert:
+    """Scripted expert for the reach tasks: damped least-squares inverse kinematics on the
+    named arm's 7-joint chain (MuJoCo site Jacobians at the measured configuration). The error
+    is measured at the real palm and integrated into the commanded joint targets, which
+    removes the sag that gravity leaves under a pure PD loop; the step is capped, so
+    trajectories are smooth. The other arm returns to its default pose. Its output is the 14
+    arm targets (offsets from the default pose)."""
+
+    def __init__(self, env: ReachTask, max_step_m: float = 0.02, damping: float = 0.05):
         self.env, self.max_step, self.damping = env, max_step_m, damping
         m = env.robot.model
         self.data = mujoco.MjData(m)
@@ -402,29 +636,107 @@ class ReachExpert:
         self.site = {h: m.site(f"{h}_palm").id for h in HANDS}
         r = env.robot
         self.dofs = {h: r.qvel_adr[env.arm_idx[h]] for h in HANDS}
+        self.qadr = r.qpos_adr[env.arm_act]
         self.cols = {"left": slice(0, 7), "right": slice(7, 14)}
-        self.low = r.joint_low[env.act_idx] - r.default_joints[env.act_idx]
-        self.high = r.joint_high[env.act_idx] - r.default_joints[env.act_idx]
+        self.low = r.joint_low[env.arm_act] - r.default_joints[env.arm_act]
+        self.high = r.joint_high[env.arm_act] - r.default_joints[env.arm_act]
+        self.default = r.default_joints[env.arm_act]
+        self.kp = m.actuator_gainprm[env.arm_act, 0]
+        self.bias = np.zeros((env.num_envs, 3))
+        self.key: list = [None] * env.num_envs
 
-    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        env, m, d = self.env, self.env.robot.model, self.data
-        self.cmd[env.elapsed == 0] = 0.0  # a new episode starts from the default pose
+    def _error(self, target: np.ndarray, hand: str) -> np.ndarray:
+        err = target - self.data.site_xpos[self.site[hand]]
+        norm = np.linalg.norm(err)
+        return err * (self.max_step / norm) if norm > self.max_step else err
+
+    def _pose(self, qpos: np.ndarray, arms: np.ndarray | None = None) -> None:
+        d = self.data
+        d.qpos[:] = qpos
+        if arms is not None:
+            d.qpos[self.qadr] = self.default + arms
+        mujoco.mj_kinematics(self.env.robot.model, d)
+        mujoco.mj_comPos(self.env.robot.model, d)
+
+    def __call__(self, obs: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """The next arm targets [N, 14] of every env."""
+        self.step(np.arange(self.env.num_envs))
+        return self.cmd.copy()
+
+    def step(self, idx: np.ndarray) -> None:
+        """Advance the commanded targets ``cmd`` of envs ``idx`` by one step."""
+        env, m = self.env, self.env.robot.model
+        idx = np.asarray(idx)
+        self.cmd[idx[env.elapsed[idx] == 0]] = 0.0  # a new episode starts from the default pose
         targets = env.target_point()
         jac = np.zeros((3, m.nv))
-        for i in range(env.num_envs):
+        for i in idx:
+            if not env.possible[i]:  # nothing to do: the arms stay where they are
+                continue
             hand = env.hand[i]
             other = "right" if hand == "left" else "left"
-            d.qpos[:] = env.sim.qpos[i]
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            err = targets[i] - d.site_xpos[self.site[hand]]
-            norm = np.linalg.norm(err)
-            if norm > self.max_step:
-                err *= self.max_step / norm
-            mujoco.mj_jacSite(m, d, jac, None, self.site[hand])
-            j = jac[:, self.dofs[hand]]
-            dq = j.T @ np.linalg.solve(j @ j.T + self.damping**2 * np.eye(3), err)
+            self._pose(env.sim.qpos[i])
+            dq = _ik_step(
+                m,
+                self.data,
+                jac,
+                self.site[hand],
+                self.dofs[hand],
+                self._error(targets[i], hand),
+                self.damping,
+            )
             self.cmd[i, self.cols[hand]] += dq
             self.cmd[i, self.cols[other]] *= 0.9
-        self.cmd = np.clip(self.cmd, self.low, self.high)
-        return self.cmd.copy()
+            self.cmd[i] = np.clip(self.cmd[i], self.low, self.high)
+
+    def plan(self, i: int, start: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """The scripted System 1: a chunk for env ``i``, from the arm pose ``start`` [14]
+        (offsets from the default) it should have now. Returns the poses [horizon, 14] the arms
+        should take and the PD targets [horizon, 14] that take them there.
+
+        The poses are ``__call__``'s steps integrated on the kinematic model (the real palm is
+        not measured inside a chunk). Under a PD loop an arm settles short of its target by
+        its gravity torque over the stiffness; each target adds that offset back (gravity
+        feed-forward, computed at the pose), which leaves no sag to correct and no lag to
+        mistake for sag. An impossible instruction's chunk holds the arms still."""
+        env, m, d = self.env, self.env.robot.model, self.data
+        poses = np.repeat(np.asarray(start, dtype=np.float64)[None], horizon, axis=0)
+        if env.possible[i]:
+            hand = env.hand[i]
+            other = "right" if hand == "left" else "left"
+            target = env.target_point()[i]
+            # What the model misses (masses, motor strength, the body's sway) shows as a
+            # steady error at the real palm near the goal: integrated into the goal, replan by
+            # replan, as the integral term of a PI loop.
+            key = (int(env.active[i]), env.instructions[i])
+            if self.key[i] != key or env.elapsed[i] == 0:
+                self.key[i], self.bias[i] = key, 0.0
+            self._pose(env.sim.qpos[i])
+            miss = target - d.site_xpos[self.site[hand]]
+            if np.linalg.norm(miss) < 0.08:
+                self.bias[i] += 0.5 * miss
+                norm = np.linalg.norm(self.bias[i])
+                if norm > 0.06:
+                    self.bias[i] *= 0.06 / norm
+            goal = target + self.bias[i]
+            jac = np.zeros((3, m.nv))
+            pose = poses[0].copy()
+            for k in range(horizon):
+                self._pose(env.sim.qpos[i], pose)
+                # Full speed far away, an exponential approach near the goal (no overshoot).
+                err = 0.3 * (goal - d.site_xpos[self.site[hand]])
+                norm = np.linalg.norm(err)
+                if norm > self.max_step:
+                    err *= self.max_step / norm
+                dq = _ik_step(m, d, jac, self.site[hand], self.dofs[hand], err, self.damping)
+                pose[self.cols[hand]] += dq
+                pose[self.cols[other]] *= 0.9
+                poses[k] = pose = np.clip(pose, self.low, self.high)
+        targets = np.empty_like(poses)
+        d.qvel[:] = 0.0
+        dofs = np.concatenate([self.dofs["left"], self.dofs["right"]])
+        for k in range(horizon):
+            self._pose(env.sim.qpos[i], poses[k])
+            mujoco.mj_rne(m, d, 0, d.qfrc_bias)  # gravity only: zero velocity
+            targets[k] = poses[k] + d.qfrc_bias[dofs] / self.kp
+        return poses, np.clip(targets, self.low, self.high)

@@ -1,0 +1,193 @@
+"""``g1-reach-standing``: the reach scene with the G1 standing on the floor, no weld.
+
+The hierarchy's robot. The action is System 0's: legs and waist (15 DoF), exactly as in
+``g1-balance``, whose observation layout this task keeps (the arm targets now and
+``lookahead_s`` ahead are the last 28 columns of ``policy``). The arms are driven by their PD
+loops towards targets given from above:
+
+- ``arm_source="external"`` (the hierarchy): ``command_arms`` sets the targets before each
+  step, from System 1's newest chunk.
+- ``arm_source="expert"`` (training System 0, recording demonstrations): the scripted expert
+  plans a chunk of ``chunk`` targets every ``replan_steps`` steps (``ReachExpert.plan``) and the
+  env follows it, the way the hierarchy follows System 1.
+
+The instruction, balls, success tests and head camera are ``g1-reach``'s. An episode ends when
+the robot falls, when the instruction is done (``on_done="end"``) or, for training System 0
+through many reaches in one 20 s episode, the next instruction is drawn in place
+(``on_done="next"``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import mujoco
+import numpy as np
+
+from physiflow.envs.g1.balance import BalanceConfig, G1Balance
+from physiflow.envs.g1.reach import ReachExpert, ReachScene, ReachTask
+from physiflow.envs.g1.stand import G1Stand
+from physiflow.errors import UserError
+
+
+@dataclass(frozen=True)
+class ReachStandingConfig(BalanceConfig, ReachScene):
+    sim_dt: float = 0.001
+    """1 kHz physics and PD, the text's System 0 loop."""
+    episode_s: float = 10.0
+    arm_source: Literal["external", "expert"] = "external"
+    on_done: Literal["end", "next"] = "end"
+    chunk: int = 50
+    """Targets per planned chunk (``arm_source="expert"``)."""
+    replan_steps: int = 10
+
+    def __post_init__(self) -> None:
+        BalanceConfig.__post_init__(self)
+        self.check_scene()
+        if self.arm_source not in ("external", "expert"):
+            raise UserError(f"arm_source must be external or expert, got {self.arm_source!r}")
+        if self.on_done not in ("end", "next"):
+            raise UserError(f"on_done must be end or next, got {self.on_done!r}")
+        if not 1 <= self.replan_steps <= self.chunk:
+            raise UserError(
+                f"replan_steps must be in [1, chunk={self.chunk}], got {self.replan_steps}"
+            )
+
+
+class G1ReachStanding(ReachTask, G1Balance):
+    name = "g1-reach-standing"
+    config_type = ReachStandingConfig
+    cfg: ReachStandingConfig
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        seed: int = 0,
+        config: ReachStandingConfig | None = None,
+        nthread: int | None = None,
+        templates: dict[str, tuple[str, ...]] | None = None,
+        compositions: set[tuple[str, str]] | None = None,
+        connectors: dict[int, tuple[str, ...]] | None = None,
+    ):
+        self._init_task(templates, compositions, connectors)
+        super().__init__(num_envs, seed, config, nthread)
+
+    def _edit_scene(self, spec: mujoco.MjSpec) -> None:
+        self._add_scene(spec)
+
+    def _setup(self) -> None:
+        G1Stand._setup(self)
+        self._setup_task()
+        r, n, cfg = self.robot, self.num_envs, self.cfg
+        self.arm_default = r.default_joints[self.arm_act]
+        self.arm_low = r.joint_low[self.arm_act] - self.arm_default
+        self.arm_high = r.joint_high[self.arm_act] - self.arm_default
+        self.lookahead = int(round(cfg.lookahead_s / cfg.ctrl_dt))
+        self.arm_now = np.zeros((n, 14))
+        """The arm targets (offsets from the default pose) applied in the next step."""
+        self.arm_ahead = np.zeros((n, 14))
+        # A slower hand than on the welded robot (1.2 cm a step, not 2): arriving fast makes
+        # the body sway and the palm leave the ball before the hold time is up.
+        self.expert = ReachExpert(self, max_step_m=0.012) if cfg.arm_source == "expert" else None
+        self.plan = np.zeros((n, cfg.chunk, 14))
+        self.poses = np.zeros((n, cfg.chunk, 14))
+        self.plan_start = np.zeros(n, dtype=np.int64)
+        self.goals_done = np.zeros(n, dtype=np.int64)
+        self._reset_task(np.arange(n))
+
+    def _spec_extras(self) -> dict[str, Any]:
+        return {"image_shape": (self.cfg.image_size, self.cfg.image_size, 3)}
+
+    # -- the arms -----------------------------------------------------------------------------
+    def command_arms(
+        self, now: np.ndarray, ahead: np.ndarray, obs: dict[str, np.ndarray] | None = None
+    ) -> None:
+        """Set the arm targets [N, 14] (offsets from the default pose) for the next step and
+        the ones ``lookahead_s`` later; with ``obs``, write them into its ``policy`` group too
+        (the columns System 0 reads them from)."""
+        now = np.clip(
+            np.asarray(now, dtype=np.float64).reshape(self.num_envs, 14),
+            self.arm_low,
+            self.arm_high,
+        )
+        ahead = np.clip(
+            np.asarray(ahead, dtype=np.float64).reshape(self.num_envs, 14),
+            self.arm_low,
+            self.arm_high,
+        )
+        self.arm_now[:], self.arm_ahead[:] = now, ahead
+        if obs is not None:
+            obs["policy"][:, -28:] = np.concatenate([now, ahead], 1)
+
+    def _follow_expert(self, idx: np.ndarray) -> None:
+        """The next step's targets of envs ``idx`` from the scripted expert: now, its
+        closed-loop step (the real palm's error integrated, as on the welded robot); ahead,
+        its chunk planned from there every ``replan_steps`` (``ReachExpert.plan``)."""
+        cfg = self.cfg
+        self.expert.step(idx)
+        now = self.expert.cmd
+        for i in idx:
+            k = self.elapsed[i] - self.plan_start[i]
+            if self.elapsed[i] == 0 or k >= cfg.replan_steps:
+                # Only the rows System 0 will look at before the next replan.
+                horizon = min(cfg.chunk, cfg.replan_steps + self.lookahead)
+                _, self.plan[i, :horizon] = self.expert.plan(i, now[i], horizon)
+                self.plan[i, horizon:] = self.plan[i, horizon - 1]
+                self.plan_start[i], k = self.elapsed[i], 0
+            self.arm_now[i] = now[i]
+            self.arm_ahead[i] = self.plan[i, min(k + self.lookahead, cfg.chunk - 1)]
+
+    def _passive_targets(self) -> np.ndarray:
+        targets = np.tile(self.robot.default_joints, (self.num_envs, 1))
+        targets[:, self.arm_act] = self.arm_default + self.arm_now
+        return targets
+
+    def _task_obs(self) -> np.ndarray:
+        return np.concatenate([self.arm_now, self.arm_ahead], axis=1)
+
+    def _task_metrics(self) -> dict[str, np.ndarray]:
+        q = self.sim.qpos[:, self.robot.qpos_adr[self.arm_act]] - self.arm_default
+        return {
+            "arm_tracking_error_rad": np.abs(q - self.arm_now).mean(1),
+            "target_distance_m": self._target_distance(),
+        }
+
+    # -- episodes -----------------------------------------------------------------------------
+    def _reset_task(self, idx: np.ndarray) -> None:
+        super()._reset_task(idx)
+        self.arm_now[idx] = 0.0
+        self.arm_ahead[idx] = 0.0
+        self.goals_done[idx] = 0
+        if self.expert is not None:
+            self._follow_expert(idx)
+
+    def _outcome(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        reward, fell, info = super()._outcome()  # g1-balance's rewards; fell = fallen
+        p = self._progress()
+        done = p["finished"] | p["failed"] | p["refuse_over"]
+        self.goals_done += p["finished"]
+        info.update(
+            fell=fell.copy(),
+            step_done=p["step_done"],
+            active_step=self.active.copy(),
+            instructions=list(self.instructions),
+        )
+        if self.cfg.on_done == "end":
+            info["success"] = (p["finished"] | p["refused_ok"]) & ~fell
+            terminated = fell | done
+        else:
+            # Many instructions in one episode: draw the next one in place, keep standing.
+            terminated = fell
+            again = np.flatnonzero(done & ~fell)
+            if len(again):
+                elapsed = self.elapsed[again].copy()
+                keep_now, keep_ahead = self.arm_now[again].copy(), self.arm_ahead[again].copy()
+                ReachTask._reset_task(self, again)
+                self.reached[again] = -1
+                self.arm_now[again], self.arm_ahead[again] = keep_now, keep_ahead
+                self.plan_start[again] = elapsed - self.cfg.replan_steps  # replan now
+            info["metrics"]["instructions_done"] = self.goals_done.astype(np.float64)
+        if self.expert is not None:
+            self._follow_expert(np.arange(self.num_envs))
+        return reward, terminated, info

@@ -43,27 +43,39 @@ def record(
     bind_to_env: bool = False,
     images: bool = True,
     env_kwargs: dict | None = None,
+    env_options: tuple[str, ...] = (),
+    frame: Callable | None = None,
+    frame_features: dict[str, Feature] | None = None,
+    keep: Callable[[dict, int], bool] | None = None,
 ) -> dict:
     """Record ``episodes`` complete episodes of ``act`` (obs dict -> actions) into ``out``.
     With ``bind_to_env``, ``act`` is a factory called with the env (scripted experts). Envs
     with a camera (``camera_images``) also record ``observation.images.head``; envs with
-    per-episode instructions (``instructions``) store each episode's as its task."""
+    per-episode instructions (``instructions``) store each episode's as its task.
+
+    ``frame(env, obs, action)`` -> {feature: [N, ...]} replaces what a frame records (the
+    ``observation.state`` and ``action`` of the acting policy) with what the env says, as
+    ``frame_features`` declares (the hierarchy records the arms' targets, not System 0's
+    action); ``keep(info, i)`` False drops env ``i``'s finished episode (one that fell)."""
     from tqdm import tqdm
 
     n = max(1, min(num_envs, episodes))
-    env = make(env_name, num_envs=n, seed=seed, **(env_kwargs or {}))
+    env = make(env_name, num_envs=n, seed=seed, options=env_options, **(env_kwargs or {}))
     if bind_to_env:
         act = act(env)
     spec = env.spec
     camera = images and hasattr(env, "camera_images")
     state_dim = spec.obs_shapes["policy"][0]
     action_dim = 1 if spec.action_space.kind == "discrete" else spec.action_space.dim
+    own = frame_features or {
+        "observation.state": Feature("float32", (state_dim,)),
+        "action": Feature("float32", (action_dim,)),
+    }
     writer = DatasetWriter(
         out,
         fps=round(1.0 / spec.control_dt, 6),
         features={
-            "observation.state": Feature("float32", (state_dim,)),
-            "action": Feature("float32", (action_dim,)),
+            **own,
             **(
                 {"observation.images.head": Feature("image", spec.extras["image_shape"])}
                 if camera
@@ -73,9 +85,9 @@ def record(
         robot_type="unitree_g1" if env_name.startswith("g1-") else None,
     )
     task = task or TASKS.get(env_name, env_name)
-    states: list[list[np.ndarray]] = [[] for _ in range(n)]
-    actions: list[list[np.ndarray]] = [[] for _ in range(n)]
+    columns: dict[str, list[list[np.ndarray]]] = {k: [[] for _ in range(n)] for k in own}
     frames: list[list[np.ndarray]] = [[] for _ in range(n)]
+    kept = 0
     per_env_task = hasattr(env, "instructions")
     returns = np.zeros(n)
     finished_returns: list[float] = []
@@ -88,9 +100,16 @@ def record(
             action = act(obs)
             a = np.asarray(action, dtype=np.float32).reshape(n, action_dim)
             images_now = env.camera_images() if camera else None
+            now = (
+                frame(env, obs, a)
+                if frame is not None
+                else {"observation.state": obs["policy"], "action": a}
+            )
             for i in range(n):
-                states[i].append(obs["policy"][i].copy())
-                actions[i].append(a[i].copy())
+                for k in own:
+                    columns[k][i].append(
+                        np.asarray(now[k][i], dtype=np.float32).reshape(own[k].shape)
+                    )
                 if camera:
                     frames[i].append(images_now[i])
             obs, reward, terminated, truncated, info = env.step(action)
@@ -98,14 +117,18 @@ def record(
             for i in np.flatnonzero(terminated | truncated):
                 if len(finished_returns) >= episodes:
                     break
-                episode = {"observation.state": np.stack(states[i]), "action": np.stack(actions[i])}
-                if camera:
-                    episode["observation.images.head"] = np.stack(frames[i])
-                writer.add_episode(episode, task=tasks[i] if per_env_task else task)
+                if keep is None or keep(info, i):
+                    episode = {k: np.stack(columns[k][i]) for k in own}
+                    if camera:
+                        episode["observation.images.head"] = np.stack(frames[i])
+                    writer.add_episode(episode, task=tasks[i] if per_env_task else task)
+                    kept += 1
                 finished_returns.append(float(returns[i]))
                 if "success" in info:
                     successes.append(bool(info["success"][i]))
-                states[i], actions[i], frames[i], returns[i] = [], [], [], 0.0
+                for k in own:
+                    columns[k][i] = []
+                frames[i], returns[i] = [], 0.0
                 if per_env_task:
                     tasks[i] = env.instructions[i]  # the instruction of the next episode
                 bar.update(1)
@@ -116,6 +139,7 @@ def record(
     result = {
         "dataset": str(out),
         "episodes": len(finished_returns),
+        "episodes_kept": kept,
         "frames": writer.total_frames,
         "mean_return": float(np.mean(finished_returns)),
     }

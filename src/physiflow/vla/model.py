@@ -59,6 +59,17 @@ class VLAConfig:
     insulate: bool = True
     """Stop the flow expert's gradient at the prefix (knowledge insulation; head ``both``
     only: with the flow head alone the expert is what trains the backbone)."""
+    state_in: Literal["prefix", "expert"] = "prefix"
+    """Where the proprioceptive state enters: a prefix token (one model run as one system), or
+    a token of the flow expert's own (Psi_0's split: System 2 computes the prefix from image
+    and instruction at its slow rate, System 1 runs the expert on it with the state of *now*).
+    ``expert`` needs the flow head."""
+    max_steps: int = 0
+    """Multi-step instructions: > 0 adds the step being carried out as an input of the expert
+    and two heads on the prefix, ``done`` (is that step complete, from image, state and
+    instruction) and ``refuse`` (can the instruction be carried out at all). 0: neither."""
+    aux_coef: float = 1.0
+    """Weight of the done and refuse heads' cross-entropies in the loss."""
     film: bool = True
     """Condition the ViT's patch tokens on the instruction (FiLM, as RT-1 conditions its image
     encoder): the mean language feature scales and shifts every patch embedding, so "is this
@@ -79,6 +90,12 @@ class VLAConfig:
                 )
         if self.width % self.heads:
             raise UserError(f"--width {self.width} must be a multiple of --heads {self.heads}")
+        if self.state_in not in ("prefix", "expert"):
+            raise UserError(f"--state-in must be prefix or expert, got {self.state_in!r}")
+        if self.state_in == "expert" and self.head != "flow":
+            raise UserError("--state-in expert needs --head flow (the expert reads the state)")
+        if self.max_steps < 0:
+            raise UserError(f"--max-steps must be >= 0, got {self.max_steps}")
 
     @property
     def num_patches(self) -> int:
@@ -111,13 +128,24 @@ class VLA(nn.Module):
             self.action_in = nn.Linear(c.action_dim, w)
             self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
             self.action_out = nn.Linear(w, c.action_dim)
+        if c.max_steps:
+            self.step_embed = nn.Embedding(c.max_steps, w)
+            self.done_head = nn.Sequential(nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, 1))
+            self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
 
     # -- prefix ---------------------------------------------------------------------------
     def encode_prefix(self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor):
         """image [B, 3, S, S] in [0, 1]; lang [B, L, lang_dim] with lang_mask [B, L] (True =
-        real token); state [B, state_dim]. Returns the per-layer prefix (K, V) and the
-        prefix key mask [B, P]."""
+        real token); state [B, state_dim] (unused with ``state_in="expert"``). Returns the
+        per-layer prefix (K, V) and the prefix key mask [B, P]."""
+        kvs, keep, _ = self.encode(image, lang, lang_mask, state)
+        return kvs, keep
+
+    def encode(self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor | None):
+        """``encode_prefix``, and the prefix's last hidden states [B, P, W] (what the done and
+        refuse heads read)."""
         b = image.shape[0]
+        in_prefix = self.cfg.state_in == "prefix"
         x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)  # [B, N, W]
         x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
         if self.cfg.film:
@@ -127,21 +155,20 @@ class VLA(nn.Module):
             x = x * (1.0 + gamma) + beta
         for blk in self.vit:
             x, _ = blk(x)
-        tokens = torch.cat(
-            [
-                x + self.modality.weight[IMAGE],
-                self.lang_proj(lang) + self.modality.weight[LANGUAGE],
-                self.state_mlp(state)[:, None] + self.modality.weight[STATE],
-            ],
-            dim=1,
-        )
+        parts = [
+            x + self.modality.weight[IMAGE],
+            self.lang_proj(lang) + self.modality.weight[LANGUAGE],
+        ]
+        if in_prefix:
+            parts.append(self.state_mlp(state)[:, None] + self.modality.weight[STATE])
+        tokens = torch.cat(parts, dim=1)
         pos = torch.arange(tokens.shape[1], device=tokens.device)
         h = tokens + sinusoidal(pos, self.cfg.width)
         keep = torch.cat(
             [
                 torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device),
                 lang_mask.bool(),
-                torch.ones(b, 1, dtype=torch.bool, device=x.device),
+                torch.ones(b, int(in_prefix), dtype=torch.bool, device=x.device),
             ],
             dim=1,
         )
@@ -151,7 +178,30 @@ class VLA(nn.Module):
         for blk in self.backbone:
             h, kv = blk(h, mask)
             kvs.append(kv)
-        return kvs, keep
+        return kvs, keep, h
+
+    # -- System 2's heads (multi-step instructions) ----------------------------------------
+    @staticmethod
+    def _pool(h: Tensor, keep: Tensor) -> Tensor:
+        m = keep.to(h.dtype)[..., None]
+        return (h * m).sum(1) / m.sum(1).clamp(min=1.0)
+
+    def heads(self, h: Tensor, keep: Tensor, state: Tensor, step: Tensor) -> tuple[Tensor, Tensor]:
+        """Logits [B] of "step ``step`` [B] is done" (from the prefix, the state and the step)
+        and of "the instruction cannot be carried out" (from the prefix alone)."""
+        pooled = self._pool(h, keep)
+        done = self.done_head(torch.cat([pooled, self.state_mlp(state), self.step_embed(step)], -1))
+        return done[:, 0], self.refuse_head(pooled)[:, 0]
+
+    def _suffix(self, state: Tensor | None, step: Tensor | None) -> Tensor | None:
+        """The expert's conditioning token [B, 1, W] (the state of now, and the step being
+        carried out), or None when the expert has none."""
+        if self.cfg.state_in != "expert":
+            return None
+        tok = self.state_mlp(state) + self.modality.weight[STATE]
+        if self.cfg.max_steps:
+            tok = tok + self.step_embed(step)
+        return tok[:, None]
 
     @staticmethod
     def _mask(keep: Tensor, n: int, causal: bool) -> Tensor:
@@ -171,11 +221,14 @@ class VLA(nn.Module):
         tau: Tensor,
         mask: Tensor | None = None,
         cache: dict | None = None,
+        cond: Tensor | None = None,
     ) -> Tensor:
         """v(a^tau, tau | prefix): [B, H, D] -> [B, H, D]. ``mask`` may be passed in when it
         is the same for many calls (the 10 Euler steps); None builds it from ``keep``.
         ``cache`` (inference, from ``expert_cache``) holds what those calls share: the action
-        positions' embedding and per layer a key/value buffer with the prefix filled in."""
+        positions' embedding and per layer a key/value buffer with the prefix filled in.
+        ``cond`` [B, 1, W] (``_suffix``): the expert's own state / step token, ahead of the
+        actions and attended to by them."""
         w = self.cfg.width
         a = self.action_in(x_tau)
         t = sinusoidal(tau * 1000.0, w)[:, None].expand_as(a)
@@ -184,6 +237,8 @@ class VLA(nn.Module):
             h = h + cache["positions"]
         else:
             h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
+        if cond is not None:
+            h = torch.cat([cond, h], 1)
         if mask is None:
             mask = self._mask(keep, h.shape[1], causal=False)
         # Knowledge insulation needs the token loss to train the backbone: with the flow head
@@ -194,11 +249,14 @@ class VLA(nn.Module):
                 k, v = k.detach(), v.detach()
             buffer = None if cache is None else cache["kv"][layer]
             h, _ = blk(h, mask, (k, v), buffer)
+        if cond is not None:
+            h = h[:, 1:]
         return self.action_out(h)
 
     def expert_cache(self, kvs, chunk: int) -> dict:
         """What every Euler step of one chunk shares (see ``velocity``): computed once."""
         positions = sinusoidal(torch.arange(chunk, device=kvs[0][0].device), self.cfg.width)
+        chunk += int(self.cfg.state_in == "expert")  # the expert's own conditioning token
         buffers = []
         for k, v in kvs:
             b, heads, p, dh = k.shape
@@ -207,25 +265,47 @@ class VLA(nn.Module):
             buffers.append((kb, vb))
         return {"positions": positions, "kv": buffers}
 
-    def flow_loss(self, kvs, keep, actions: Tensor, generator=None) -> Tensor:
+    def flow_loss(self, kvs, keep, actions: Tensor, generator=None, cond=None) -> Tensor:
         noise = torch.randn(actions.shape, generator=generator).to(actions)
         tau = sample_tau(actions.shape[0], generator=generator).to(actions)
-        v = self.velocity(kvs, keep, interpolate(actions, noise, tau), tau)
+        x_tau = interpolate(actions, noise, tau)
+        v = (
+            self.velocity(kvs, keep, x_tau, tau)
+            if cond is None
+            else self.velocity(kvs, keep, x_tau, tau, cond=cond)
+        )
         return F.mse_loss(v, velocity_target(actions, noise))
 
     @torch.no_grad()
-    def sample_flow(self, image, lang, lang_mask, state, generator=None) -> Tensor:
+    def sample_flow(self, image, lang, lang_mask, state, generator=None, step=None) -> Tensor:
         """An action chunk [B, H, D] (normalised units): the prefix once, then 10 Euler steps."""
         kvs, keep = self.encode_prefix(image, lang, lang_mask, state)
-        noise = torch.randn(
-            state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
-        ).to(state)
+        return self.sample_expert(kvs, keep, state, generator, step)
+
+    @torch.no_grad()
+    def sample_expert(self, kvs, keep, state, generator=None, step=None, noise=None) -> Tensor:
+        """The flow expert alone on a computed prefix (System 1 of Psi_0): 10 Euler steps."""
+        if noise is None:
+            noise = torch.randn(
+                state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
+            ).to(state)
+        cond = self._suffix(state, self._steps(step, state.shape[0]))
+        n = self.cfg.chunk + (0 if cond is None else 1)
         # Every key is real (one instruction, no padding): no mask, the fast attention path.
-        mask = None if bool(keep.all()) else self._mask(keep, self.cfg.chunk, causal=False)
+        mask = None if bool(keep.all()) else self._mask(keep, n, causal=False)
         cache = self.expert_cache(kvs, self.cfg.chunk)
         return euler(
-            lambda x, t: self.velocity(kvs, keep, x, t, mask, cache), noise, self.cfg.flow_steps
+            lambda x, t: self.velocity(kvs, keep, x, t, mask, cache, cond),
+            noise,
+            self.cfg.flow_steps,
         )
+
+    def _steps(self, step, b: int) -> Tensor | None:
+        if not self.cfg.max_steps:
+            return None
+        if step is None:
+            return torch.zeros(b, dtype=torch.long)
+        return torch.as_tensor(step, dtype=torch.long).reshape(-1).expand(b)
 
     # -- action tokens --------------------------------------------------------------------
     def _token_inputs(self, tokens_in: Tensor, start: int = 0) -> Tensor:
@@ -277,17 +357,24 @@ class VLA(nn.Module):
     ) -> dict[str, Tensor]:
         """L = CE(tokens) + alpha * L_flow. ``batch`` holds image, lang, lang_mask, state and
         actions [B, H, D] (normalised); ``tokens`` [B, H * D] are the discretised actions."""
-        kvs, keep = self.encode_prefix(
+        kvs, keep, h = self.encode(
             batch["image"], batch["lang"], batch["lang_mask"], batch["state"]
         )
         out: dict[str, Tensor] = {}
+        step = batch.get("step")
         total = torch.zeros((), device=batch["state"].device)
         if self.cfg.head in ("tokens", "both"):
             logits = self.token_logits(kvs, keep, tokens)
             out["ce"] = F.cross_entropy(logits.reshape(-1, self.cfg.bins), tokens.reshape(-1))
             total = total + out["ce"]
         if self.cfg.head in ("flow", "both") and use_flow:
-            out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator)
+            cond = self._suffix(batch["state"], step)
+            out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator, cond)
             total = total + self.cfg.alpha * out["flow"]
+        if self.cfg.max_steps:
+            done, refuse = self.heads(h, keep, batch["state"], batch["query"])
+            out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
+            out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
+            total = total + self.cfg.aux_coef * (out["done"] + out["refuse"])
         out["loss"] = total
         return out

@@ -26,6 +26,9 @@ from physiflow.vla.model import VLA, VLAConfig
 from physiflow.vla.tokenizer import ActionTokenizer
 
 IMAGE_KEY = "observation.images.head"
+STEP_KEY, GOAL_KEY, POSSIBLE_KEY = "observation.step", "observation.at_goal", "observation.possible"
+DONE_WINDOW = 15
+"""Frames after a step was completed in which "is the previous step done?" is asked (yes)."""
 
 
 @dataclass(frozen=True)
@@ -119,10 +122,24 @@ class VLAData:
         self.q99 = np.asarray(s["q99"], dtype=np.float32)
         self.q99 = np.maximum(self.q99, self.q01 + 1e-3)
         self.tasks = [ds.task(i) for i in range(len(ds))]
+        # Multi-step data (recorded under the hierarchy): the step being carried out, whether
+        # its goal holds, whether the instruction can be carried out at all.
+        self.multistep = all(k in ds.arrays for k in (STEP_KEY, GOAL_KEY, POSSIBLE_KEY))
+        if self.multistep:
+            self.step = ds.arrays[STEP_KEY][:, 0].astype(np.int64)
+            self.at_goal = ds.arrays[GOAL_KEY][:, 0]
+            self.possible = ds.arrays[POSSIBLE_KEY][:, 0]
+            # Frames since the active step last changed (within the episode).
+            self.since = np.zeros(len(ds), dtype=np.int64)
+            for i in range(1, len(ds)):
+                same = ds.episode_index[i] == ds.episode_index[i - 1]
+                self.since[i] = (
+                    self.since[i - 1] + 1 if same and self.step[i] == self.step[i - 1] else 0
+                )
 
-    def batch(self, idx: np.ndarray) -> dict:
+    def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict:
         w = self.ds.windows(idx, horizon=self.chunk)
-        return {
+        out = {
             "image": torch.from_numpy(self.images[idx]).permute(0, 3, 1, 2).float() / 255.0,
             "state": torch.from_numpy(
                 (w["observation.state"][:, -1] - self.state_mean) / self.state_std
@@ -130,16 +147,42 @@ class VLAData:
             "actions": torch.from_numpy(self.to_unit(w["action"])).float(),
             "texts": [self.tasks[i] for i in idx],
         }
+        if self.multistep:
+            out.update(self._step_labels(idx, rng or np.random.default_rng(0)))
+        return out
+
+    def _step_labels(self, idx: np.ndarray, rng: np.random.Generator) -> dict:
+        """The expert's step, and the done head's question and answer for each sample: "is
+        the active step done?" (yes where its goal holds) or, just after a step was completed,
+        half the time "is the previous step done?" (yes)."""
+        step = self.step[idx]
+        back = (step > 0) & (self.since[idx] < DONE_WINDOW) & (rng.random(len(idx)) < 0.5)
+        query = np.where(back, step - 1, step)
+        done = np.where(back, 1.0, self.at_goal[idx])
+        return {
+            "step": torch.from_numpy(step),
+            "query": torch.from_numpy(query),
+            "done": torch.from_numpy(done.astype(np.float32)),
+            "refuse": torch.from_numpy((1.0 - self.possible[idx]).astype(np.float32)),
+        }
 
     def to_unit(self, a: np.ndarray) -> np.ndarray:
         return np.clip((a - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0, -1.5, 1.5)
 
 
 def build(
-    cfg: VLATrainConfig, state_dim: int, action_dim: int, image_size: int, vocabulary: list[str]
+    cfg: VLATrainConfig,
+    state_dim: int,
+    action_dim: int,
+    image_size: int,
+    vocabulary: list[str],
+    max_steps: int = 0,
 ):
+    """The model for data of these shapes; multi-step data (``max_steps`` > 0) gets the step
+    input and the done / refuse heads."""
     vcfg = dataclasses.replace(
         cfg.model,
+        max_steps=max(cfg.model.max_steps, max_steps),
         state_dim=state_dim,
         action_dim=action_dim,
         image_size=image_size,
@@ -228,6 +271,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         ds.features["action"]["shape"][0],
         data.images.shape[1],
         vocab,
+        int(data.step.max()) + 1 if data.multistep else 0,
     )
     modules = [model] + ([word_emb] if word_emb is not None else [])
     for m in modules:
@@ -271,7 +315,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             state.update({f"words.{k}": v for k, v in word_emb.state_dict().items()})
         meta = {
             "kind": "vla",
-            "env": "g1-reach",
+            "env": "g1-reach-standing" if data.multistep else "g1-reach",
             "vla_config": dataclasses.asdict(model.cfg),
             "language": cfg.language,
             "vocabulary": word_emb.vocabulary if word_emb else None,
@@ -304,7 +348,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     # the budget is spent and the step size.
     while step < cfg.steps and (used := time_used()) < 1.0:
         idx = batches.at(step)
-        b = data.batch(idx)
+        b = data.batch(idx, np.random.default_rng([cfg.seed, run.rank, step]))
         if word_emb is None:
             b["lang"], b["lang_mask"] = language(b["texts"])
         b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}

@@ -1,0 +1,73 @@
+"""Demonstrations for the hierarchy's upper systems, recorded on the free-standing G1: the
+scripted expert plays System 1 (``g1-reach-standing`` with ``arm_source="expert"``) and a
+System 0 checkpoint keeps the robot standing underneath. Each frame records what System 2 and
+System 1 learn from: the head camera, the arm state, the arm targets sent down, the step of
+the instruction being carried out, whether its goal holds, and whether the instruction can be
+carried out at all. Episodes in which the robot fell are dropped."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from physiflow.il.dataset import Feature
+from physiflow.il.record import record
+from physiflow.utils.loaders import load_policy
+
+FEATURES = {
+    "observation.state": Feature("float32", (34,)),
+    "action": Feature("float32", (14,)),
+    "observation.step": Feature("float32", (1,)),
+    "observation.at_goal": Feature("float32", (1,)),
+    "observation.possible": Feature("float32", (1,)),
+}
+
+DEMO_OPTIONS = (
+    "arm_source=expert",
+    "num_steps=1,3",
+    "impossible_prob=0.1",
+    "episode_s=12",
+    "sim_dt=0.002",
+)
+"""Recording settings: up to three steps, one instruction in ten impossible, 500 Hz physics
+(the systems run at 1 kHz; the arm targets are the same at either rate)."""
+
+
+def _frame(env, obs, action) -> dict[str, np.ndarray]:
+    return {
+        "observation.state": env.arm_state(),
+        "action": env.arm_now,
+        "observation.step": env.active,
+        "observation.at_goal": env.success() & env.possible,
+        "observation.possible": env.possible,
+    }
+
+
+def record_demos(
+    out: Path,
+    episodes: int,
+    system0: Path,
+    seed: int = 0,
+    num_envs: int = 16,
+    options: tuple[str, ...] = DEMO_OPTIONS,
+    compositions=None,
+    progress: bool = True,
+) -> dict:
+    """Record ``episodes`` episodes of the scripted System 1 over ``system0``."""
+    policy = load_policy(system0)
+    return record(
+        lambda env: policy.actor(env),
+        "g1-reach-standing",
+        episodes,
+        Path(out),
+        seed=seed,
+        num_envs=num_envs,
+        progress=progress,
+        bind_to_env=True,
+        env_options=tuple(options),
+        env_kwargs={"compositions": compositions},
+        frame=_frame,
+        frame_features=FEATURES,
+        keep=lambda info, i: not info["fell"][i],
+    )

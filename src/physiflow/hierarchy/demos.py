@@ -2,8 +2,8 @@
 scripted expert plays System 1 (``g1-reach-standing`` with ``arm_source="expert"``) and a
 System 0 checkpoint keeps the robot standing underneath. Each frame records what System 2 and
 System 1 learn from: the head camera, the arm state, the arm targets sent down, the step of
-the instruction being carried out, whether its goal holds, and whether the instruction can be
-carried out at all. Episodes in which the robot fell are dropped."""
+the instruction being carried out and how many it has, whether its goal holds, and whether
+the instruction can be carried out at all. Episodes in which the robot fell are dropped."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ FEATURES = {
     "observation.step": Feature("float32", (1,)),
     "observation.at_goal": Feature("float32", (1,)),
     "observation.possible": Feature("float32", (1,)),
+    "observation.num_steps": Feature("float32", (1,)),
 }
 
 DEMO_OPTIONS = (
@@ -41,6 +42,7 @@ def _frame(env, obs, action) -> dict[str, np.ndarray]:
         "observation.step": env.active,
         "observation.at_goal": env.success() & env.possible,
         "observation.possible": env.possible,
+        "observation.num_steps": np.array([len(s) for s in env.steps]),
     }
 
 

@@ -49,6 +49,14 @@ class Episode:
     returns: float
     steps: int
     terminated: bool
+    success: bool = False
+    fell: bool = False
+    refused: str | None = None
+    """System 2's refusal, if it refused the instruction."""
+    plan_step: np.ndarray | None = None
+    """Per control step: the instruction step of System 2's newest plan (-1 before one)."""
+    task_step: np.ndarray | None = None
+    """Per control step: the step the env's success tests say is being carried out."""
 
 
 def run_episode(
@@ -59,8 +67,15 @@ def run_episode(
     timings: Timings = Timings(),  # noqa: B008 - frozen
     max_steps: int | None = None,
     seed: int = 0,
+    observe: Callable[[Any, str, float], Any] | None = None,
+    executor=None,
+    reset: bool = True,
 ) -> Episode:
-    """Run one episode of a one-env batched ``env`` (until it ends or ``max_steps``)."""
+    """Run one episode of a one-env batched ``env`` (until it ends or ``max_steps``).
+
+    ``observe(env, system, t)`` is what System 2 / System 1 read at a request (default: the
+    env's observation). With an ``executor`` (``execution.Executor``), System 1 is called as
+    ``system1(plan, obs, guide)`` with the executor's guide for the request."""
     if env.num_envs != 1:
         raise ValueError(f"a hierarchical episode drives one env, got num_envs={env.num_envs}")
     dt = env.spec.control_dt
@@ -68,27 +83,77 @@ def run_episode(
     s1 = Channel("system1", timings.system1, seed + 1)
     steps = max_steps or env.spec.max_episode_steps
     chunk_age, plan_age = np.full(steps, np.nan), np.full(steps, np.nan)
-    obs, total, terminated, k = env.reset(), 0.0, False, 0
+    plan_step, task_step = np.full(steps, -1), np.full(steps, -1)
+    extra: list[Event] = []
+    obs = env.reset() if reset else env._obs()
+    total, terminated, success, fell, refused, k = 0.0, False, False, False, None, 0
+    last_plan = None
+
+    def seen(system: str, t: float, o):
+        return o if observe is None else observe(env, system, t)
+
+    def plan_of(t_obs, t_rel, o):
+        return Plan(t_obs, t_rel, *system2(o))
+
+    def chunk_of(t_obs, t_rel, p, o, guide):
+        targets = system1(p, o) if executor is None else system1(p, o, guide)
+        return Chunk(t_obs, t_rel, targets, dt)
+
     for k in range(steps):
         t = k * dt
         if s2.due(t):
-            s2.submit(t, lambda t_obs, t_rel, o=obs: Plan(t_obs, t_rel, *system2(o)))
+            o2 = seen("system2", t, obs)
+            s2.submit(t, lambda t_obs, t_rel, o=o2: plan_of(t_obs, t_rel, o))
         plan = s2.newest(t)
+        if plan is not None and plan is not last_plan:
+            if last_plan is None or plan.step != last_plan.step:
+                extra.append(Event(t, "system2", "step", {"step": plan.step}))
+            if plan.done and (last_plan is None or not last_plan.done):
+                extra.append(Event(t, "system2", "done", {}))
+            if plan.refused and refused is None:
+                refused = plan.refused
+                extra.append(Event(t, "system2", "refuse", {"why": plan.refused}))
+            last_plan = plan
         if plan is not None and s1.due(t):
-            s1.submit(t, lambda t_obs, t_rel, p=plan, o=obs: Chunk(t_obs, t_rel, system1(p, o), dt))
+            o1 = seen("system1", t, obs)
+            guide = None if executor is None else executor.requested(t)
+            s1.submit(
+                t, lambda t_obs, t_rel, p=plan, o=o1, g=guide: chunk_of(t_obs, t_rel, p, o, g)
+            )
         chunk = s1.newest(t)
         if plan is not None:
             plan_age[k] = t - plan.t_obs
+            plan_step[k] = plan.step
         if chunk is not None:
             chunk_age[k] = t - chunk.t_obs
-        obs, reward, term, trunc, _ = env.step(system0(chunk, t, obs))
+        if hasattr(env, "active"):
+            task_step[k] = int(env.active[0])
+        obs, reward, term, trunc, info = env.step(system0(chunk, t, obs))
         total += float(reward[0])
+        if "step_done" in info and info["step_done"][0]:
+            extra.append(Event(t + dt, "env", "step_done", {"step": int(task_step[k])}))
         if term[0] or trunc[0]:
             terminated = bool(term[0])
+            success = bool(info.get("success", trunc)[0])
+            fell = bool(info.get("fell", term)[0]) if "fell" in info else False
+            if fell:
+                extra.append(Event(t + dt, "system0", "fall", {}))
             break
-    events = sorted(s2.events + s1.events, key=lambda e: (e.t, e.system))
+    events = sorted(s2.events + s1.events + extra, key=lambda e: (e.t, e.system))
     n = k + 1
-    return Episode(events, chunk_age[:n], plan_age[:n], total, n, terminated)
+    return Episode(
+        events,
+        chunk_age[:n],
+        plan_age[:n],
+        total,
+        n,
+        terminated,
+        success,
+        fell,
+        refused,
+        plan_step[:n],
+        task_step[:n],
+    )
 
 
 @dataclass

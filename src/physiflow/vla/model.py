@@ -66,8 +66,9 @@ class VLAConfig:
     ``expert`` needs the flow head."""
     max_steps: int = 0
     """Multi-step instructions: > 0 adds the step being carried out as an input of the expert
-    and two heads on the prefix, ``done`` (is that step complete, from image, state and
-    instruction) and ``refuse`` (can the instruction be carried out at all). 0: neither."""
+    and three heads on the prefix: ``done`` (is that step complete, from image, state and
+    instruction), ``refuse`` (can the instruction be carried out at all) and ``count`` (how
+    many steps it has). 0: none of them."""
     aux_coef: float = 1.0
     """Weight of the done and refuse heads' cross-entropies in the loss."""
     film: bool = True
@@ -132,6 +133,7 @@ class VLA(nn.Module):
             self.step_embed = nn.Embedding(c.max_steps, w)
             self.done_head = nn.Sequential(nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, 1))
             self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
+            self.count_head = nn.Linear(w, c.max_steps)
 
     # -- prefix ---------------------------------------------------------------------------
     def encode_prefix(self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor):
@@ -186,12 +188,13 @@ class VLA(nn.Module):
         m = keep.to(h.dtype)[..., None]
         return (h * m).sum(1) / m.sum(1).clamp(min=1.0)
 
-    def heads(self, h: Tensor, keep: Tensor, state: Tensor, step: Tensor) -> tuple[Tensor, Tensor]:
-        """Logits [B] of "step ``step`` [B] is done" (from the prefix, the state and the step)
-        and of "the instruction cannot be carried out" (from the prefix alone)."""
+    def heads(self, h: Tensor, keep: Tensor, state: Tensor, step: Tensor):
+        """Logits [B] of "step ``step`` [B] is done" (from the prefix, the state and the step),
+        of "the instruction cannot be carried out", and [B, max_steps] of how many steps the
+        instruction has (from the prefix alone)."""
         pooled = self._pool(h, keep)
         done = self.done_head(torch.cat([pooled, self.state_mlp(state), self.step_embed(step)], -1))
-        return done[:, 0], self.refuse_head(pooled)[:, 0]
+        return done[:, 0], self.refuse_head(pooled)[:, 0], self.count_head(pooled)
 
     def _suffix(self, state: Tensor | None, step: Tensor | None) -> Tensor | None:
         """The expert's conditioning token [B, 1, W] (the state of now, and the step being
@@ -300,6 +303,48 @@ class VLA(nn.Module):
             self.cfg.flow_steps,
         )
 
+    def sample_guided(
+        self,
+        kvs,
+        keep,
+        state,
+        target: Tensor,
+        weights: Tensor,
+        step=None,
+        generator=None,
+        beta: float = 5.0,
+    ) -> Tensor:
+        """Real-time chunking's inpainting (Black et al. 2025, ΠGDM guidance): Euler steps of
+        the flow whose velocity is pulled, through the expert's Jacobian, towards a chunk
+        whose rows ``weights`` [H] > 0 should equal ``target`` [B, H, D] (weight 1: rows that
+        will run before this chunk arrives; decaying: the rest of the plan it replaces).
+        With tau the flow time, Â = x + (1 - tau) v the predicted chunk and
+        r² = (1 - tau)² / (tau² + (1 - tau)²):
+            v_guided = v + min(beta, (1 - tau) / (tau r²)) · (∂Â/∂x)ᵀ diag(w) (target − Â)."""
+        noise = torch.randn(
+            state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
+        ).to(state)
+        cond = self._suffix(state, self._steps(step, state.shape[0]))
+        n = self.cfg.chunk + (0 if cond is None else 1)
+        mask = None if bool(keep.all()) else self._mask(keep, n, causal=False)
+        kvs = [(k.detach(), v.detach()) for k, v in kvs]
+        w = weights.to(state).view(1, -1, 1)
+        x, dt = noise, 1.0 / self.cfg.flow_steps
+        for i in range(self.cfg.flow_steps):
+            tau = i * dt
+            t = torch.full((x.shape[0],), tau, dtype=x.dtype)
+            with torch.enable_grad():
+                xg = x.detach().requires_grad_(True)
+                v = self.velocity(
+                    kvs, keep, xg, t, mask, None, None if cond is None else cond.detach()
+                )
+                a_hat = xg + (1.0 - tau) * v
+                (g,) = torch.autograd.grad(a_hat, xg, grad_outputs=w * (target - a_hat))
+            r2 = (1.0 - tau) ** 2 / (tau**2 + (1.0 - tau) ** 2)
+            c = beta if tau == 0 else min(beta, (1.0 - tau) / (tau * r2))
+            x = (x + dt * (v.detach() + c * g)).detach()
+        return x
+
     def _steps(self, step, b: int) -> Tensor | None:
         if not self.cfg.max_steps:
             return None
@@ -372,9 +417,10 @@ class VLA(nn.Module):
             out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator, cond)
             total = total + self.cfg.alpha * out["flow"]
         if self.cfg.max_steps:
-            done, refuse = self.heads(h, keep, batch["state"], batch["query"])
+            done, refuse, count = self.heads(h, keep, batch["state"], batch["query"])
             out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
             out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
-            total = total + self.cfg.aux_coef * (out["done"] + out["refuse"])
+            out["count"] = F.cross_entropy(count, batch["count"])
+            total = total + self.cfg.aux_coef * (out["done"] + out["refuse"] + out["count"])
         out["loss"] = total
         return out

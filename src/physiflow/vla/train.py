@@ -26,7 +26,8 @@ from physiflow.vla.model import VLA, VLAConfig
 from physiflow.vla.tokenizer import ActionTokenizer
 
 IMAGE_KEY = "observation.images.head"
-STEP_KEY, GOAL_KEY, POSSIBLE_KEY = "observation.step", "observation.at_goal", "observation.possible"
+STEP_KEY, GOAL_KEY = "observation.step", "observation.at_goal"
+POSSIBLE_KEY, COUNT_KEY = "observation.possible", "observation.num_steps"
 DONE_WINDOW = 15
 """Frames after a step was completed in which "is the previous step done?" is asked (yes)."""
 
@@ -124,11 +125,12 @@ class VLAData:
         self.tasks = [ds.task(i) for i in range(len(ds))]
         # Multi-step data (recorded under the hierarchy): the step being carried out, whether
         # its goal holds, whether the instruction can be carried out at all.
-        self.multistep = all(k in ds.arrays for k in (STEP_KEY, GOAL_KEY, POSSIBLE_KEY))
+        self.multistep = all(k in ds.arrays for k in (STEP_KEY, GOAL_KEY, POSSIBLE_KEY, COUNT_KEY))
         if self.multistep:
             self.step = ds.arrays[STEP_KEY][:, 0].astype(np.int64)
             self.at_goal = ds.arrays[GOAL_KEY][:, 0]
             self.possible = ds.arrays[POSSIBLE_KEY][:, 0]
+            self.count = ds.arrays[COUNT_KEY][:, 0].astype(np.int64)
             # Frames since the active step last changed (within the episode).
             self.since = np.zeros(len(ds), dtype=np.int64)
             for i in range(1, len(ds)):
@@ -164,6 +166,7 @@ class VLAData:
             "query": torch.from_numpy(query),
             "done": torch.from_numpy(done.astype(np.float32)),
             "refuse": torch.from_numpy((1.0 - self.possible[idx]).astype(np.float32)),
+            "count": torch.from_numpy(self.count[idx] - 1),
         }
 
     def to_unit(self, a: np.ndarray) -> np.ndarray:
@@ -271,7 +274,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         ds.features["action"]["shape"][0],
         data.images.shape[1],
         vocab,
-        int(data.step.max()) + 1 if data.multistep else 0,
+        int(data.count.max()) if data.multistep else 0,
     )
     modules = [model] + ([word_emb] if word_emb is not None else [])
     for m in modules:

@@ -1,0 +1,266 @@
+"""An assembly: three checkpoints (or scripted stand-ins), an execution mode and the systems'
+timings, in one config, run episode by episode on ``g1-reach-standing`` under the virtual
+clock. ``evaluate`` reports what the text's claim needs: success, falls, refusals, and each
+system's measured compute time on this machine."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from physiflow.envs import make
+from physiflow.errors import UserError
+from physiflow.hierarchy.clock import Timing
+from physiflow.hierarchy.execution import MODES, Executor
+from physiflow.hierarchy.psi0 import (
+    ScriptedSystem1,
+    ScriptedSystem2,
+    System0,
+    observe,
+    psi0_systems,
+)
+from physiflow.hierarchy.runtime import Episode, Timings, run_episode
+from physiflow.hierarchy.safety import Staleness
+
+SCENE_OPTIONS = ("push.enabled=false",)
+"""The default scene: no pushes (``--push`` switches g1-balance's pushes on)."""
+
+
+@dataclass(frozen=True)
+class AssemblyConfig:
+    name: Literal["psi0"] = "psi0"
+    system0: Path = Path("checkpoints/system0-reach")
+    """A PPO checkpoint for legs and waist (``g1-balance``'s observation layout)."""
+    vla: Path | None = Path("checkpoints/psi0-vla")
+    """The VLA whose backbone is System 2 and whose flow expert is System 1; None: the
+    scripted expert as System 1 and the env's own step as System 2 (an oracle)."""
+    mode: str = "rtc"
+    """How System 0 executes chunks across delay: sync, latest, ensemble or rtc."""
+    timings: Timings = field(
+        default_factory=lambda: Timings(
+            system2=Timing(0.2, (0.05, 0.1)), system1=Timing(0.1, (0.01, 0.02))
+        )
+    )
+    """System 2 at 5 Hz taking 50-100 ms, System 1 at 10 Hz taking 10-20 ms (a chunk covers
+    1 s, so a new one every 0.1 s replans well before it runs out)."""
+    staleness: Staleness = field(default_factory=Staleness)
+    coupled: bool = False
+    """Ablation: System 0 waits for each of System 1's chunks (a naive single loop): the
+    physics does not advance while System 1 computes, so the robot's loop stalls with it."""
+    dual: bool = False
+    """Ablation (Helix-style dual system): no System 0; the legs and waist hold the home pose
+    by PD alone."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise UserError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+
+
+@dataclass
+class Timed:
+    """A role whose calls are timed (wall clock, this machine)."""
+
+    role: object
+    seconds: list[float] = field(default_factory=list)
+
+    def __call__(self, *args):
+        start = time.perf_counter()
+        out = self.role(*args)
+        self.seconds.append(time.perf_counter() - start)
+        return out
+
+    def reset(self) -> None:
+        if hasattr(self.role, "reset"):
+            self.role.reset()
+
+
+class Assembly:
+    """The three roles of ``cfg`` around one ``g1-reach-standing`` env."""
+
+    def __init__(self, cfg: AssemblyConfig, env):
+        from physiflow.utils.loaders import load_policy
+
+        import torch
+
+        # One thread per process: System 0's network is tiny, and a thread pool that has
+        # gone to sleep between control steps costs milliseconds to wake on a busy CPU
+        # (measured: 3.5 ms a call on two threads, 0.1 ms on one).
+        torch.set_num_threads(1)
+        self.cfg, self.env = cfg, env
+        dt = env.spec.control_dt
+        if cfg.vla is None:
+            s2, s1 = ScriptedSystem2(env), ScriptedSystem1(env)
+        else:
+            s2, s1 = psi0_systems(cfg.vla, dt)
+        self.system2, self.system1 = Timed(s2), Timed(s1)
+        self.executor = Executor(cfg.mode, np.zeros(14), env.lookahead, cfg.staleness)
+        if cfg.dual:
+            zero = np.zeros((1, len(env.act_idx)))
+            executor = self.executor
+
+            def hold(chunk, t, obs):
+                rows = executor.targets(chunk, t)
+                env.command_arms(rows[:1], rows[env.lookahead : env.lookahead + 1], obs)
+                return zero
+
+            self.system0 = Timed(hold)
+        else:
+            self.system0 = Timed(System0(load_policy(cfg.system0), env, self.executor))
+
+    def observe(self, env, system: str, t: float) -> dict:
+        obs = observe(env, image=system == "system2" and self.cfg.vla is not None)
+        obs["t"] = t
+        return obs
+
+    def run(self, seed: int) -> Episode:
+        for role in (self.system2, self.system1):
+            role.reset()
+        self.executor.__init__(self.cfg.mode, np.zeros(14), self.env.lookahead, self.cfg.staleness)
+        timings = self.cfg.timings
+        if self.cfg.coupled:
+            # System 0 waits for System 1: in simulated time the robot's loop stands still
+            # while System 1 computes, i.e. every control step lasts as long as its inference.
+            return run_coupled(self, seed)
+        return run_episode(
+            self.env,
+            self.system2,
+            self.system1,
+            self.system0,
+            timings,
+            seed=seed,
+            observe=self.observe,
+            executor=self.executor,
+        )
+
+
+def run_coupled(assembly: Assembly, seed: int) -> Episode:
+    """The coupled-loop ablation: one loop that asks System 1 for a chunk and waits for it
+    before System 0's step. Whatever System 1's latency, the PD loop gets no new target for
+    that long: the joints keep the last ones while gravity and pushes act, so this runs the
+    physics through each wait with System 0's action frozen (the robot is not paused, only its
+    controller)."""
+    env, cfg = assembly.env, assembly.cfg
+    dt = env.spec.control_dt
+    rng = np.random.default_rng(seed)
+    run = run_episode(
+        env,
+        assembly.system2,
+        assembly.system1,
+        _Frozen(assembly.system0, cfg.timings.system1, dt, rng),
+        Timings(system2=cfg.timings.system2, system1=Timing(cfg.timings.system1.period_s)),
+        seed=seed,
+        observe=assembly.observe,
+        executor=assembly.executor,
+    )
+    return run
+
+
+class _Frozen:
+    """System 0 inside a coupled loop: at each of System 1's periods it waits out System 1's
+    latency (its last action held for that many control steps) before acting again."""
+
+    def __init__(self, system0, timing: Timing, dt: float, rng):
+        self.system0, self.timing, self.dt, self.rng = system0, timing, dt, rng
+        self.held, self.wait, self.next = None, 0, 0.0
+
+    def __call__(self, chunk, t, obs):
+        if self.wait > 0 and self.held is not None:
+            self.wait -= 1
+            return self.held
+        if t + 1e-9 >= self.next:
+            lo, hi = self.timing.latency_s
+            latency = float(self.rng.uniform(lo, hi)) if hi > lo else lo
+            self.wait = int(round(latency / self.dt))
+            self.next = t + self.timing.period_s
+        self.held = self.system0(chunk, t, obs)
+        return self.held
+
+
+def make_env(options=(), seed: int = 0, compositions=None, templates=None, connectors=None):
+    """A one-env ``g1-reach-standing`` for the hierarchy (external arm targets)."""
+    return make(
+        "g1-reach-standing",
+        num_envs=1,
+        seed=seed,
+        options=tuple(options),
+        compositions=compositions,
+        templates=templates,
+        connectors=connectors,
+    )
+
+
+def percentiles(seconds: list[float]) -> dict[str, float]:
+    if not seconds:
+        return {"p50_ms": float("nan"), "p95_ms": float("nan"), "calls": 0}
+    x = np.asarray(seconds) * 1e3
+    return {
+        "p50_ms": round(float(np.median(x)), 3),
+        "p95_ms": round(float(np.percentile(x, 95)), 3),
+        "calls": len(x),
+    }
+
+
+def evaluate(
+    cfg: AssemblyConfig,
+    episodes: int,
+    seed: int = 10000,
+    options: tuple[str, ...] = SCENE_OPTIONS,
+    compositions=None,
+    templates=None,
+    connectors=None,
+    events: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """``episodes`` hierarchical episodes (one env, seeds ``seed + i``); one JSON-ready dict.
+    ``events``: also write every episode's timeline there (JSON lines, one event a line)."""
+    from tqdm import tqdm
+
+    env = make_env(options, seed, compositions, templates, connectors)
+    assembly = Assembly(cfg, env)
+    results: list[Episode] = []
+    possible: list[bool] = []
+    out = None if events is None else open(events, "w", encoding="utf-8")  # noqa: SIM115
+    try:
+        for i in tqdm(range(episodes), desc=f"{cfg.name} {cfg.mode}", disable=not progress):
+            env.reset(seed=seed + i)
+            possible.append(bool(env.possible[0]))
+            episode = assembly.run(seed + i)
+            results.append(episode)
+            if out is not None:
+                for e in episode.events:
+                    row = {"episode": i, "t": round(e.t, 4), "system": e.system, "kind": e.kind}
+                    out.write(json.dumps({**row, **e.detail}) + "\n")
+    finally:
+        if out is not None:
+            out.close()
+        env.close()
+    return summarize(results, possible, assembly)
+
+
+def summarize(results: list[Episode], possible: list[bool], assembly: Assembly) -> dict:
+    ok = np.array(possible)
+    success = np.array([e.success for e in results])
+    refused = np.array([e.refused is not None for e in results])
+    fell = np.array([e.fell for e in results])
+    out = {
+        "episodes": len(results),
+        "success_rate": float(np.mean(success[ok])) if ok.any() else None,
+        "falls": int(fell.sum()),
+        "fall_rate": float(fell.mean()),
+        "mean_length_s": float(np.mean([e.steps for e in results]) * assembly.env.spec.control_dt),
+        "latency": {
+            "system2": percentiles(assembly.system2.seconds),
+            "system1": percentiles(assembly.system1.seconds),
+            "system0": percentiles(assembly.system0.seconds),
+        },
+    }
+    if ok.any():
+        out["wrongly_refused"] = float(np.mean(refused[ok]))
+    if (~ok).any():
+        out["impossible_refused"] = float(np.mean(refused[~ok]))
+    return out

@@ -1,0 +1,121 @@
+"""How System 0 turns the chunks System 1 releases into the arm targets of each control step,
+when every chunk arrives some delay after the observation it was computed from.
+
+- ``sync``: the robot pauses while System 1 computes. From a request until its chunk is
+  released the targets hold still; the new chunk is then played from its first row.
+- ``latest``: the newest chunk, indexed by the time since its observation (the rows that fell
+  due during the delay are skipped); a jump wherever two chunks disagree.
+- ``ensemble``: temporal ensembling (ACT): every chunk that covers a time votes for it, the
+  older ones weighted higher (``exp(-m * i)``, i = 0 for the oldest).
+- ``rtc``: real-time chunking (Black et al. 2025): when System 1 is asked, the rows of the
+  current plan that will be executed before its answer can arrive are frozen and handed to it
+  (``guide``); it inpaints the rest of its new chunk to continue them (guided flow sampling),
+  and the new chunk is then indexed by time, as ``latest``.
+
+Past the end of the newest chunk, every mode falls back to ``safety.upper_body_targets``:
+hold the last target, then ease to the safe pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from physiflow.errors import UserError
+from physiflow.hierarchy.messages import Chunk
+from physiflow.hierarchy.safety import Staleness, upper_body_targets
+
+MODES = ("sync", "latest", "ensemble", "rtc")
+
+
+@dataclass
+class Guide:
+    """What a real-time-chunking request hands System 1: ``targets`` [n, dim], the rest of
+    the plan being executed, due at ``t0, t0 + dt, ...``; its first ``frozen`` rows will run
+    before the new chunk can arrive, so the new chunk must start with them."""
+
+    t0: float
+    targets: np.ndarray
+    frozen: int
+
+
+class Executor:
+    def __init__(
+        self,
+        mode: str,
+        safe_pose: np.ndarray,
+        lookahead: int,
+        staleness: Staleness = Staleness(),  # noqa: B008 - frozen
+        ensemble_m: float = 0.1,
+        rtc_freeze_s: float = 0.1,
+    ):
+        if mode not in MODES:
+            raise UserError(f"execution mode must be one of {', '.join(MODES)}, got {mode!r}")
+        self.mode, self.safe = mode, np.asarray(safe_pose, dtype=np.float64)
+        self.lookahead, self.staleness = lookahead, staleness
+        self.m, self.freeze_s = ensemble_m, rtc_freeze_s
+        self.chunks: list[Chunk] = []  # released, oldest first (ensemble keeps several)
+        self.hold: np.ndarray | None = None  # sync: the targets held while waiting
+        self.offset: dict[int, float] = {}  # sync: chunk id -> when its first row plays
+        self.last: np.ndarray | None = None  # the targets of the last step
+
+    # -- what the runtime tells it ----------------------------------------------------------
+    def requested(self, t: float) -> Guide | None:
+        """System 1 was asked at ``t``; for ``rtc``, the rows it must continue."""
+        if self.mode == "sync" and self.last is not None:
+            self.hold = self.last[0].copy()
+        if self.mode != "rtc" or not self.chunks:
+            return None
+        newest = self.chunks[-1]
+        frozen = max(1, int(round(self.freeze_s / newest.dt)))
+        left = max(frozen, int(round((newest.end - t) / newest.dt)))
+        rows = upper_body_targets(newest, t, self.safe, self.staleness, left - 1)
+        return Guide(t, rows, frozen)
+
+    def _receive(self, chunk: Chunk, t: float) -> None:
+        if self.chunks and chunk is self.chunks[-1]:
+            return
+        if self.mode == "sync":
+            # Played from its first row at the step it arrived in.
+            self.offset[id(chunk)] = t
+            self.hold = None
+            self.chunks = [chunk]
+        elif self.mode == "ensemble":
+            self.chunks = [c for c in self.chunks if c.end > t] + [chunk]
+        else:
+            self.chunks = [chunk]
+
+    # -- what System 0 asks -----------------------------------------------------------------
+    def targets(self, chunk: Chunk | None, t: float) -> np.ndarray:
+        """The arm targets for ``t`` and the ``lookahead`` steps after it [1 + lookahead, dim],
+        given the newest released ``chunk``."""
+        if chunk is not None:
+            self._receive(chunk, t)
+        out = self._targets(t)
+        self.last = out
+        return out
+
+    def _targets(self, t: float) -> np.ndarray:
+        if not self.chunks:
+            return upper_body_targets(None, t, self.safe, self.staleness, self.lookahead)
+        newest = self.chunks[-1]
+        if self.mode == "sync":
+            if self.hold is not None:  # paused: waiting for the chunk asked for
+                return np.repeat(self.hold[None], 1 + self.lookahead, axis=0)
+            shift = self.offset[id(newest)] - newest.t_obs
+            played = Chunk(newest.t_obs + shift, newest.t_release, newest.targets, newest.dt)
+            return upper_body_targets(played, t, self.safe, self.staleness, self.lookahead)
+        if self.mode in ("latest", "rtc") or len(self.chunks) == 1:
+            return upper_body_targets(newest, t, self.safe, self.staleness, self.lookahead)
+        rows = []
+        for j in range(1 + self.lookahead):
+            tj = t + j * newest.dt
+            live = [c for c in self.chunks if c.t_obs - 1e-9 <= tj < c.end - 1e-9]
+            if not live:
+                rows.append(upper_body_targets(newest, tj, self.safe, self.staleness)[0])
+                continue
+            w = np.exp(-self.m * np.arange(len(live)))
+            acts = np.stack([c.at(tj)[0] for c in live])
+            rows.append((w[:, None] * acts).sum(0) / w.sum())
+        return np.stack(rows)

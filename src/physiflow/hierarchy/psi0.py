@@ -1,0 +1,247 @@
+"""Psi_0's assembly on the free-standing G1 (``g1-reach-standing``), and the scripted roles
+that stand in for learned ones.
+
+- **System 2**, ``Psi0System2``: the VLA's backbone. From the head camera and the instruction
+  it computes the prefix (its per-layer keys and values: the conditioning System 1 attends
+  to); from the prefix and the arm state its heads say whether the instruction can be carried
+  out at all, how many steps it has, and whether the step being carried out is done. It moves
+  to the next step once "done" has held for ``hold_s`` (what the env's own success test asks
+  of a step), and reports the instruction done after the last.
+- **System 1**, ``Psi0System1``: the VLA's flow expert, run on System 2's newest prefix with
+  the arm state of *now* and System 2's step: a chunk of H arm targets at 50 Hz. With a
+  real-time-chunking guide it inpaints the rows that will run before it can arrive.
+- **System 0**, ``System0``: a ``g1-balance``-style PPO policy for legs and waist, reading
+  the arm targets now and ``lookahead_s`` ahead from the executor's view of the chunks.
+
+``ScriptedSystem2`` (the env's own step: an oracle) and ``ScriptedSystem1`` (the scripted
+expert's chunks) make the same pipeline run without a trained VLA, for demonstrations and
+tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from physiflow.envs.g1.reach import ReachExpert
+from physiflow.errors import UserError
+from physiflow.hierarchy.execution import Executor, Guide
+from physiflow.hierarchy.messages import Chunk, Plan
+
+# -- what the upper systems read ----------------------------------------------------------
+
+
+def observe(env, image: bool) -> dict:
+    """What an upper system reads at its request: the arm state, the arm targets being
+    applied, the instruction, and (System 2) the head-camera image. One-env ``env``."""
+    obs = {
+        "state": env.arm_state()[0].astype(np.float32),
+        "command": env.arm_now[0].copy(),
+        "instruction": env.instructions[0],
+    }
+    if image:
+        obs["image"] = env.camera_images(np.array([0]))[0]
+    return obs
+
+
+# -- scripted roles ------------------------------------------------------------------------
+
+
+class ScriptedSystem2:
+    """An oracle System 2: the env's own active step and refusal (no learning, no camera)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, obs: dict) -> tuple:
+        env = self.env
+        refused = env.refusal[0] or None
+        return None, int(env.active[0]), False, refused
+
+
+class ScriptedSystem1:
+    """The scripted expert's chunk (``ReachExpert.plan``) from where its last chunk said the
+    arms should be now."""
+
+    def __init__(self, env, horizon: int = 50, max_step_m: float = 0.012):
+        self.env, self.horizon = env, horizon
+        self.expert = ReachExpert(env, max_step_m=max_step_m)
+        self.reset()
+
+    def reset(self) -> None:
+        self.poses: np.ndarray | None = None
+        self.t0 = 0.0
+
+    def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
+        t, dt = obs["t"], self.env.spec.control_dt
+        if self.poses is None:
+            start = np.zeros(14)
+        else:
+            k = min(int(round((t - self.t0) / dt)), self.horizon - 1)
+            start = self.poses[k]
+        if plan.refused:  # hold still
+            return np.repeat(obs["command"][None], self.horizon, axis=0)
+        poses, targets = self.expert.plan(0, start, self.horizon)
+        self.poses, self.t0 = poses, t
+        return targets
+
+
+# -- Psi_0's learned roles -------------------------------------------------------------------
+
+
+class _VLA:
+    """The parts of a VLA checkpoint both upper systems use."""
+
+    def __init__(self, loaded):
+        self.model = loaded.model
+        self.language = loaded.language
+        meta = loaded.checkpoint.meta
+        self.q01, self.q99 = np.asarray(meta["q01"]), np.asarray(meta["q99"])
+        self.mean, self.std = np.asarray(meta["state_mean"]), np.asarray(meta["state_std"])
+        cfg = self.model.cfg
+        if cfg.state_in != "expert" or not cfg.max_steps:
+            raise UserError(
+                f"{loaded.checkpoint.path}: Psi0's System 2/1 need a VLA trained with the state "
+                "in the expert and multi-step heads (physiflow train vla --state-in expert on "
+                "a g1-reach-standing dataset); this one has state_in="
+                f"{cfg.state_in!r}, max_steps={cfg.max_steps}"
+            )
+        self._lang: dict[str, tuple] = {}
+
+    def state(self, obs: dict) -> torch.Tensor:
+        return torch.from_numpy(((obs["state"] - self.mean) / self.std)[None]).float()
+
+    def lang(self, text: str):
+        if text not in self._lang:
+            self._lang = {text: self.language([text])}
+        return self._lang[text]
+
+    def to_targets(self, chunk: torch.Tensor) -> np.ndarray:
+        return (chunk[0].numpy() + 1.0) / 2.0 * (self.q99 - self.q01) + self.q01
+
+    def to_unit(self, targets: np.ndarray) -> np.ndarray:
+        return (targets - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0
+
+
+class Psi0System2:
+    def __init__(self, vla: _VLA, dt: float, hold_s: float = 0.2, threshold: float = 0.5):
+        self.vla, self.dt, self.hold_s, self.threshold = vla, dt, hold_s, threshold
+        self.reset()
+
+    def reset(self) -> None:
+        self.step, self.since, self.finished = 0, None, False
+        self.last: dict[str, float] = {}
+
+    @torch.no_grad()
+    def __call__(self, obs: dict) -> tuple:
+        m = self.vla.model
+        image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
+        lang, mask = self.vla.lang(obs["instruction"])
+        kvs, keep, h = m.encode(image, lang, mask, None)
+        state = self.vla.state(obs)
+        done, refuse, count = m.heads(h, keep, state, torch.tensor([self.step]))
+        p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
+        steps = int(count.argmax()) + 1
+        self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
+        conditioning = {f"k{i}": k for i, (k, _) in enumerate(kvs)}
+        conditioning.update({f"v{i}": v for i, (_, v) in enumerate(kvs)})
+        conditioning["keep"] = keep
+        if p_refuse > self.threshold:
+            return conditioning, self.step, False, "the instruction cannot be carried out here"
+        t = obs["t"]
+        if p_done > self.threshold and not self.finished:
+            self.since = t if self.since is None else self.since
+            if t - self.since + 1e-9 >= self.hold_s:
+                if self.step + 1 >= steps:
+                    self.finished = True
+                else:
+                    self.step, self.since = self.step + 1, None
+        else:
+            self.since = None
+        return conditioning, self.step, self.finished, None
+
+
+class Psi0System1:
+    def __init__(self, vla: _VLA, seed: int = 0, beta: float = 5.0):
+        self.vla, self.beta = vla, beta
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def reset(self) -> None:
+        pass
+
+    @torch.no_grad()
+    def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
+        c = plan.conditioning
+        n = sum(1 for k in c if k.startswith("k"))
+        kvs = [(torch.as_tensor(c[f"k{i}"]), torch.as_tensor(c[f"v{i}"])) for i in range(n)]
+        keep = torch.as_tensor(c["keep"])
+        if plan.refused:  # hold still
+            return np.repeat(obs["command"][None], self.vla.model.cfg.chunk, axis=0)
+        m, state, step = self.vla.model, self.vla.state(obs), torch.tensor([plan.step])
+        if guide is None:
+            chunk = m.sample_expert(kvs, keep, state, self.generator, step)
+        else:
+            h = m.cfg.chunk
+            target = np.repeat(guide.targets[-1:], h, axis=0)
+            k = min(len(guide.targets), h)
+            target[:k] = guide.targets[:k]
+            weights = torch.zeros(h)
+            frozen = min(guide.frozen, h)
+            weights[:frozen] = 1.0
+            # RTC's soft mask over the rest of the plan being replaced: exponential decay.
+            rest = torch.arange(k - frozen, dtype=torch.float32)
+            if len(rest):
+                c_i = 1.0 - (rest + 1) / (len(rest) + 1)
+                weights[frozen:k] = c_i * (torch.exp(c_i) - 1) / (np.e - 1)
+            chunk = m.sample_guided(
+                kvs,
+                keep,
+                state,
+                torch.from_numpy(self.vla.to_unit(target)[None]).float(),
+                weights,
+                step,
+                self.generator,
+                self.beta,
+            )
+        return self.vla.to_targets(chunk)
+
+
+def psi0_systems(checkpoint, dt: float, seed: int = 0):
+    """System 2 and System 1 of one VLA checkpoint (kind ``vla``)."""
+    from physiflow.utils.loaders import load_policy
+
+    loaded = load_policy(checkpoint)
+    if getattr(loaded, "kind", None) != "vla":
+        raise UserError(
+            f"{checkpoint} is a {getattr(loaded, 'kind', '?')} checkpoint; System 2 and System 1 "
+            "of Psi0 need a vla checkpoint"
+        )
+    vla = _VLA(loaded)
+    return Psi0System2(vla, dt), Psi0System1(vla, seed)
+
+
+# -- System 0 ------------------------------------------------------------------------------
+
+
+class System0:
+    """The real-time controller: each control step it takes the arm targets for now and
+    the look-ahead from the executor, writes them into the robot's commands and its own
+    observation, and acts with the legs-and-waist policy."""
+
+    def __init__(self, policy, env, executor: Executor):
+        if getattr(policy, "kind", None) != "ppo":
+            raise UserError(
+                f"{getattr(policy, 'checkpoint', policy)} is not a PPO checkpoint; System 0 "
+                "needs a g1-balance-style policy (kind ppo)"
+            )
+        self.env, self.executor = env, executor
+        self.act = policy.actor(env)
+
+    def __call__(self, chunk: Chunk | None, t: float, obs: dict) -> np.ndarray:
+        rows = self.executor.targets(chunk, t)
+        la = self.executor.lookahead
+        self.env.command_arms(rows[:1], rows[la : la + 1], obs)
+        return self.act(obs)

@@ -33,7 +33,11 @@ commands:
   bench env   env control steps/s against the bare physics rate
   bench vla   action-chunk latency of the VLA (flow or token head)
   bench render  head-camera frames per second of g1-reach
-  demo        train PPO on CartPole-v1, evaluate it and plot its learning curve
+  hierarchy eval    an assembly (System 2 / 1 / 0) on the free-standing G1, faults injected
+  hierarchy record  demonstrations for System 2/1 over a System 0
+  demo        the triple system from shipped checkpoints: a two-step instruction, pushes,
+              a System 2 stall; one JSON object and an MP4
+  demo cartpole  train PPO on CartPole-v1, evaluate it and plot its learning curve
 
 Run `physiflow <command> --help` for the options of each."""
 
@@ -116,8 +120,8 @@ class ExportArgs:
 
 
 @dataclass(frozen=True)
-class DemoArgs:
-    """The main job: train PPO on CartPole-v1, evaluate it, write a learning-curve PNG."""
+class CartPoleDemoArgs:
+    """Train PPO on CartPole-v1, evaluate it, write a learning-curve PNG."""
 
     out: Path = Path("runs/cartpole")
     seed: int = 0
@@ -314,13 +318,39 @@ def _plot(argv: list[str]) -> int:
 
 
 def _demo(argv: list[str]) -> int:
+    if argv and argv[0] == "cartpole":
+        return _demo_cartpole(argv[1:])
+    from physiflow.hierarchy.commands import DemoArgs, run_demo
+
+    args = tyro.cli(DemoArgs, args=argv, prog="physiflow demo")
+    print(json.dumps(run_demo(args)))
+    return 0
+
+
+def _hierarchy(argv: list[str]) -> int:
+    from physiflow.hierarchy import commands
+
+    subcommands = {
+        "eval": (commands.EvalArgs, commands.run_eval),
+        "record": (commands.RecordArgs, commands.run_record),
+    }
+    if not argv or argv[0] not in subcommands:
+        got = argv[0] if argv else "nothing"
+        raise UserError(f"`physiflow hierarchy` needs one of {sorted(subcommands)}; got {got}")
+    args_type, run = subcommands[argv[0]]
+    args = tyro.cli(args_type, args=argv[1:], prog=f"physiflow hierarchy {argv[0]}")
+    print(json.dumps(run(args)))
+    return 0
+
+
+def _demo_cartpole(argv: list[str]) -> int:
     from physiflow.rl.config import preset
     from physiflow.rl.evaluate import evaluate_policy
     from physiflow.rl.runner import PPORunner
     from physiflow.utils.loaders import load_policy
     from physiflow.utils.plot import plot_runs
 
-    args = tyro.cli(DemoArgs, args=argv, prog="physiflow demo")
+    args = tyro.cli(CartPoleDemoArgs, args=argv, prog="physiflow demo cartpole")
     out, n = args.out, 1
     while (out / "config.json").exists():  # never overwrite an earlier demo
         n += 1
@@ -402,6 +432,7 @@ COMMANDS = {
     "eval": _eval,
     "plot": _plot,
     "demo": _demo,
+    "hierarchy": _hierarchy,
     "bench": _bench,
     "export": _export,
 }

@@ -83,9 +83,9 @@ class Assembly:
     """The three roles of ``cfg`` around one ``g1-reach-standing`` env."""
 
     def __init__(self, cfg: AssemblyConfig, env):
-        from physiflow.utils.loaders import load_policy
-
         import torch
+
+        from physiflow.utils.loaders import load_policy
 
         # One thread per process: System 0's network is tiny, and a thread pool that has
         # gone to sleep between control steps costs milliseconds to wake on a busy CPU
@@ -117,7 +117,13 @@ class Assembly:
         obs["t"] = t
         return obs
 
-    def run(self, seed: int) -> Episode:
+    def run(self, seed: int, on_step=None, instruction: str | None = None) -> Episode:
+        """One episode of the scene drawn by ``seed`` (with ``instruction`` instead of the
+        drawn one, if given)."""
+        self.env.reset(seed=seed)
+        if instruction is not None:
+            self.env.set_instruction(0, instruction)
+        self.possible, self.instruction = bool(self.env.possible[0]), self.env.instructions[0]
         for role in (self.system2, self.system1):
             role.reset()
         self.executor.__init__(self.cfg.mode, np.zeros(14), self.env.lookahead, self.cfg.staleness)
@@ -135,6 +141,8 @@ class Assembly:
             seed=seed,
             observe=self.observe,
             executor=self.executor,
+            reset=False,
+            on_step=on_step,
         )
 
 
@@ -156,6 +164,7 @@ def run_coupled(assembly: Assembly, seed: int) -> Episode:
         seed=seed,
         observe=assembly.observe,
         executor=assembly.executor,
+        reset=False,
     )
     return run
 
@@ -227,9 +236,8 @@ def evaluate(
     out = None if events is None else open(events, "w", encoding="utf-8")  # noqa: SIM115
     try:
         for i in tqdm(range(episodes), desc=f"{cfg.name} {cfg.mode}", disable=not progress):
-            env.reset(seed=seed + i)
-            possible.append(bool(env.possible[0]))
             episode = assembly.run(seed + i)
+            possible.append(assembly.possible)
             results.append(episode)
             if out is not None:
                 for e in episode.events:

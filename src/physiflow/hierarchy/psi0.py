@@ -84,7 +84,9 @@ class ScriptedSystem1:
             start = self.poses[k]
         if plan.refused:  # hold still
             return np.repeat(obs["command"][None], self.horizon, axis=0)
-        poses, targets = self.expert.plan(0, start, self.horizon)
+        steps = self.env.steps[0]
+        step = steps[min(plan.step, len(steps) - 1)]  # System 2's step, not the env's
+        poses, targets = self.expert.plan(0, start, self.horizon, step)
         self.poses, self.t0 = poses, t
         return targets
 

@@ -70,12 +70,14 @@ def run_episode(
     observe: Callable[[Any, str, float], Any] | None = None,
     executor=None,
     reset: bool = True,
+    on_step: Callable[[int, float], None] | None = None,
 ) -> Episode:
     """Run one episode of a one-env batched ``env`` (until it ends or ``max_steps``).
 
     ``observe(env, system, t)`` is what System 2 / System 1 read at a request (default: the
     env's observation). With an ``executor`` (``execution.Executor``), System 1 is called as
-    ``system1(plan, obs, guide)`` with the executor's guide for the request."""
+    ``system1(plan, obs, guide)`` with the executor's guide for the request. ``on_step(k, t)``
+    is called after each control step (videos)."""
     if env.num_envs != 1:
         raise ValueError(f"a hierarchical episode drives one env, got num_envs={env.num_envs}")
     dt = env.spec.control_dt
@@ -130,6 +132,8 @@ def run_episode(
             task_step[k] = int(env.active[0])
         obs, reward, term, trunc, info = env.step(system0(chunk, t, obs))
         total += float(reward[0])
+        if on_step is not None and not (term[0] or trunc[0]):
+            on_step(k, t + dt)
         if "step_done" in info and info["step_done"][0]:
             extra.append(Event(t + dt, "env", "step_done", {"step": int(task_step[k])}))
         if term[0] or trunc[0]:

@@ -21,6 +21,7 @@ one camera a floating ball's distance is only told by its apparent size (a pixel
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -370,6 +371,34 @@ class ReachTask:
             self.instructions[i] = text
             self._set_active(i)
 
+    def set_instruction(self, i: int, text: str) -> None:
+        """Give env ``i`` (just reset) this instruction instead of the drawn one, and put the
+        balls it names on the table (for demos and hand-written tests; the policies only ever
+        read the text). Colours the scene does not have, and actions the robot has no skill
+        for, make it impossible, as the judge sees it."""
+        steps, reason = parse_instruction(text, self.templates, self.connectors)
+        colors = list(COLORS)
+        for kind, color, _ in steps:
+            if kind != "raise" and color not in COLORS:
+                reason = reason or f"there is no {color} ball on the table"
+        needed = {c for kind, c, _ in steps if kind != "raise" and c in COLORS}
+        for color in sorted(needed):
+            b = colors.index(color)
+            if self.ball_active[i, b]:
+                continue
+            placed = [self.ball_pos[i, j] for j in np.flatnonzero(self.ball_active[i])]
+            lo, hi = np.array(self.cfg.workspace_low), np.array(self.cfg.workspace_high)
+            for _ in range(100):
+                p = np.append(self.rng.uniform(lo, hi), self.cfg.table_top + self.cfg.ball_radius)
+                if all(np.linalg.norm(p - q) > self.cfg.min_separation for q in placed):
+                    break
+            self.ball_active[i, b], self.ball_pos[i, b] = True, p
+        steps = [(k, c if c in COLORS else "red", h) for k, c, h in steps]
+        self.steps[i], self.possible[i], self.refusal[i] = steps, not reason, reason
+        self.instructions[i] = " ".join(text.strip().split())
+        self.active[i], self.reached[i] = 0, -1
+        self._set_active(i)
+
     def _set_active(self, i: int) -> None:
         self.kind[i], self.color[i], self.hand[i] = self.steps[i][self.active[i]]
 
@@ -434,21 +463,25 @@ class ReachTask:
 
     def target_point(self) -> np.ndarray:
         """[N, 3] where the named palm should go for each env's active step."""
-        colors = list(COLORS)
         out = np.zeros((self.num_envs, 3))
         shoulders = self.shoulders()
         for i in range(self.num_envs):
-            sh = shoulders[self.hand[i]][i]
-            if self.kind[i] == "raise":
-                out[i] = sh + np.array([0.05, 0.0, 0.35])
-                continue
-            ball = self.ball_pos[i, colors.index(self.color[i])]
-            if self.kind[i] == "touch":
-                out[i] = ball
-            else:  # point: out along the shoulder -> ball line, short of the ball
-                d = ball - sh
-                out[i] = sh + d / np.linalg.norm(d) * np.clip(np.linalg.norm(d) - 0.07, 0.21, 0.38)
+            step = (self.kind[i], self.color[i], self.hand[i])
+            out[i] = self.step_target(i, step, shoulders[self.hand[i]][i])
         return out
+
+    def step_target(self, i: int, step: Step, shoulder: np.ndarray | None = None) -> np.ndarray:
+        """[3] where ``step``'s palm should go in env ``i``."""
+        kind, color, hand = step
+        sh = self.shoulders()[hand][i] if shoulder is None else shoulder
+        if kind == "raise":
+            return sh + np.array([0.05, 0.0, 0.35])
+        ball = self.ball_pos[i, list(COLORS).index(color)]
+        if kind == "touch":
+            return ball
+        # point: out along the shoulder -> ball line, short of the ball
+        d = ball - sh
+        return sh + d / np.linalg.norm(d) * np.clip(np.linalg.norm(d) - 0.07, 0.21, 0.38)
 
     def _target_distance(self) -> np.ndarray:
         palms = self.palms()
@@ -524,6 +557,53 @@ class ReachTask:
         camera.distance, camera.azimuth, camera.elevation = 1.7, 150.0, -20.0
         mujoco.mj_forward(self.robot.model, self._pose(view, index))
         return self._draw(view, camera, reflections=True)
+
+
+def _pattern(template: str) -> re.Pattern:
+    text = re.escape(template).replace(r"\{color\}", r"(?P<color>\w+)")
+    return re.compile("^" + text.replace(r"\{hand\}", r"(?P<hand>\w+)") + "$")
+
+
+def parse_instruction(
+    text: str,
+    templates: dict[str, tuple[str, ...]] = TEMPLATES,
+    connectors: dict[int, tuple[str, ...]] = CONNECTORS,
+) -> tuple[list[Step], str]:
+    """The judge's reading of an instruction written in the scene's templates: its steps and,
+    if it cannot be carried out in any scene, why (else ""). Used to set up and score given
+    instructions (``set_instruction``); no policy reads it."""
+    text = " ".join(text.strip().lower().split())
+    splits = [[text]]
+    for n in sorted(connectors, reverse=True):
+        for joiner in connectors[n]:
+            pattern = re.escape(joiner)
+            for j in range(n):
+                pattern = pattern.replace(re.escape("{" + str(j) + "}"), "(.+?)")
+            m = re.match("^" + pattern + "$", text)
+            if m:
+                splits.insert(0, list(m.groups()))
+    best: tuple[list[Step], str] | None = None
+    for parts in splits:
+        steps, reason = [], ""
+        for part in parts:
+            step = None
+            for kind, options in templates.items():
+                for template in options:
+                    m = _pattern(template).match(part)
+                    if m:
+                        d = m.groupdict()
+                        step = (kind, d.get("color", "red"), d.get("hand", ""))
+                        break
+                if step:
+                    break
+            if step is None or step[2] not in HANDS:
+                reason = reason or f"{part!r} is not something this robot can do"
+                step = ("touch", "red", "left")
+            steps.append(step)
+        if not reason:
+            return steps, ""
+        best = best or (steps, reason)
+    return best
 
 
 def _same_motion(a: Step, b: Step) -> bool:
@@ -689,7 +769,9 @@ class ReachExpert:
             self.cmd[i, self.cols[other]] *= 0.9
             self.cmd[i] = np.clip(self.cmd[i], self.low, self.high)
 
-    def plan(self, i: int, start: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    def plan(
+        self, i: int, start: np.ndarray, horizon: int, step: Step | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The scripted System 1: a chunk for env ``i``, from the arm pose ``start`` [14]
         (offsets from the default) it should have now. Returns the poses [horizon, 14] the arms
         should take and the PD targets [horizon, 14] that take them there.
@@ -698,17 +780,19 @@ class ReachExpert:
         not measured inside a chunk). Under a PD loop an arm settles short of its target by
         its gravity torque over the stiffness; each target adds that offset back (gravity
         feed-forward, computed at the pose), which leaves no sag to correct and no lag to
-        mistake for sag. An impossible instruction's chunk holds the arms still."""
+        mistake for sag. An impossible instruction's chunk holds the arms still. ``step``:
+        plan for this step of the instruction rather than the env's active one."""
         env, m, d = self.env, self.env.robot.model, self.data
         poses = np.repeat(np.asarray(start, dtype=np.float64)[None], horizon, axis=0)
         if env.possible[i]:
-            hand = env.hand[i]
+            step = step or (env.kind[i], env.color[i], env.hand[i])
+            hand = step[2]
             other = "right" if hand == "left" else "left"
-            target = env.target_point()[i]
+            target = env.step_target(i, step)
             # What the model misses (masses, motor strength, the body's sway) shows as a
             # steady error at the real palm near the goal: integrated into the goal, replan by
             # replan, as the integral term of a PI loop.
-            key = (int(env.active[i]), env.instructions[i])
+            key = (step, env.instructions[i])
             if self.key[i] != key or env.elapsed[i] == 0:
                 self.key[i], self.bias[i] = key, 0.0
             self._pose(env.sim.qpos[i])

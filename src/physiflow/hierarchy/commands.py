@@ -1,0 +1,273 @@
+"""The hierarchy's commands: ``physiflow hierarchy eval`` (an assembly over many episodes,
+with faults and delays injected), ``physiflow hierarchy record`` (demonstrations for System
+2/1 on the free-standing G1) and ``physiflow demo`` (the main job: the triple system from
+shipped checkpoints, one episode, a JSON line and a video)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from physiflow.errors import UserError
+from physiflow.hierarchy.assembly import AssemblyConfig, evaluate
+from physiflow.hierarchy.runtime import Timings
+
+SYSTEM0 = Path("checkpoints/system0-reach")
+VLA = Path("checkpoints/psi0-vla")
+
+
+@dataclass(frozen=True)
+class Faults:
+    """What goes wrong, in simulated seconds from the start of each episode."""
+
+    stall2: tuple[float, float] | None = None
+    """System 2 freezes: (start, duration)."""
+    crash2: float | None = None
+    """System 2 is gone from this time on."""
+    stall1: tuple[float, float] | None = None
+    crash1: float | None = None
+    delay1: int | None = None
+    """System 1's latency fixed at this many control steps (the delay sweep)."""
+
+    def apply(self, timings: Timings, dt: float) -> Timings:
+        s2, s1 = timings.system2, timings.system1
+        if self.stall2 is not None:
+            s2 = dataclasses.replace(s2, stalls=(tuple(self.stall2),))
+        if self.crash2 is not None:
+            s2 = dataclasses.replace(s2, crash_s=self.crash2)
+        if self.stall1 is not None:
+            s1 = dataclasses.replace(s1, stalls=(tuple(self.stall1),))
+        if self.crash1 is not None:
+            s1 = dataclasses.replace(s1, crash_s=self.crash1)
+        if self.delay1 is not None:
+            if self.delay1 < 0:
+                raise UserError(f"--delay1 must be >= 0 control steps, got {self.delay1}")
+            d = self.delay1 * dt
+            s1 = dataclasses.replace(s1, latency_s=(d, d), period_s=max(s1.period_s, d + dt))
+        return Timings(system2=s2, system1=s1)
+
+
+@dataclass(frozen=True)
+class EvalArgs:
+    """Run an assembly on ``g1-reach-standing`` under the virtual clock; one JSON object."""
+
+    vla: Path | None = VLA
+    """The VLA checkpoint (System 2 and System 1); None: the scripted expert and an oracle."""
+    system0: Path = SYSTEM0
+    mode: Literal["sync", "latest", "ensemble", "rtc"] = "rtc"
+    episodes: int = 100
+    seed: int = 10_000
+    steps: int = 1
+    """Steps per instruction (1-3)."""
+    push: bool = False
+    """g1-balance's pushes (30-100 N every 3-6 s)."""
+    impossible: bool = False
+    """Only instructions that cannot be carried out (the refusal test)."""
+    compositions: tuple[str, ...] = ()
+    """(colour, hand) pairs: ``train``, ``held-out`` or COLOR:HAND pairs."""
+    instructions: Path | None = None
+    """Instruction templates ({color}, {hand}), one a line, instead of the training ones."""
+    episode_s: float = 10.0
+    ablation: Literal["none", "coupled", "dual"] = "none"
+    faults: Faults = dataclasses.field(default_factory=Faults)
+    events: Path | None = None
+    """Write every episode's timeline here (JSON lines)."""
+    progress: bool = True
+
+
+def scene_options(args) -> tuple[str, ...]:
+    if not 1 <= args.steps <= 3:
+        raise UserError(f"--steps must be 1, 2 or 3, got {args.steps}")
+    return (
+        f"num_steps={args.steps},{args.steps}",
+        f"push.enabled={str(args.push).lower()}",
+        f"impossible_prob={1.0 if args.impossible else 0.0}",
+        f"episode_s={args.episode_s}",
+    )
+
+
+def assembly_config(args) -> AssemblyConfig:
+    cfg = AssemblyConfig(
+        system0=args.system0,
+        vla=args.vla,
+        mode=args.mode,
+        coupled=args.ablation == "coupled",
+        dual=args.ablation == "dual",
+    )
+    return dataclasses.replace(cfg, timings=args.faults.apply(cfg.timings, 0.02))
+
+
+def _compositions(items):
+    from physiflow.envs.g1.reach import parse_compositions
+
+    return parse_compositions(items)
+
+
+def run_eval(args: EvalArgs) -> dict:
+    from physiflow.vla.policy import read_templates
+
+    for path, what in ((args.system0, "--system0"), (args.vla, "--vla")):
+        if path is not None and not Path(path).exists():
+            raise UserError(f"{what} {path} does not exist")
+    templates = None if args.instructions is None else read_templates(args.instructions)
+    result = evaluate(
+        assembly_config(args),
+        args.episodes,
+        args.seed,
+        scene_options(args),
+        compositions=_compositions(args.compositions),
+        templates=templates,
+        events=args.events,
+        progress=args.progress,
+    )
+    result.update(mode=args.mode, ablation=args.ablation, steps=args.steps, push=args.push)
+    return result
+
+
+@dataclass(frozen=True)
+class RecordArgs:
+    """Demonstrations on the free-standing G1: the scripted expert as System 1 over a
+    System 0 checkpoint (fallen episodes dropped)."""
+
+    out: Path
+    episodes: int = 3000
+    system0: Path = SYSTEM0
+    seed: int = 1
+    num_envs: int = 16
+    compositions: tuple[str, ...] = ("train",)
+
+
+def run_record(args: RecordArgs) -> dict:
+    from physiflow.hierarchy.demos import record_demos
+
+    return record_demos(
+        args.out,
+        args.episodes,
+        args.system0,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        compositions=_compositions(args.compositions),
+    )
+
+
+# -- the demo --------------------------------------------------------------------------------
+
+DEMO_INSTRUCTION = "touch the red ball with your left hand, then raise your right arm"
+
+
+@dataclass(frozen=True)
+class DemoArgs:
+    """The main job: Psi0's triple system from the shipped checkpoints, no training. A
+    free-standing G1 carries out a two-step instruction while pushes hit its torso and
+    System 2 stalls for a second; prints one JSON object and writes an MP4 (scene, head
+    camera, the systems' timeline)."""
+
+    out: Path = Path("runs/demo")
+    seed: int = 3
+    instruction: str = DEMO_INSTRUCTION
+    """Any instruction in the scene's language (one to three steps)."""
+    stall2: tuple[float, float] = (1.0, 1.0)
+    """System 2's injected stall: (start, duration) in seconds."""
+    push: bool = True
+    mode: Literal["sync", "latest", "ensemble", "rtc"] = "rtc"
+    vla: Path | None = VLA
+    """None: the scripted expert as System 1 and an oracle System 2."""
+    system0: Path = SYSTEM0
+    video: bool = True
+    progress: bool = True
+
+
+def run_demo(args: DemoArgs) -> dict:
+    from tqdm import tqdm
+
+    from physiflow.hierarchy.assembly import Assembly, make_env, summarize
+    from physiflow.hierarchy.timeline import save
+
+    text = args.instruction.strip()
+    if not text:
+        raise UserError("--instruction is empty; expected e.g. " + repr(DEMO_INSTRUCTION))
+    for path, what in ((args.system0, "--system0"), (args.vla, "--vla")):
+        if path is not None and not Path(path).exists():
+            raise UserError(
+                f"{what} {path} does not exist (the shipped checkpoints are in checkpoints/)"
+            )
+    out, n = args.out, 1
+    while (out / "result.json").exists():  # never overwrite an earlier demo
+        n += 1
+        out = args.out.with_name(f"{args.out.name}-{n}")
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(
+        (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3"), args.seed
+    )
+    cfg = AssemblyConfig(system0=args.system0, vla=args.vla, mode=args.mode)
+    cfg = dataclasses.replace(cfg, timings=Faults(stall2=args.stall2).apply(cfg.timings, 0.02))
+    assembly = Assembly(cfg, env)
+    frames: list[np.ndarray] = []
+    bar = tqdm(
+        total=env.spec.max_episode_steps, desc="demo", unit="step", disable=not args.progress
+    )
+
+    def on_step(k: int, t: float) -> None:
+        bar.update(1)
+        if args.video and k % 2 == 0:  # 25 frames/s
+            frames.append(_frame(env))
+
+    episode = assembly.run(args.seed, on_step, instruction=text)
+    bar.close()
+    result = summarize([episode], [assembly.possible], assembly)
+    duration = episode.steps * env.spec.control_dt
+    (out / "events.jsonl").write_text(
+        "".join(
+            json.dumps({"t": round(e.t, 4), "system": e.system, "kind": e.kind, **e.detail}) + "\n"
+            for e in episode.events
+        )
+    )
+    save(episode.events, duration, out / "timeline.png")
+    result.update(
+        instruction=text,
+        success=episode.success,
+        refused=episode.refused,
+        system0_deadline_misses=int(
+            np.sum(np.asarray(assembly.system0.seconds) > env.spec.control_dt)
+        ),
+        steps_done=[e.detail["step"] + 1 for e in episode.events if e.kind == "step_done"],
+        stall2=list(args.stall2),
+        timeline=str(out / "timeline.png"),
+        events=str(out / "events.jsonl"),
+    )
+    if args.video and frames:
+        result["video"] = str(_write_video(frames, episode, duration, out / "demo.mp4"))
+    env.close()
+    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _frame(env) -> np.ndarray:
+    scene = env.render_scene(0, size=256)
+    head = env.camera_images(np.array([0]))[0]
+    head = np.repeat(np.repeat(head, 256 // head.shape[0], 0), 256 // head.shape[1], 1)
+    return np.concatenate([scene, head], axis=1)
+
+
+def _write_video(frames, episode, duration: float, path: Path) -> Path:
+    import imageio.v2 as imageio
+
+    from physiflow.hierarchy.timeline import draw
+
+    width = frames[0].shape[1]
+    timeline, (x0, x1) = draw(episode.events, duration, width_px=width, height_px=160)
+    timeline = timeline[:, :width]
+    out = []
+    for i, f in enumerate(frames):
+        t = (2 * i + 1) * 0.02
+        row = timeline.copy()
+        x = int(round(x0 + (x1 - x0) * min(t / max(duration, 1e-9), 1.0)))
+        row[:, max(0, x - 1) : x + 1] = (200, 0, 0)
+        out.append(np.concatenate([f, row], axis=0))
+    imageio.mimwrite(str(path), out, fps=25, macro_block_size=1)
+    return path

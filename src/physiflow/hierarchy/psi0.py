@@ -99,7 +99,6 @@ class _VLA:
 
     def __init__(self, loaded):
         self.model = loaded.model
-        self.language = loaded.language
         meta = loaded.checkpoint.meta
         self.q01, self.q99 = np.asarray(meta["q01"]), np.asarray(meta["q99"])
         self.mean, self.std = np.asarray(meta["state_mean"]), np.asarray(meta["state_std"])
@@ -111,6 +110,7 @@ class _VLA:
                 "a g1-reach-standing dataset); this one has state_in="
                 f"{cfg.state_in!r}, max_steps={cfg.max_steps}"
             )
+        self.language = loaded.language  # MiniLM: a few seconds to load, so after the checks
         self._lang: dict[str, tuple] = {}
 
     def state(self, obs: dict) -> torch.Tensor:

@@ -1,0 +1,80 @@
+"""The assembled hierarchy on the free-standing G1, with scripted upper systems (the scripted
+expert as System 1, the env's own step as System 2) and the shipped g1-balance as System 0:
+faults and delays above must not make the robot fall."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physiflow.cli import main
+from physiflow.errors import UserError
+from physiflow.hierarchy.assembly import Assembly, AssemblyConfig, make_env
+from physiflow.hierarchy.commands import Faults
+from physiflow.hierarchy.psi0 import System0, psi0_systems
+from physiflow.utils.loaders import load_policy
+
+SYSTEM0 = Path("checkpoints/g1-balance")
+TWO_STEPS = "touch the red ball with your left hand, then raise your right arm"
+
+
+def run(faults=Faults(), mode="latest", instruction=TWO_STEPS, **kw):
+    env = make_env(("push.enabled=false", "episode_s=12"), seed=3)
+    cfg = AssemblyConfig(vla=None, system0=SYSTEM0, mode=mode, **kw)
+    cfg = dataclasses.replace(cfg, timings=faults.apply(cfg.timings, env.spec.control_dt))
+    assembly = Assembly(cfg, env)
+    episode = assembly.run(3, instruction=instruction)
+    arms = env.arm_now.copy()
+    env.close()
+    return episode, arms
+
+
+@pytest.mark.parametrize("mode", ["latest", "rtc"])
+def test_two_steps_done_in_order_without_a_fall(mode):
+    episode, _ = run(mode=mode)
+    assert episode.success and not episode.fell
+    done = [e.detail["step"] for e in episode.events if e.kind == "step_done"]
+    assert done == [0, 1]
+
+
+def test_a_system2_stall_delays_completion_by_about_the_stall_and_nothing_falls():
+    base, _ = run()
+    stalled, _ = run(Faults(stall2=(0.5, 1.0)))
+    assert stalled.success and not stalled.fell
+    delay = (stalled.steps - base.steps) * 0.02
+    assert 0.5 <= delay <= 1.5, delay
+    assert any(e.kind == "stall" and e.system == "system2" for e in stalled.events)
+
+
+def test_a_system1_crash_leaves_system0_standing_with_the_arms_eased_to_rest():
+    episode, arms = run(Faults(crash1=0.5))
+    assert not episode.fell and not episode.success  # it never got to finish
+    assert np.abs(arms).max() < 1e-6  # held, then eased to the safe pose
+    assert any(e.kind == "crash" and e.system == "system1" for e in episode.events)
+
+
+def test_the_ablations_run_under_the_same_delays():
+    coupled, _ = run(coupled=True)
+    dual, _ = run(dual=True)
+    assert dual.fell  # no System 0: the PD loop alone does not keep the G1 up
+    assert coupled.steps > 0
+
+
+def test_a_checkpoint_of_the_wrong_kind_for_a_role_is_a_one_line_error(tmp_path):
+    env = make_env(("push.enabled=false",))
+    with pytest.raises(UserError, match="System 0 needs a g1-balance-style policy"):
+        System0(load_policy("checkpoints/vla-g1-reach-flow"), env, None)
+    with pytest.raises(UserError, match="need a vla checkpoint"):
+        psi0_systems(SYSTEM0, 0.02)
+    with pytest.raises(UserError, match="state in the expert and multi-step heads"):
+        psi0_systems("checkpoints/vla-g1-reach-flow", 0.02)
+    env.close()
+
+
+def test_demo_input_errors_are_one_line(capsys, tmp_path):
+    assert main(["demo", "--instruction", " ", "--out", str(tmp_path / "d")]) == 2
+    assert "--instruction is empty" in capsys.readouterr().err
+    missing = str(tmp_path / "nothing")
+    assert main(["demo", "--system0", missing, "--out", str(tmp_path / "d")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -35,6 +35,8 @@ commands:
   bench render  head-camera frames per second of g1-reach
   hierarchy eval    an assembly (System 2 / 1 / 0) on the free-standing G1, faults injected
   hierarchy record  demonstrations for System 2/1 over a System 0
+  hierarchy real    the triple system paced to the wall clock, one process per system
+  hierarchy serve   System 2 or System 1 of a VLA at a ZeroMQ address (e.g. a GPU server)
   demo        the triple system from shipped checkpoints: a two-step instruction, pushes,
               a System 2 stall; one JSON object and an MP4
   demo cartpole  train PPO on CartPole-v1, evaluate it and plot its learning curve
@@ -328,11 +330,13 @@ def _demo(argv: list[str]) -> int:
 
 
 def _hierarchy(argv: list[str]) -> int:
-    from physiflow.hierarchy import commands
+    from physiflow.hierarchy import commands, real
 
     subcommands = {
         "eval": (commands.EvalArgs, commands.run_eval),
         "record": (commands.RecordArgs, commands.run_record),
+        "real": (real.RealArgs, real.run_real),
+        "serve": (real.ServeArgs, real.serve_role),
     }
     if not argv or argv[0] not in subcommands:
         got = argv[0] if argv else "nothing"

@@ -177,7 +177,7 @@ class Psi0System1:
     @torch.no_grad()
     def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
         c = plan.conditioning
-        n = sum(1 for k in c if k.startswith("k"))
+        n = sum(1 for k in c if k[0] == "k" and k[1:].isdigit())
         kvs = [(torch.as_tensor(c[f"k{i}"]), torch.as_tensor(c[f"v{i}"])) for i in range(n)]
         keep = torch.as_tensor(c["keep"])
         if plan.refused:  # hold still

@@ -177,6 +177,9 @@ class RealEpisode:
     """Steps whose work ended after the next step was due."""
     real_time_factor: float
     """Simulated seconds per wall-clock second (1 when the loop keeps up)."""
+    success: bool = False
+    fell: bool = False
+    events: list[Event] = field(default_factory=list)
 
 
 def run_episode_realtime(
@@ -187,11 +190,17 @@ def run_episode_realtime(
     period2_s: float = 0.1,
     period1_s: float = 0.02,
     max_steps: int | None = None,
+    observe: Callable[[Any, str, float], Any] | None = None,
+    executor=None,
+    reset: bool = True,
+    on_step: Callable[[int, float], None] | None = None,
 ) -> RealEpisode:
     """Run one episode with System 0 and the physics paced to the wall clock, System 2 and
     System 1 served elsewhere (``transport.RemoteChannel``s): each gets a request when its
     period has come round and it has answered the previous one; System 0 acts every step on
-    the newest chunk that has arrived, whatever the others are doing."""
+    the newest chunk that has arrived, whatever the others are doing. ``observe``,
+    ``executor`` and ``on_step`` as for ``run_episode`` (the executor's guide travels with
+    System 1's request); ``on_step`` also injects faults (kills a system's process)."""
     import time
 
     if env.num_envs != 1:
@@ -199,7 +208,9 @@ def run_episode_realtime(
     dt = env.spec.control_dt
     steps = max_steps or env.spec.max_episode_steps
     lateness, work, age = np.zeros(steps), np.zeros(steps), np.full(steps, np.nan)
-    obs, total, terminated, missed, k = env.reset(), 0.0, False, 0, 0
+    obs = env.reset() if reset else env._obs()
+    total, terminated, success, fell, missed, k = 0.0, False, False, False, 0, 0
+    events: list[Event] = []
     next2 = next1 = 0.0
     start = time.perf_counter()
     for k in range(steps):
@@ -210,25 +221,50 @@ def run_episode_realtime(
         lateness[k] = now - due
         t = k * dt
         if t + 1e-9 >= next2 and system2.in_flight == 0:
-            system2.submit(obs, t)
+            system2.submit(obs if observe is None else observe(env, "system2", t), t)
+            events.append(Event(t, "system2", "request", {}))
             next2 = t + period2_s
         plan = system2.newest()
         if plan is not None and t + 1e-9 >= next1 and system1.in_flight == 0:
-            system1.submit(obs, t, plan)
+            o1 = obs if observe is None else observe(env, "system1", t)
+            if executor is not None:
+                guide = executor.requested(t)
+                if guide is not None:
+                    o1 = {
+                        **o1,
+                        "guide_targets": guide.targets,
+                        "guide_frozen": np.array(guide.frozen),
+                    }
+            system1.submit(o1, t, plan)
+            events.append(Event(t, "system1", "request", {}))
             next1 = t + period1_s
         chunk = system1.newest()
         if chunk is not None:
             age[k] = t - chunk.t_obs
-        obs, reward, term, trunc, _ = env.step(system0(chunk, t, obs))
+        obs, reward, term, trunc, info = env.step(system0(chunk, t, obs))
         total += float(reward[0])
         end = time.perf_counter()
         work[k] = end - now
         missed += int(end > due + dt)
+        if on_step is not None:
+            on_step(k, t + dt)
         if term[0] or trunc[0]:
             terminated = bool(term[0])
+            success = bool(info.get("success", trunc)[0])
+            fell = bool(info["fell"][0]) if "fell" in info else False
             break
     n = k + 1
     wall = time.perf_counter() - start
     return RealEpisode(
-        n, total, terminated, age[:n], lateness[:n], work[:n], missed, n * dt / max(wall, 1e-9)
+        n,
+        total,
+        terminated,
+        age[:n],
+        lateness[:n],
+        work[:n],
+        missed,
+        n * dt / max(wall, 1e-9),
+        success,
+        fell,
+        events,
     )

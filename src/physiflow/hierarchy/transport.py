@@ -120,11 +120,19 @@ def decode(data: bytes) -> tuple[str, Any]:
     raise UserError(f"a hierarchy message of unknown kind {kind!r}; expected plan, chunk or obs")
 
 
+def _now() -> float:
+    import time
+
+    return time.perf_counter()
+
+
 class RemoteChannel:
     """A system served elsewhere (``serve``), seen from the control loop: requests go out
     without waiting, replies are collected when they have arrived."""
 
-    def __init__(self, address: str):
+    def __init__(self, address: str, timeout_s: float = 2.0):
+        """``timeout_s``: a request unanswered this long is given up (its system is gone or
+        has dropped it), so that the next one can go out."""
         import zmq
 
         self.context = zmq.Context.instance()
@@ -133,12 +141,25 @@ class RemoteChannel:
         self.socket.connect(address)
         self.released: Plan | Chunk | None = None
         self.in_flight = 0
+        self.dropped = 0
+        self.lost = 0
+        self.timeout_s = timeout_s
+        self._sent = 0.0
 
-    def submit(self, obs: dict[str, np.ndarray], t: float, plan: Plan | None = None) -> None:
+    def submit(self, obs: dict[str, np.ndarray], t: float, plan: Plan | None = None) -> bool:
         """Send the observation of time ``t`` (and for System 1 the plan to follow) as a
-        request; returns at once."""
-        self.socket.send(encode(obs, t, plan))
+        request; returns at once, False when it could not be sent (the system's process is
+        gone or not there yet: ZeroMQ would otherwise block the control loop)."""
+        import zmq
+
+        try:
+            self.socket.send(encode(obs, t, plan), zmq.NOBLOCK)
+        except zmq.Again:
+            self.dropped += 1
+            return False
         self.in_flight += 1
+        self._sent = _now()
+        return True
 
     def newest(self) -> Plan | Chunk | None:
         """The newest reply received so far (None before the first); never blocks."""
@@ -146,10 +167,23 @@ class RemoteChannel:
 
         while self.socket.poll(0, zmq.POLLIN):
             _, message = decode(self.socket.recv())
-            self.in_flight -= 1
+            self.in_flight = max(0, self.in_flight - 1)
             if self.released is None or message.t_obs >= self.released.t_obs:
                 self.released = message
+        if self.in_flight and _now() - self._sent > self.timeout_s:
+            self.in_flight, self.lost = 0, self.lost + 1
         return self.released
+
+    def drain(self, timeout_s: float = 2.0) -> None:
+        """Wait (up to ``timeout_s``) for the replies still in flight, then forget every reply:
+        the next episode starts with none."""
+        import time
+
+        deadline = time.perf_counter() + timeout_s
+        while self.in_flight > 0 and time.perf_counter() < deadline:
+            self.newest()
+            time.sleep(0.001)
+        self.released, self.in_flight = None, 0
 
     def close(self) -> None:
         self.socket.close()

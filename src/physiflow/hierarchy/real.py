@@ -1,0 +1,278 @@
+"""The real clock: System 2 and System 1 each in their own OS process, served over ZeroMQ
+(``transport.serve``); System 0 and the physics in this process, paced to the wall clock.
+
+``physiflow hierarchy serve --role system2 --vla CKPT --address tcp://*:5555`` runs a system
+anywhere (System 2 on a GPU server); ``run_real`` starts both upper systems as local
+processes unless it is given their addresses, runs episodes back to back for a wall-clock
+budget, can kill System 2's process mid-run, and reports System 0's period jitter, its missed
+deadlines and the real-time factor.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from physiflow.errors import UserError
+from physiflow.hierarchy.messages import Chunk, Plan
+
+READY = "physiflow-system-ready"
+
+
+def text_array(text: str) -> np.ndarray:
+    """A string as a uint8 array (messages carry arrays only)."""
+    return np.frombuffer(text.encode("utf-8"), dtype=np.uint8).copy()
+
+
+def array_text(array: np.ndarray) -> str:
+    return bytes(np.asarray(array, dtype=np.uint8)).decode("utf-8")
+
+
+def remote_observation(obs: dict) -> dict[str, np.ndarray]:
+    """``psi0.observe``'s dict with the instruction and time as arrays, to send."""
+    out = {k: np.asarray(v) for k, v in obs.items() if k != "instruction"}
+    out["instruction"] = text_array(obs["instruction"])
+    return out
+
+
+def _local(obs: dict[str, np.ndarray], t: float) -> dict:
+    out = dict(obs)
+    out["instruction"] = array_text(obs["instruction"])
+    out["t"] = float(t)
+    return out
+
+
+# -- the server side -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ServeArgs:
+    """Serve System 2 or System 1 of a VLA checkpoint (Psi0) at an address."""
+
+    role: Literal["system2", "system1"]
+    vla: Path
+    address: str = "tcp://127.0.0.1:5555"
+    seed: int = 0
+    dt: float = 0.02
+
+
+def serve_role(args: ServeArgs) -> int:
+    import torch
+
+    from physiflow.hierarchy.execution import Guide
+    from physiflow.hierarchy.psi0 import psi0_systems
+    from physiflow.hierarchy.transport import serve
+
+    torch.set_num_threads(1)
+    system2, system1 = psi0_systems(args.vla, args.dt, args.seed)
+    role = system2 if args.role == "system2" else system1
+
+    def compute(t: float, obs: dict, plan: Plan | None):
+        local = _local(obs, t)
+        if args.role == "system2":
+            if "reset" in local:
+                system2.reset()
+            return Plan(t, time.time(), *system2(local))
+        guide = None
+        if "guide_targets" in local:
+            guide = Guide(
+                t,
+                local.pop("guide_targets"),
+                int(np.asarray(local.pop("guide_frozen")).reshape(-1)[0]),
+            )
+        return Chunk(t, time.time(), role(plan, local, guide), args.dt)
+
+    print(READY, flush=True)
+    return serve(args.address, compute)
+
+
+# -- the control side ------------------------------------------------------------------------
+
+
+def free_address() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+class Served:
+    """A system's server process started here (killed on ``close``)."""
+
+    def __init__(self, role: str, vla: Path, address: str, timeout_s: float = 120.0):
+        self.role, self.address = role, address
+        cmd = [
+            sys.executable,
+            "-m",
+            "physiflow.hierarchy.real",
+            "--role",
+            role,
+            "--vla",
+            str(vla),
+            "--address",
+            address,
+        ]
+        self.process = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            line = self.process.stdout.readline()
+            if READY in line:
+                return
+            if self.process.poll() is not None:
+                raise UserError(f"{role}'s process exited before it was ready")
+        self.close()
+        raise UserError(f"{role}'s process was not ready within {timeout_s:.0f} s")
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.wait()
+
+    def close(self) -> None:
+        if self.alive():
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+@dataclass(frozen=True)
+class RealArgs:
+    """The triple system under the real clock for ``minutes`` of wall time."""
+
+    vla: Path = Path("checkpoints/psi0-vla")
+    system0: Path = Path("checkpoints/system0-reach")
+    mode: Literal["sync", "latest", "ensemble", "rtc"] = "rtc"
+    minutes: float = 10.0
+    seed: int = 10_000
+    steps: int = 1
+    push: bool = False
+    episode_s: float = 10.0
+    system2_address: str | None = None
+    """A System 2 served elsewhere (``physiflow hierarchy serve``); default: a local process."""
+    system1_address: str | None = None
+    crash2: float | None = None
+    """Kill System 2's process at this simulated time of the first episode."""
+
+
+def run_real(args: RealArgs) -> dict:
+    import torch
+
+    from physiflow.hierarchy.assembly import AssemblyConfig, make_env
+    from physiflow.hierarchy.execution import Executor
+    from physiflow.hierarchy.psi0 import System0, observe
+    from physiflow.hierarchy.runtime import run_episode_realtime
+    from physiflow.hierarchy.transport import RemoteChannel
+    from physiflow.utils.loaders import load_policy
+
+    torch.set_num_threads(1)
+    cfg = AssemblyConfig(system0=args.system0, vla=args.vla, mode=args.mode)
+    options = (
+        f"num_steps={args.steps},{args.steps}",
+        f"push.enabled={str(args.push).lower()}",
+        f"episode_s={args.episode_s}",
+    )
+    env = make_env(options, args.seed)
+    executor = Executor(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
+    system0 = System0(load_policy(args.system0), env, executor)
+    servers: list[Served] = []
+    try:
+        addresses = {}
+        for role, given in (("system2", args.system2_address), ("system1", args.system1_address)):
+            if given is None:
+                servers.append(Served(role, args.vla, free_address()))
+                given = servers[-1].address
+            addresses[role] = given
+        s2, s1 = RemoteChannel(addresses["system2"]), RemoteChannel(addresses["system1"])
+        results, lateness, work, killed = [], [], [], None
+        budget, i = args.minutes * 60.0, 0
+
+        def observe_remote(e, system, t):
+            obs = remote_observation(observe(e, image=system == "system2"))
+            if system == "system2" and t == 0.0:
+                obs["reset"] = np.zeros(1)  # a new episode: System 2 starts at step one
+            return obs
+
+        env.reset(seed=args.seed)
+        observe(env, image=True)  # the camera's renderer is made on first use: seconds
+        start = time.time()
+        while time.time() - start < budget:
+            env.reset(seed=args.seed + i)
+            executor.__init__(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
+            for channel in (s1, s2):  # no reply of the last episode may count in this one
+                channel.drain()
+
+            def fault(k: int, t: float, first=(i == 0)) -> None:
+                nonlocal killed
+                if first and args.crash2 is not None and killed is None and t >= args.crash2:
+                    server = next((s for s in servers if s.role == "system2"), None)
+                    if server is not None:
+                        server.kill()
+                        killed = t
+
+            ep = run_episode_realtime(
+                env,
+                s2,
+                s1,
+                system0,
+                cfg.timings.system2.period_s,
+                cfg.timings.system1.period_s,
+                observe=observe_remote,
+                executor=executor,
+                reset=False,
+                on_step=fault,
+            )
+            results.append(ep)
+            lateness.append(ep.lateness_s)
+            work.append(ep.work_s)
+            i += 1
+            if killed is not None:
+                break  # no System 2 any more: the episode after the crash is the last
+        lat = np.concatenate(lateness) * 1e3
+        return {
+            "episodes": len(results),
+            "wall_s": round(time.time() - start, 1),
+            "success_rate": float(np.mean([r.success for r in results])),
+            "falls": int(sum(r.fell for r in results)),
+            "real_time_factor": round(
+                sum(r.steps for r in results)
+                * env.spec.control_dt
+                / max(
+                    sum(r.steps / r.real_time_factor for r in results) * env.spec.control_dt, 1e-9
+                ),
+                4,
+            ),
+            "system0_jitter_ms": {
+                "p50": round(float(np.percentile(lat, 50)), 3),
+                "p99": round(float(np.percentile(lat, 99)), 3),
+                "max": round(float(lat.max()), 3),
+            },
+            "system0_work_ms_p99": round(float(np.percentile(np.concatenate(work) * 1e3, 99)), 3),
+            "missed_deadlines": int(sum(r.missed_deadlines for r in results)),
+            "system2_killed_at_s": killed,
+            "mode": args.mode,
+        }
+    finally:
+        for server in servers:
+            server.close()
+        env.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    args = tyro.cli(ServeArgs, args=argv)
+    return 0 if serve_role(args) >= 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -261,6 +261,9 @@ def summarize(results: list[Episode], possible: list[bool], assembly: Assembly) 
         "falls": int(fell.sum()),
         "fall_rate": float(fell.mean()),
         "mean_length_s": float(np.mean([e.steps for e in results]) * assembly.env.spec.control_dt),
+        "chunk_jump_rad": float(np.mean(assembly.executor.jumps))
+        if assembly.executor.jumps
+        else None,
         "latency": {
             "system2": percentiles(assembly.system2.seconds),
             "system1": percentiles(assembly.system1.seconds),

@@ -71,7 +71,8 @@ class EvalArgs:
     compositions: tuple[str, ...] = ()
     """(colour, hand) pairs: ``train``, ``held-out`` or COLOR:HAND pairs."""
     instructions: Path | None = None
-    """Instruction templates ({color}, {hand}), one a line, instead of the training ones."""
+    """Instruction templates ({color}, {hand}; joiners {0}, {1}), one a line, instead of the
+    training ones."""
     episode_s: float = 10.0
     ablation: Literal["none", "coupled", "dual"] = "none"
     faults: Faults = dataclasses.field(default_factory=Faults)
@@ -109,12 +110,14 @@ def _compositions(items):
 
 
 def run_eval(args: EvalArgs) -> dict:
-    from physiflow.vla.policy import read_templates
+    from physiflow.vla.policy import read_instructions
 
     for path, what in ((args.system0, "--system0"), (args.vla, "--vla")):
         if path is not None and not Path(path).exists():
             raise UserError(f"{what} {path} does not exist")
-    templates = None if args.instructions is None else read_templates(args.instructions)
+    templates, connectors = None, None
+    if args.instructions is not None:
+        templates, connectors = read_instructions(args.instructions)
     result = evaluate(
         assembly_config(args),
         args.episodes,
@@ -122,6 +125,7 @@ def run_eval(args: EvalArgs) -> dict:
         scene_options(args),
         compositions=_compositions(args.compositions),
         templates=templates,
+        connectors=connectors or None,
         events=args.events,
         progress=args.progress,
     )

@@ -59,6 +59,8 @@ class Executor:
         self.hold: np.ndarray | None = None  # sync: the targets held while waiting
         self.offset: dict[int, float] = {}  # sync: chunk id -> when its first row plays
         self.last: np.ndarray | None = None  # the targets of the last step
+        self.jumps: list[float] = []
+        """At each step where a new chunk took over: the largest change of a target (rad)."""
 
     # -- what the runtime tells it ----------------------------------------------------------
     def requested(self, t: float) -> Guide | None:
@@ -90,9 +92,12 @@ class Executor:
     def targets(self, chunk: Chunk | None, t: float) -> np.ndarray:
         """The arm targets for ``t`` and the ``lookahead`` steps after it [1 + lookahead, dim],
         given the newest released ``chunk``."""
+        new = chunk is not None and not (self.chunks and chunk is self.chunks[-1])
         if chunk is not None:
             self._receive(chunk, t)
         out = self._targets(t)
+        if new and self.last is not None and len(self.chunks) and self.hold is None:
+            self.jumps.append(float(np.abs(out[0] - self.last[0]).max()))
         self.last = out
         return out
 

@@ -103,8 +103,15 @@ def vla_actor(model: VLA, language, meta: dict, replan: int = 10):
 
 
 def read_templates(path: Path) -> dict[str, tuple[str, ...]]:
-    """One template a line with {color} and {hand}; a line with "point" is a pointing
-    instruction, one with "raise" a raising one, every other line a touching one."""
+    """The step templates of an instructions file (see ``read_instructions``)."""
+    return read_instructions(path)[0]
+
+
+def read_instructions(path: Path) -> tuple[dict[str, tuple[str, ...]], dict[int, tuple[str, ...]]]:
+    """Instruction templates, one a line: a line with {color} and {hand} (or {hand} alone) is
+    a step: one with "point" is a pointing instruction, one without {color} a raising one,
+    every other a touching one. A line with {0} and {1} (and {2}) joins the
+    steps of a multi-step instruction. Returns (step templates by kind, joiners by count)."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
@@ -118,14 +125,29 @@ def read_templates(path: Path) -> dict[str, tuple[str, ...]]:
     if not lines:
         raise UserError(f"--instructions {path} has no templates")
     out: dict[str, list[str]] = {}
+    joiners: dict[int, list[str]] = {}
     for ln in lines:
+        if "{0}" in ln:
+            n = 3 if "{2}" in ln else 2
+            if "{1}" not in ln:
+                raise UserError(f"--instructions {path}: joiner {ln!r} has {{0}} but no {{1}}")
+            joiners.setdefault(n, []).append(ln)
+            continue
         if "{hand}" not in ln:
             raise UserError(f"--instructions {path}: template {ln!r} has no {{hand}}")
-        kind = "point" if "point" in ln else "raise" if "raise" in ln else "touch"
-        if kind != "raise" and "{color}" not in ln:
+        if "point" in ln:
+            kind = "point"
+        elif "{color}" not in ln:
+            kind = "raise"
+        else:
+            kind = "touch"
+        if kind == "point" and "{color}" not in ln:
             raise UserError(f"--instructions {path}: template {ln!r} has no {{color}}")
         out.setdefault(kind, []).append(ln)
-    return {k: tuple(v) for k, v in out.items() if k in TEMPLATES}
+    templates = {k: tuple(v) for k, v in out.items() if k in TEMPLATES}
+    if not templates:
+        raise UserError(f"--instructions {path} has joiners but no step templates")
+    return templates, {k: tuple(v) for k, v in joiners.items()}
 
 
 class VLALoaded:

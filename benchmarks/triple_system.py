@@ -1,0 +1,189 @@
+"""The triple-system hierarchy (Psi_0's assembly) on the free-standing G1: every number of
+``docs/results/hierarchy.md``, one section at a time, each into
+``benchmarks/results/triple_system/<section>.json``; ``plot`` draws the figures from them.
+
+Sections (all under the virtual clock unless named ``real``):
+
+- ``single``: 100 held-out single-step scenes, pushes off and on.
+- ``twostep``: 100 two-step episodes (training compositions), 100 of the held-out
+  compositions, 100 with instruction phrasings the model never saw
+  (``benchmarks/instructions/reach_unseen.txt``).
+- ``refusal``: 100 impossible instructions (absent colours, unknown actions; one and two
+  steps).
+- ``stalls``: System 2 stalls of 0.5, 1, 2, 5 and 10 s and a System 2 crash (50 two-step
+  episodes each, pushes off), and System 1 stalls of 0.5, 1 and 2 s: falls, success and how
+  much later the instruction was done than without the fault.
+- ``delays``: success and chunk-boundary jump against System 1's delay d in {0, 1, 2, 5, 10,
+  20} control steps for the four execution modes (30 single-step episodes each).
+- ``ablations``: the triple system, the dual system (no System 0) and the coupled loop under
+  the same System 1 delays, pushes on: fall rates.
+- ``real``: 10 minutes with all three systems live (one process each), and the virtual
+  clock's speed on the same episodes.
+
+    python benchmarks/triple_system.py single
+    python benchmarks/triple_system.py plot
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from physiflow.hierarchy.commands import EvalArgs, Faults, run_eval
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).parent / "results" / "triple_system"
+UNSEEN = Path(__file__).parent / "instructions" / "reach_unseen.txt"
+SEED = 20_000  # held-out scenes: demonstrations were recorded from seed 1
+
+
+def _eval(label: str, **kw) -> dict:
+    args = EvalArgs(**{"seed": SEED, "progress": False, **kw})
+    start = time.perf_counter()
+    result = run_eval(args)
+    result["wall_s"] = round(time.perf_counter() - start, 1)
+    result["sim_s"] = round(result["mean_length_s"] * result["episodes"], 1)
+    result["label"] = label
+    print(json.dumps(result), flush=True)
+    return result
+
+
+def single(a) -> dict:
+    return {
+        "pushes_off": _eval("single, pushes off", episodes=a.episodes, mode=a.mode),
+        "pushes_on": _eval("single, pushes on", episodes=a.episodes, push=True, mode=a.mode),
+    }
+
+
+def twostep(a) -> dict:
+    kw = {"episodes": a.episodes, "steps": 2, "episode_s": 14.0, "mode": a.mode}
+    return {
+        "train_compositions": _eval("two steps", compositions=("train",), **kw),
+        "held_out_compositions": _eval("two steps, held out", compositions=("held-out",), **kw),
+        "unseen_phrasings": _eval(
+            "two steps, unseen phrasings", compositions=("train",), instructions=UNSEEN, **kw
+        ),
+    }
+
+
+def refusal(a) -> dict:
+    n = a.episodes // 2
+    return {
+        f"{s}_step": _eval(f"impossible, {s} step", episodes=n, steps=s, impossible=True)
+        for s in (1, 2)
+    }
+
+
+def stalls(a) -> dict:
+    n = a.stall_episodes
+    kw = {"episodes": n, "steps": 2, "mode": a.mode}
+    out = {"none": _eval("no fault", episode_s=24.0, **kw)}
+    for s in (0.5, 1.0, 2.0, 5.0, 10.0):
+        out[f"system2_stall_{s:g}s"] = _eval(
+            f"System 2 stall {s:g} s", episode_s=24.0, faults=Faults(stall2=(0.5, s)), **kw
+        )
+    out["system2_crash"] = _eval("System 2 crash", episode_s=24.0, faults=Faults(crash2=0.5), **kw)
+    for s in (0.5, 1.0, 2.0):
+        out[f"system1_stall_{s:g}s"] = _eval(
+            f"System 1 stall {s:g} s", episode_s=24.0, faults=Faults(stall1=(0.5, s)), **kw
+        )
+    base = out["none"]["mean_length_s"]
+    for v in out.values():
+        v["delay_vs_no_fault_s"] = round(v["mean_length_s"] - base, 3)
+    return out
+
+
+def delays(a) -> dict:
+    out = {}
+    for mode in ("sync", "latest", "ensemble", "rtc"):
+        for d in (0, 1, 2, 5, 10, 20):
+            out[f"{mode}_d{d}"] = _eval(
+                f"{mode}, d={d}", episodes=a.delay_episodes, mode=mode, faults=Faults(delay1=d)
+            )
+    return out
+
+
+def ablations(a) -> dict:
+    out = {}
+    for d in (2, 5, 10):
+        for name in ("none", "dual", "coupled"):
+            out[f"{name}_d{d}"] = _eval(
+                f"{name}, d={d}",
+                episodes=a.delay_episodes,
+                push=True,
+                ablation=name,
+                faults=Faults(delay1=d),
+                mode=a.mode,
+            )
+    return out
+
+
+def real(a) -> dict:
+    from physiflow.hierarchy.real import RealArgs, run_real
+
+    result = run_real(RealArgs(minutes=a.minutes, seed=SEED, mode=a.mode))
+    print(json.dumps(result), flush=True)
+    virtual = _eval("virtual, same episodes", episodes=result["episodes"], mode=a.mode)
+    result["virtual_speed_x_real_time"] = round(virtual["sim_s"] / max(virtual["wall_s"], 1e-9), 2)
+    result["virtual_success_rate"] = virtual["success_rate"]
+    n, p = virtual["episodes"], virtual["success_rate"]
+    half = 1.96 * np.sqrt(max(p * (1 - p), 1e-9) / max(n, 1))
+    result["virtual_95ci"] = [round(max(0.0, p - half), 3), round(min(1.0, p + half), 3)]
+    crash = run_real(RealArgs(minutes=0.5, seed=SEED + 500, mode=a.mode, steps=2, crash2=1.0))
+    print(json.dumps(crash), flush=True)
+    result["system2_process_killed"] = crash
+    return result
+
+
+def plot(a) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = RESULTS / "delays.json"
+    if not path.exists():
+        raise SystemExit(f"{path} is missing: run `python benchmarks/triple_system.py delays`")
+    res = json.loads(path.read_text())
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    ds = (0, 1, 2, 5, 10, 20)
+    for mode in ("sync", "latest", "ensemble", "rtc"):
+        axes[0].plot(ds, [res[f"{mode}_d{d}"]["success_rate"] for d in ds], "o-", label=mode)
+        jump = [res[f"{mode}_d{d}"]["chunk_jump_rad"] or 0.0 for d in ds]
+        axes[1].plot(ds, jump, "o-", label=mode)
+    axes[0].set(xlabel="System 1 delay (control steps)", ylabel="success rate", ylim=(0, 1.02))
+    axes[1].set(xlabel="System 1 delay (control steps)", ylabel="chunk-boundary jump (rad)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    out = ROOT / "docs" / "hierarchy_delays.png"
+    fig.savefig(out, dpi=120)
+    return {"plot": str(out)}
+
+
+SECTIONS = {
+    f.__name__: f for f in (single, twostep, refusal, stalls, delays, ablations, real, plot)
+}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("section", choices=sorted(SECTIONS))
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--stall-episodes", type=int, default=50)
+    p.add_argument("--delay-episodes", type=int, default=30)
+    p.add_argument("--mode", default="rtc")
+    p.add_argument("--minutes", type=float, default=10.0)
+    a = p.parse_args()
+    result = SECTIONS[a.section](a)
+    if a.section != "plot":
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
+        (RESULTS / f"{a.section}.json").write_text(json.dumps({**meta, **result}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

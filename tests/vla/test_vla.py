@@ -155,7 +155,9 @@ def test_bench_vla_reports_latency():
 
 def test_the_cached_expert_samples_exactly_what_the_plain_one_does():
     """sample_flow reuses the action positions and a prefix-filled key/value buffer across its
-    Euler steps; the chunk must be the one the step-by-step path gives, bit for bit."""
+    Euler steps and folds action_in into the time MLP's first layer; the chunk must be the one
+    the step-by-step path gives, up to float rounding (the folded matmul sums in another
+    order)."""
     from physiflow.vla.flow import euler
 
     model, batch = _tiny("flow"), _batch()
@@ -173,4 +175,4 @@ def test_the_cached_expert_samples_exactly_what_the_plain_one_does():
         noise = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(3))
         mask = model._mask(keep, 4, causal=False)  # the batch has a padded instruction
         plain = euler(lambda x, t: model.velocity(kvs, keep, x, t, mask), noise, 10)
-    assert torch.equal(cached, plain)
+    assert torch.allclose(cached, plain, atol=1e-5, rtol=1e-5)

@@ -48,9 +48,53 @@ def chunk_latency(model: VLA, batch: dict, head: str, repeats: int = 30) -> dict
     }
 
 
+def split_latency(repeats: int = 30) -> dict:
+    """Psi0's split (``state_in="expert"``, multi-step heads): System 2's cost (the prefix from
+    image and instruction, and its heads) and System 1's own (the flow expert alone, on a
+    cached prefix, with the current state), batch of one, medians of interleaved calls."""
+    cfg = VLAConfig(
+        state_dim=DEFAULT["state_dim"],
+        action_dim=DEFAULT["action_dim"],
+        chunk=DEFAULT["chunk"],
+        image_size=DEFAULT["image_size"],
+        state_in="expert",
+        max_steps=3,
+    )
+    model = VLA(cfg).eval()
+    image = torch.rand(1, 3, cfg.image_size, cfg.image_size)
+    lang = torch.randn(1, DEFAULT["lang_tokens"], cfg.lang_dim)
+    mask = torch.ones(1, DEFAULT["lang_tokens"], dtype=torch.bool)
+    state, step = torch.randn(1, cfg.state_dim), torch.tensor([0])
+    with torch.inference_mode():
+        kvs, keep, _ = model.encode(image, lang, mask, None)
+
+    def system2():
+        with torch.inference_mode():
+            _, k, h = model.encode(image, lang, mask, None)
+            model.heads(h, k, state, step)
+
+    def system1():
+        model.sample_expert(kvs, keep, state, None, step)
+
+    times: dict[str, list[float]] = {"system2": [], "system1": []}
+    for _ in range(2):
+        system2(), system1()
+    for _ in range(repeats):
+        for name, f in (("system2", system2), ("system1", system1)):
+            start = time.perf_counter()
+            f()
+            times[name].append((time.perf_counter() - start) * 1e3)
+    return {
+        f"{name}_ms_{stat}": round(float(fn(v)), 2)
+        for name, v in times.items()
+        for stat, fn in (("median", np.median), ("p95", lambda x: np.percentile(x, 95)))
+    }
+
+
 def bench_vla(head: str, repeats: int = 30, threads: int | None = None) -> dict:
     if threads is not None:
         torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)  # as a loaded checkpoint runs (vla/policy.py)
     cfg = VLAConfig(
         state_dim=DEFAULT["state_dim"],
         action_dim=DEFAULT["action_dim"],
@@ -66,10 +110,12 @@ def bench_vla(head: str, repeats: int = 30, threads: int | None = None) -> dict:
         "state": torch.randn(1, cfg.state_dim),
     }
     repeats = repeats if head == "flow" else max(3, repeats // 10)
+    split = split_latency(repeats) if head == "flow" else {}
     return {
         "head": head,
         "chunk": cfg.chunk,
         "action_dim": cfg.action_dim,
         "parameters": sum(p.numel() for p in model.parameters()),
         **chunk_latency(model, batch, head, repeats),
+        **split,
     }

@@ -233,12 +233,19 @@ class VLA(nn.Module):
         ``cond`` [B, 1, W] (``_suffix``): the expert's own state / step token, ahead of the
         actions and attended to by them."""
         w = self.cfg.width
-        a = self.action_in(x_tau)
-        t = sinusoidal(tau * 1000.0, w)[:, None].expand_as(a)
-        h = self.time_mlp(torch.cat([a, t], -1)) + self.modality.weight[ACTION]
         if cache is not None:
-            h = h + cache["positions"]
+            # time_mlp(cat[action_in(x), emb(tau)]): its first layer split in two, the action
+            # half folded into action_in (one small matmul), the tau half a per-step bias.
+            first = self.time_mlp[0]
+            bias = F.linear(sinusoidal(tau * 1000.0, w), first.weight[:, w:], cache["in_bias"])
+            h = F.linear(x_tau, cache["in_weight"]) + bias[:, None]
+            h = self.time_mlp[2](self.time_mlp[1](h)) + cache["positions"]
         else:
+            a = self.action_in(x_tau)
+            t = sinusoidal(tau * 1000.0, w)[:, None].expand_as(a)
+            h = self.time_mlp(torch.cat([a, t], -1))
+        h = h + self.modality.weight[ACTION]
+        if cache is None:
             h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
         if cond is not None:
             h = torch.cat([cond, h], 1)
@@ -258,7 +265,11 @@ class VLA(nn.Module):
 
     def expert_cache(self, kvs, chunk: int) -> dict:
         """What every Euler step of one chunk shares (see ``velocity``): computed once."""
-        positions = sinusoidal(torch.arange(chunk, device=kvs[0][0].device), self.cfg.width)
+        w = self.cfg.width
+        positions = sinusoidal(torch.arange(chunk, device=kvs[0][0].device), w)
+        first = self.time_mlp[0]
+        in_weight = first.weight[:, :w] @ self.action_in.weight  # [W, D]
+        in_bias = first.weight[:, :w] @ self.action_in.bias + first.bias
         chunk += int(self.cfg.state_in == "expert")  # the expert's own conditioning token
         buffers = []
         for k, v in kvs:
@@ -266,7 +277,7 @@ class VLA(nn.Module):
             kb, vb = k.new_empty(b, heads, p + chunk, dh), v.new_empty(b, heads, p + chunk, dh)
             kb[:, :, :p], vb[:, :, :p] = k, v
             buffers.append((kb, vb))
-        return {"positions": positions, "kv": buffers}
+        return {"positions": positions, "kv": buffers, "in_weight": in_weight, "in_bias": in_bias}
 
     def flow_loss(self, kvs, keep, actions: Tensor, generator=None, cond=None) -> Tensor:
         noise = torch.randn(actions.shape, generator=generator).to(actions)

@@ -25,6 +25,10 @@ def load_vla(c: ckpt.Checkpoint):
 
 
 def load_vla_model(c: ckpt.Checkpoint) -> VLA:
+    # Inference: subnormal floats flushed to zero. An activation that decays into the
+    # subnormal range makes every elementwise op on it an order of magnitude slower (measured:
+    # the feed-forward ReLU went from 26 to 378 us a call); at these sizes they carry nothing.
+    torch.set_flush_denormal(True)
     cfg = VLAConfig(**{"film": False, **c.meta["vla_config"]})  # older runs had no FiLM
     model = VLA(cfg)
     ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)

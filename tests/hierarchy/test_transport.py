@@ -131,3 +131,24 @@ def test_a_real_clock_episode_with_both_upper_systems_served():
     assert np.isfinite(episode.chunk_age_s).any()  # chunks arrived and System 0 used them
     assert seen_plans and all(p is not None and p.conditioning.shape == (1,) for p in seen_plans)
     assert episode.real_time_factor > 0 and episode.missed_deadlines >= 0
+
+
+def test_a_system_that_is_gone_never_blocks_the_control_loop():
+    """No server at the address (its process died): sends do not block, an unanswered
+    request is given up after the timeout, and the newest message stays what it was."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    channel = RemoteChannel(f"tcp://127.0.0.1:{port}", timeout_s=0.05)
+    start = time.perf_counter()
+    for _ in range(3):
+        channel.submit({"x": np.zeros(2)}, 0.0)
+        assert channel.newest() is None
+    time.sleep(0.06)
+    channel.newest()
+    assert channel.in_flight == 0 and channel.lost + channel.dropped >= 1
+    assert time.perf_counter() - start < 1.0
+    channel.close()

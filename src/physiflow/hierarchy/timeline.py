@@ -25,6 +25,9 @@ def draw(events: list[Event], duration_s: float, width_px: int = 720, height_px:
     dpi = 100
     fig, ax = plt.subplots(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
     y = {name: len(ROWS) - 1 - i for i, name in enumerate(ROWS)}
+    # System 0 acts every control step, whatever happens above it.
+    end = next((e.t for e in events if e.kind == "fall"), duration_s)
+    ax.barh(y["system0"], end, left=0.0, height=0.2, color=COLORS["system0"])
     for e in events:
         row = y.get(e.system)
         if e.kind == "request" and row is not None:

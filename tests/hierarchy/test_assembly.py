@@ -78,3 +78,19 @@ def test_demo_input_errors_are_one_line(capsys, tmp_path):
     missing = str(tmp_path / "nothing")
     assert main(["demo", "--system0", missing, "--out", str(tmp_path / "d")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_demo_prints_its_json_and_writes_the_timeline(capsys, tmp_path):
+    import json
+
+    out = tmp_path / "demo"
+    argv = ["demo", "--vla", "None", "--system0", str(SYSTEM0), "--out", str(out)]
+    assert main([*argv, "--no-video", "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["success"] and result["falls"] == 0 and result["steps_done"] == [1, 2]
+    for role in ("system2", "system1", "system0"):
+        assert result["latency"][role]["p95_ms"] >= result["latency"][role]["p50_ms"] >= 0
+    assert result["system0_deadline_misses"] >= 0
+    assert (out / "timeline.png").stat().st_size > 0 and (out / "events.jsonl").exists()
+    assert main([*argv, "--no-video", "--no-progress"]) == 0  # never overwrites: demo-2
+    assert json.loads(capsys.readouterr().out)["events"].startswith(str(out) + "-2")

@@ -11,10 +11,10 @@ Sections (all under the virtual clock unless named ``real``):
 - ``refusal``: 100 impossible instructions (absent colours, unknown actions; one and two
   steps).
 - ``stalls``: System 2 stalls of 0.5, 1, 2, 5 and 10 s and a System 2 crash (50 two-step
-  episodes each, pushes off), and System 1 stalls of 0.5, 1 and 2 s: falls, success and how
-  much later the instruction was done than without the fault.
+  episodes each, pushes off), and System 1 stalls of 0.5, 1 and 2 s (20 each): falls,
+  success and how much later the instruction was done than without the fault.
 - ``delays``: success and chunk-boundary jump against System 1's delay d in {0, 1, 2, 5, 10,
-  20} control steps for the four execution modes (30 single-step episodes each).
+  20} control steps for the four execution modes (20 single-step episodes each).
 - ``ablations``: the triple system, the dual system (no System 0) and the coupled loop under
   the same System 1 delays, pushes on: fall rates.
 - ``real``: 10 minutes with all three systems live (one process each), and the virtual
@@ -87,9 +87,10 @@ def stalls(a) -> dict:
             f"System 2 stall {s:g} s", episode_s=24.0, faults=Faults(stall2=(0.5, s)), **kw
         )
     out["system2_crash"] = _eval("System 2 crash", episode_s=24.0, faults=Faults(crash2=0.5), **kw)
+    kw1 = {**kw, "episodes": a.delay_episodes}
     for s in (0.5, 1.0, 2.0):
         out[f"system1_stall_{s:g}s"] = _eval(
-            f"System 1 stall {s:g} s", episode_s=24.0, faults=Faults(stall1=(0.5, s)), **kw
+            f"System 1 stall {s:g} s", episode_s=24.0, faults=Faults(stall1=(0.5, s)), **kw1
         )
     base = out["none"]["mean_length_s"]
     for v in out.values():
@@ -174,7 +175,7 @@ def main() -> None:
     p.add_argument("section", choices=sorted(SECTIONS))
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--stall-episodes", type=int, default=50)
-    p.add_argument("--delay-episodes", type=int, default=30)
+    p.add_argument("--delay-episodes", type=int, default=20)
     p.add_argument("--mode", default="rtc")
     p.add_argument("--minutes", type=float, default=10.0)
     a = p.parse_args()

@@ -54,13 +54,15 @@ def _eval(label: str, **kw) -> dict:
 
 def single(a) -> dict:
     return {
-        "pushes_off": _eval("single, pushes off", episodes=a.episodes, mode=a.mode),
-        "pushes_on": _eval("single, pushes on", episodes=a.episodes, push=True, mode=a.mode),
+        "pushes_off": _eval("single, pushes off", episodes=a.episodes, mode=a.mode, episode_s=6.0),
+        "pushes_on": _eval(
+            "single, pushes on", episodes=a.episodes, push=True, mode=a.mode, episode_s=6.0
+        ),
     }
 
 
 def twostep(a) -> dict:
-    kw = {"episodes": a.episodes, "steps": 2, "episode_s": 14.0, "mode": a.mode}
+    kw = {"episodes": a.episodes, "steps": 2, "episode_s": 10.0, "mode": a.mode}
     return {
         "train_compositions": _eval("two steps", compositions=("train",), **kw),
         "held_out_compositions": _eval("two steps, held out", compositions=("held-out",), **kw),
@@ -103,7 +105,11 @@ def delays(a) -> dict:
     for mode in ("sync", "latest", "ensemble", "rtc"):
         for d in (0, 1, 2, 5, 10, 20):
             out[f"{mode}_d{d}"] = _eval(
-                f"{mode}, d={d}", episodes=a.delay_episodes, mode=mode, faults=Faults(delay1=d)
+                f"{mode}, d={d}",
+                episodes=a.delay_episodes,
+                mode=mode,
+                faults=Faults(delay1=d),
+                episode_s=6.0,
             )
     return out
 
@@ -119,6 +125,7 @@ def ablations(a) -> dict:
                 ablation=name,
                 faults=Faults(delay1=d),
                 mode=a.mode,
+                episode_s=6.0,
             )
     return out
 
@@ -176,7 +183,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--stall-episodes", type=int, default=50)
     p.add_argument("--delay-episodes", type=int, default=20)
-    p.add_argument("--mode", default="rtc")
+    p.add_argument("--mode", default="ensemble")
     p.add_argument("--minutes", type=float, default=10.0)
     a = p.parse_args()
     result = SECTIONS[a.section](a)

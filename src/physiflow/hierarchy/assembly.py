@@ -39,7 +39,7 @@ class AssemblyConfig:
     vla: Path | None = Path("checkpoints/psi0-vla")
     """The VLA whose backbone is System 2 and whose flow expert is System 1; None: the
     scripted expert as System 1 and the env's own step as System 2 (an oracle)."""
-    mode: str = "rtc"
+    mode: str = "ensemble"
     """How System 0 executes chunks across delay: sync, latest, ensemble or rtc."""
     timings: Timings = field(
         default_factory=lambda: Timings(

@@ -59,7 +59,7 @@ class EvalArgs:
     vla: Path | None = VLA
     """The VLA checkpoint (System 2 and System 1); None: the scripted expert and an oracle."""
     system0: Path = SYSTEM0
-    mode: Literal["sync", "latest", "ensemble", "rtc"] = "rtc"
+    mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
     episodes: int = 100
     seed: int = 10_000
     steps: int = 1
@@ -178,7 +178,7 @@ class DemoArgs:
     stall2: tuple[float, float] = (1.0, 1.0)
     """System 2's injected stall: (start, duration) in seconds."""
     push: bool = True
-    mode: Literal["sync", "latest", "ensemble", "rtc"] = "rtc"
+    mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
     vla: Path | None = VLA
     """None: the scripted expert as System 1 and an oracle System 2."""
     system0: Path = SYSTEM0

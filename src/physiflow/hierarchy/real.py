@@ -151,7 +151,7 @@ class RealArgs:
 
     vla: Path = Path("checkpoints/psi0-vla")
     system0: Path = Path("checkpoints/system0-reach")
-    mode: Literal["sync", "latest", "ensemble", "rtc"] = "rtc"
+    mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
     minutes: float = 10.0
     seed: int = 10_000
     steps: int = 1

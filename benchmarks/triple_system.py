@@ -41,7 +41,12 @@ UNSEEN = Path(__file__).parent / "instructions" / "reach_unseen.txt"
 SEED = 20_000  # held-out scenes: demonstrations were recorded from seed 1
 
 
+SCRIPTED = False
+
+
 def _eval(label: str, **kw) -> dict:
+    if SCRIPTED:
+        kw["vla"] = None
     args = EvalArgs(**{"seed": SEED, "progress": False, **kw})
     start = time.perf_counter()
     result = run_eval(args)
@@ -185,12 +190,20 @@ def main() -> None:
     p.add_argument("--delay-episodes", type=int, default=20)
     p.add_argument("--mode", default="ensemble")
     p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument(
+        "--scripted",
+        action="store_true",
+        help="the scripted expert as System 1 and the env's step as System 2 (results *_scripted)",
+    )
     a = p.parse_args()
+    global SCRIPTED
+    SCRIPTED = a.scripted
     result = SECTIONS[a.section](a)
     if a.section != "plot":
         RESULTS.mkdir(parents=True, exist_ok=True)
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
-        (RESULTS / f"{a.section}.json").write_text(json.dumps({**meta, **result}, indent=2) + "\n")
+        name = a.section + ("_scripted" if a.scripted else "")
+        (RESULTS / f"{name}.json").write_text(json.dumps({**meta, **result}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

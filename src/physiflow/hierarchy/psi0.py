@@ -4,7 +4,8 @@ that stand in for learned ones.
 - **System 2**, ``Psi0System2``: the VLA's backbone. From the head camera and the instruction
   it computes the prefix (its per-layer keys and values: the conditioning System 1 attends
   to); from the prefix and the arm state its heads say whether the instruction can be carried
-  out at all, how many steps it has, and whether the step being carried out is done. It moves
+  out at all (decided on the mean of its first three answers, then kept), how many steps it
+  has, and whether the step being carried out is done. It moves
   to the next step once "done" has held for ``hold_s`` (what the env's own success test asks
   of a step), and reports the instruction done after the last.
 - **System 1**, ``Psi0System1``: the VLA's flow expert, run on System 2's newest prefix with
@@ -129,13 +130,23 @@ class _VLA:
 
 
 class Psi0System2:
-    def __init__(self, vla: _VLA, dt: float, hold_s: float = 0.2, threshold: float = 0.5):
+    def __init__(
+        self,
+        vla: _VLA,
+        dt: float,
+        hold_s: float = 0.2,
+        threshold: float = 0.5,
+        refuse_calls: int = 3,
+    ):
         self.vla, self.dt, self.hold_s, self.threshold = vla, dt, hold_s, threshold
+        self.refuse_calls = refuse_calls
         self.reset()
 
     def reset(self) -> None:
         self.step, self.since, self.finished = 0, None, False
         self.last: dict[str, float] = {}
+        self.refuse_votes: list[float] = []
+        self.refused: str | None = None
 
     @torch.no_grad()
     def __call__(self, obs: dict) -> tuple:
@@ -151,8 +162,15 @@ class Psi0System2:
         conditioning = {f"k{i}": k for i, (k, _) in enumerate(kvs)}
         conditioning.update({f"v{i}": v for i, (_, v) in enumerate(kvs)})
         conditioning["keep"] = keep
-        if p_refuse > self.threshold:
-            return conditioning, self.step, False, "the instruction cannot be carried out here"
+        # Whether the instruction can be carried out is a property of the scene and the words,
+        # which do not change: decided on the running mean of the first calls' answers (a
+        # single frame's spike refused 22 % of feasible instructions), then kept.
+        if self.refused is None and len(self.refuse_votes) < self.refuse_calls:
+            self.refuse_votes.append(p_refuse)
+            if len(self.refuse_votes) >= 2 and np.mean(self.refuse_votes) > self.threshold:
+                self.refused = "the instruction cannot be carried out here"
+        if self.refused is not None:
+            return conditioning, self.step, False, self.refused
         t = obs["t"]
         if p_done > self.threshold and not self.finished:
             self.since = t if self.since is None else self.since

@@ -158,7 +158,7 @@ def plot(a) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = RESULTS / "delays.json"
+    path = RESULTS / ("delays_scripted.json" if a.scripted else "delays.json")
     if not path.exists():
         raise SystemExit(f"{path} is missing: run `python benchmarks/triple_system.py delays`")
     res = json.loads(path.read_text())
@@ -172,7 +172,7 @@ def plot(a) -> dict:
     axes[1].set(xlabel="System 1 delay (control steps)", ylabel="chunk-boundary jump (rad)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    out = ROOT / "docs" / "hierarchy_delays.png"
+    out = ROOT / "docs" / ("hierarchy_delays" + ("_scripted" if a.scripted else "") + ".png")
     fig.savefig(out, dpi=120)
     return {"plot": str(out)}
 

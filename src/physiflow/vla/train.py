@@ -300,6 +300,13 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             )
         load_optimizer_state(opt, c.trainer)
         step, wall_before = int(c.meta["step"]), float(c.trainer_extra["wall_s"])
+        if step >= cfg.steps:
+            import logging
+
+            logging.getLogger("physiflow").warning(
+                f"the run is already at step {step} and --steps is {cfg.steps}: nothing to "
+                "train (pass a larger --steps to go on)"
+            )
     run.begin()
     batches = Batches(
         len(ds), max(1, cfg.batch_size // run.world_size), run.world_size, run.rank, cfg.seed

@@ -299,14 +299,7 @@ class VLA(nn.Module):
     @torch.no_grad()
     def sample_expert(self, kvs, keep, state, generator=None, step=None, noise=None) -> Tensor:
         """The flow expert alone on a computed prefix (System 1 of Psi_0): 10 Euler steps."""
-        if noise is None:
-            noise = torch.randn(
-                state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
-            ).to(state)
-        cond = self._suffix(state, self._steps(step, state.shape[0]))
-        n = self.cfg.chunk + (0 if cond is None else 1)
-        # Every key is real (one instruction, no padding): no mask, the fast attention path.
-        mask = None if bool(keep.all()) else self._mask(keep, n, causal=False)
+        noise, cond, mask = self._expert_inputs(keep, state, step, generator, noise)
         cache = self.expert_cache(kvs, self.cfg.chunk)
         return euler(
             lambda x, t: self.velocity(kvs, keep, x, t, mask, cache, cond),
@@ -332,12 +325,7 @@ class VLA(nn.Module):
         With tau the flow time, Â = x + (1 - tau) v the predicted chunk and
         r² = (1 - tau)² / (tau² + (1 - tau)²):
             v_guided = v + min(beta, (1 - tau) / (tau r²)) · (∂Â/∂x)ᵀ diag(w) (target − Â)."""
-        noise = torch.randn(
-            state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
-        ).to(state)
-        cond = self._suffix(state, self._steps(step, state.shape[0]))
-        n = self.cfg.chunk + (0 if cond is None else 1)
-        mask = None if bool(keep.all()) else self._mask(keep, n, causal=False)
+        noise, cond, mask = self._expert_inputs(keep, state, step, generator)
         kvs = [(k.detach(), v.detach()) for k, v in kvs]
         w = weights.to(state).view(1, -1, 1)
         x, dt = noise, 1.0 / self.cfg.flow_steps
@@ -355,6 +343,19 @@ class VLA(nn.Module):
             c = beta if tau == 0 else min(beta, (1.0 - tau) / (tau * r2))
             x = (x + dt * (v.detach() + c * g)).detach()
         return x
+
+    def _expert_inputs(self, keep, state, step, generator, noise=None):
+        """What every sampler of the expert starts from: the noise chunk, the expert's own
+        state / step token, and the attention mask (None when every key is real: the fast
+        path)."""
+        if noise is None:
+            noise = torch.randn(
+                state.shape[0], self.cfg.chunk, self.cfg.action_dim, generator=generator
+            ).to(state)
+        cond = self._suffix(state, self._steps(step, state.shape[0]))
+        n = self.cfg.chunk + (0 if cond is None else 1)
+        mask = None if bool(keep.all()) else self._mask(keep, n, causal=False)
+        return noise, cond, mask
 
     def _steps(self, step, b: int) -> Tensor | None:
         if not self.cfg.max_steps:

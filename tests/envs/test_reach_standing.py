@@ -27,7 +27,7 @@ def test_drawn_instructions_read_back_as_their_steps():
             assert not env.ball_active[i, ["red", "green", "blue", "yellow"].index(color)]
         if not env.possible[i] and "not something" in env.refusal[i]:
             assert reason
-    assert 1 < len({len(s) for s in env.steps})  # several lengths drawn
+    assert len({len(s) for s in env.steps}) > 1  # several lengths drawn
     env.close()
 
 
@@ -63,7 +63,10 @@ def test_two_steps_in_order_on_the_free_standing_robot():
 
 @pytest.mark.parametrize(
     "text, why",
-    [("kick the red ball", "not something"), ("touch the purple ball with your left hand", "no purple")],
+    [
+        ("kick the red ball", "not something"),
+        ("touch the purple ball with your left hand", "no purple"),
+    ],
 )
 def test_impossible_instructions_are_marked_and_succeed_by_staying_put(text, why):
     env = env_with("arm_source=expert", "push.enabled=false", "refuse_s=0.5")

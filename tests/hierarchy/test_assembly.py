@@ -19,7 +19,8 @@ SYSTEM0 = Path("checkpoints/g1-balance")
 TWO_STEPS = "touch the red ball with your left hand, then raise your right arm"
 
 
-def run(faults=Faults(), mode="latest", instruction=TWO_STEPS, **kw):
+def run(faults=None, mode="latest", instruction=TWO_STEPS, **kw):
+    faults = faults or Faults()
     env = make_env(("push.enabled=false", "episode_s=12"), seed=3)
     cfg = AssemblyConfig(vla=None, system0=SYSTEM0, mode=mode, **kw)
     cfg = dataclasses.replace(cfg, timings=faults.apply(cfg.timings, env.spec.control_dt))

@@ -176,3 +176,45 @@ def test_the_cached_expert_samples_exactly_what_the_plain_one_does():
         mask = model._mask(keep, 4, causal=False)  # the batch has a padded instruction
         plain = euler(lambda x, t: model.velocity(kvs, keep, x, t, mask), noise, 10)
     assert torch.allclose(cached, plain, atol=1e-5, rtol=1e-5)
+
+
+def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():
+    from physiflow.vla.model import VLA, VLAConfig
+
+    torch.manual_seed(0)
+    m = VLA(
+        VLAConfig(
+            state_dim=3,
+            action_dim=2,
+            chunk=6,
+            image_size=16,
+            width=16,
+            heads=2,
+            depth=1,
+            vit_depth=1,
+            lang_dim=8,
+            state_in="expert",
+            max_steps=2,
+        )
+    ).eval()
+    batch = _batch_like(m)
+    with torch.no_grad():
+        kvs, keep, _ = m.encode(batch["image"], batch["lang"], batch["lang_mask"], None)
+    target = torch.full((1, 6, 2), 0.7)
+    weights = torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    plain = m.sample_expert(kvs, keep, batch["state"], torch.Generator().manual_seed(1))
+    guided = m.sample_guided(
+        kvs, keep, batch["state"], target, weights, None, torch.Generator().manual_seed(1)
+    )
+    err = lambda c: float((c[:, :2] - target[:, :2]).abs().mean())  # noqa: E731
+    assert err(guided) < 0.5 * err(plain)
+
+
+def _batch_like(m):
+    c = m.cfg
+    return {
+        "image": torch.rand(1, 3, c.image_size, c.image_size),
+        "lang": torch.randn(1, 4, c.lang_dim),
+        "lang_mask": torch.ones(1, 4, dtype=torch.bool),
+        "state": torch.randn(1, c.state_dim),
+    }

@@ -179,3 +179,44 @@ def test_resume_is_exact(tmp_path, demos):
     assert a.meta["step"] == b.meta["step"] == 20
     for key in a.model:
         torch.testing.assert_close(a.model[key], b.model[key], rtol=0, atol=0)
+
+
+def test_a_chunk_label_ends_with_its_step(tmp_path):
+    """Multi-step demos: the actions of a frame's chunk stop at the end of its step (padded
+    with that step's last action), so the expert never learns to leave a goal on its own."""
+    from physiflow.il.dataset import DatasetWriter, Feature
+    from physiflow.vla.train import VLAData
+
+    features = {
+        "observation.state": Feature("float32", (2,)),
+        "action": Feature("float32", (1,)),
+        "observation.images.head": Feature("image", (8, 8, 3)),
+        "observation.step": Feature("float32", (1,)),
+        "observation.at_goal": Feature("float32", (1,)),
+        "observation.possible": Feature("float32", (1,)),
+        "observation.num_steps": Feature("float32", (1,)),
+    }
+    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
+    for steps in ([0, 0, 0, 1, 1], [0, 0, 1, 1, 1, 1]):
+        t = len(steps)
+        w.add_episode(
+            {
+                "observation.state": np.zeros((t, 2), np.float32),
+                "action": np.arange(t, dtype=np.float32)[:, None] * 10.0,
+                "observation.images.head": np.zeros((t, 8, 8, 3), np.uint8),
+                "observation.step": np.array(steps, np.float32)[:, None],
+                "observation.at_goal": np.zeros((t, 1), np.float32),
+                "observation.possible": np.ones((t, 1), np.float32),
+                "observation.num_steps": np.full((t, 1), 2.0, np.float32),
+            },
+            task="first a, then b",
+        )
+    w.close()
+    data = VLAData(tmp_path / "ds", chunk=3)
+    w = data.ds.windows(np.arange(len(data.ds)), horizon=3, until=data.until)
+    raw = (w["action"][..., 0] / 10.0).astype(int).tolist()
+    assert raw == [
+        [0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4],  # episode 0: step 0 | 1
+        [0, 1, 1], [1, 1, 1], [2, 3, 4], [3, 4, 5], [4, 5, 5], [5, 5, 5],  # episode 1
+    ]
+    assert w["action_is_pad"][1].tolist() == [False, False, True]

@@ -456,14 +456,24 @@ class Dataset:
                 f"env {env_name} acts with [{action_dim}]"
             )
 
-    def windows(self, indices: np.ndarray, history: int = 1, horizon: int = 1) -> dict:
+    def windows(
+        self,
+        indices: np.ndarray,
+        history: int = 1,
+        horizon: int = 1,
+        until: np.ndarray | None = None,
+    ) -> dict:
         """What a consumer declares it needs: ``history`` past states (ending at each index) and
         ``horizon`` future actions (starting at it), padded with the episode's edge frames;
-        ``action_is_pad`` marks the padded actions."""
+        ``action_is_pad`` marks the padded actions. ``until`` [len(dataset)]: for each frame,
+        an earlier end (exclusive) for its actions than its episode's, e.g. where a segment of
+        the episode ends; the actions are padded from there on."""
         indices = np.asarray(indices)
         ep = self.episode_index[indices]
         starts = np.array([self.episodes[e]["dataset_from_index"] for e in ep])
         ends = np.array([self.episodes[e]["dataset_to_index"] for e in ep])
+        if until is not None:
+            ends = np.minimum(ends, until[indices])
         past = indices[:, None] + np.arange(-history + 1, 1)[None, :]
         future = indices[:, None] + np.arange(horizon)[None, :]
         pad = future >= ends[:, None]

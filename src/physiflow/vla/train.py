@@ -138,9 +138,19 @@ class VLAData:
                 self.since[i] = (
                     self.since[i - 1] + 1 if same and self.step[i] == self.step[i - 1] else 0
                 )
+            # A chunk ends with its step: the motion of the next step is System 2's to start
+            # (it decides when a step is done), so a chunk label never runs into it. Chunks that
+            # crossed the boundary taught the expert to leave a goal before reaching it.
+            self.until = np.zeros(len(ds), dtype=np.int64)
+            end = len(ds)
+            for i in range(len(ds) - 1, -1, -1):
+                if i + 1 < len(ds) and self.since[i + 1] == 0:
+                    end = i + 1
+                self.until[i] = end
 
     def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict:
-        w = self.ds.windows(idx, horizon=self.chunk)
+        until = self.until if self.multistep else None
+        w = self.ds.windows(idx, horizon=self.chunk, until=until)
         out = {
             "image": torch.from_numpy(self.images[idx]).permute(0, 3, 1, 2).float() / 255.0,
             "state": torch.from_numpy(

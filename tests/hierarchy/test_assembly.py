@@ -95,3 +95,32 @@ def test_the_demo_prints_its_json_and_writes_the_timeline(capsys, tmp_path):
     assert (out / "timeline.png").stat().st_size > 0 and (out / "events.jsonl").exists()
     assert main([*argv, "--no-video", "--no-progress"]) == 0  # never overwrites: demo-2
     assert json.loads(capsys.readouterr().out)["events"].startswith(str(out) + "-2")
+
+
+def test_real_mode_runs_the_systems_as_processes_and_survives_killing_system2():
+    """The real clock end to end: System 2 and System 1 in processes of their own over ZeroMQ,
+    System 0 here; System 2's process killed 1 s into the episode. The robot stays up, the
+    run says when the process died, and System 0 kept its own core."""
+    from physiflow.hierarchy.real import RealArgs, run_real
+
+    out = run_real(RealArgs(minutes=0.05, seed=30_000, steps=2, crash2=1.0, episode_s=3.0))
+    assert out["episodes"] >= 1 and out["falls"] == 0
+    assert out["system2_killed_at_s"] == pytest.approx(1.0, abs=0.03)
+    assert out["real_time_factor"] > 0 and out["system0_jitter_ms"]["p50"] >= 0
+    if len(__import__("os").sched_getaffinity(0)) >= 2:
+        assert out["cores"]["system0"] and out["cores"]["upper"]
+
+
+def test_an_evaluation_does_not_depend_on_how_many_workers_run_it():
+    """Each episode is a function of its seed (scene, latencies, flow noise), so episodes run
+    in two processes give exactly what one process gives."""
+    from physiflow.hierarchy.assembly import evaluate
+
+    cfg = AssemblyConfig(system0=Path("checkpoints/system0-reach"))
+    options = ("push.enabled=false", "episode_s=1.5", "num_steps=1,1")
+    one, two = (
+        evaluate(cfg, 3, seed=7, options=options, progress=False, workers=w) for w in (1, 2)
+    )
+    for key in ("success_rate", "falls", "mean_length_s", "chunk_jump_rad"):
+        assert one[key] == two[key], key
+    assert one["latency"]["system1"]["calls"] == two["latency"]["system1"]["calls"] > 0

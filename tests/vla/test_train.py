@@ -216,7 +216,16 @@ def test_a_chunk_label_ends_with_its_step(tmp_path):
     w = data.ds.windows(np.arange(len(data.ds)), horizon=3, until=data.until)
     raw = (w["action"][..., 0] / 10.0).astype(int).tolist()
     assert raw == [
-        [0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4],  # episode 0: step 0 | 1
-        [0, 1, 1], [1, 1, 1], [2, 3, 4], [3, 4, 5], [4, 5, 5], [5, 5, 5],  # episode 1
+        [0, 1, 2],
+        [1, 2, 2],
+        [2, 2, 2],
+        [3, 4, 4],
+        [4, 4, 4],  # episode 0: step 0 | 1
+        [0, 1, 1],
+        [1, 1, 1],
+        [2, 3, 4],
+        [3, 4, 5],
+        [4, 5, 5],
+        [5, 5, 5],  # episode 1
     ]
     assert w["action_is_pad"][1].tolist() == [False, False, True]

@@ -74,9 +74,23 @@ class Timed:
         self.seconds.append(time.perf_counter() - start)
         return out
 
-    def reset(self) -> None:
+    def reset(self, *args) -> None:
         if hasattr(self.role, "reset"):
-            self.role.reset()
+            self.role.reset(*args)
+
+
+@dataclass
+class Outcome:
+    """One evaluated episode: what ``summarize`` needs of it (picklable, so that episodes can
+    be run in worker processes)."""
+
+    episode: Episode
+    possible: bool
+    seconds: dict[str, list[float]]
+    """Each system's compute time per call during the episode (wall clock, this machine)."""
+    jumps: list[float]
+    dt: float
+    """The control step (s)."""
 
 
 class Assembly:
@@ -117,15 +131,27 @@ class Assembly:
         obs["t"] = t
         return obs
 
+    def outcome(self, episode: Episode) -> Outcome:
+        """The episode just run, with the calls' compute times it took."""
+        return Outcome(
+            episode,
+            self.possible,
+            {k: list(getattr(self, k).seconds) for k in ("system2", "system1", "system0")},
+            list(self.executor.jumps),
+            self.env.spec.control_dt,
+        )
+
     def run(self, seed: int, on_step=None, instruction: str | None = None) -> Episode:
         """One episode of the scene drawn by ``seed`` (with ``instruction`` instead of the
         drawn one, if given)."""
+        for role in (self.system2, self.system1, self.system0):
+            role.seconds.clear()
         self.env.reset(seed=seed)
         if instruction is not None:
             self.env.set_instruction(0, instruction)
         self.possible, self.instruction = bool(self.env.possible[0]), self.env.instructions[0]
-        for role in (self.system2, self.system1):
-            role.reset()
+        self.system2.reset()
+        self.system1.reset(seed)  # its sampling noise too: an episode is a function of its seed
         self.executor.__init__(self.cfg.mode, np.zeros(14), self.env.lookahead, self.cfg.staleness)
         timings = self.cfg.timings
         if self.cfg.coupled:
@@ -214,6 +240,18 @@ def percentiles(seconds: list[float]) -> dict[str, float]:
     }
 
 
+_WORKER: dict = {}
+
+
+def _worker_init(cfg, options, seed, compositions, templates, connectors) -> None:
+    env = make_env(options, seed, compositions, templates, connectors)
+    _WORKER["assembly"] = Assembly(cfg, env)
+
+
+def _worker_episode(seed: int) -> Outcome:
+    return _WORKER["assembly"].outcome(_WORKER["assembly"].run(seed))
+
+
 def evaluate(
     cfg: AssemblyConfig,
     episodes: int,
@@ -224,50 +262,64 @@ def evaluate(
     connectors=None,
     events: Path | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> dict:
     """``episodes`` hierarchical episodes (one env, seeds ``seed + i``); one JSON-ready dict.
-    ``events``: also write every episode's timeline there (JSON lines, one event a line)."""
+    ``events``: also write every episode's timeline there (JSON lines, one event a line).
+    ``workers`` > 1 runs the episodes in that many processes (one torch thread each); every
+    episode is a function of its seed alone, so the results do not depend on ``workers``."""
+    import multiprocessing
+
     from tqdm import tqdm
 
-    env = make_env(options, seed, compositions, templates, connectors)
-    assembly = Assembly(cfg, env)
-    results: list[Episode] = []
-    possible: list[bool] = []
+    init = (cfg, options, seed, compositions, templates, connectors)
+    seeds = [seed + i for i in range(episodes)]
+    workers = max(1, min(workers, episodes))
+    pool = None
+    if workers == 1:
+        _worker_init(*init)
+        outcomes = map(_worker_episode, seeds)
+    else:
+        pool = multiprocessing.get_context("spawn").Pool(workers, _worker_init, init)
+        outcomes = pool.imap(_worker_episode, seeds)
+    results: list[Outcome] = []
     out = None if events is None else open(events, "w", encoding="utf-8")  # noqa: SIM115
     try:
-        for i in tqdm(range(episodes), desc=f"{cfg.name} {cfg.mode}", disable=not progress):
-            episode = assembly.run(seed + i)
-            possible.append(assembly.possible)
-            results.append(episode)
+        bar = tqdm(outcomes, total=episodes, desc=f"{cfg.name} {cfg.mode}", disable=not progress)
+        for i, outcome in enumerate(bar):
+            results.append(outcome)
             if out is not None:
-                for e in episode.events:
+                for e in outcome.episode.events:
                     row = {"episode": i, "t": round(e.t, 4), "system": e.system, "kind": e.kind}
                     out.write(json.dumps({**row, **e.detail}) + "\n")
     finally:
         if out is not None:
             out.close()
-        env.close()
-    return summarize(results, possible, assembly)
+        if pool is not None:
+            pool.close()
+            pool.join()
+        elif "assembly" in _WORKER:
+            _WORKER.pop("assembly").env.close()
+    return summarize(results)
 
 
-def summarize(results: list[Episode], possible: list[bool], assembly: Assembly) -> dict:
-    ok = np.array(possible)
+def summarize(outcomes: list[Outcome]) -> dict:
+    results = [o.episode for o in outcomes]
+    ok = np.array([o.possible for o in outcomes])
     success = np.array([e.success for e in results])
     refused = np.array([e.refused is not None for e in results])
     fell = np.array([e.fell for e in results])
+    jumps = [j for o in outcomes for j in o.jumps]
     out = {
         "episodes": len(results),
         "success_rate": float(np.mean(success[ok])) if ok.any() else None,
         "falls": int(fell.sum()),
         "fall_rate": float(fell.mean()),
-        "mean_length_s": float(np.mean([e.steps for e in results]) * assembly.env.spec.control_dt),
-        "chunk_jump_rad": float(np.mean(assembly.executor.jumps))
-        if assembly.executor.jumps
-        else None,
+        "mean_length_s": float(np.mean([o.episode.steps * o.dt for o in outcomes])),
+        "chunk_jump_rad": float(np.mean(jumps)) if jumps else None,
         "latency": {
-            "system2": percentiles(assembly.system2.seconds),
-            "system1": percentiles(assembly.system1.seconds),
-            "system0": percentiles(assembly.system0.seconds),
+            k: percentiles([x for o in outcomes for x in o.seconds[k]])
+            for k in ("system2", "system1", "system0")
         },
     }
     if ok.any():

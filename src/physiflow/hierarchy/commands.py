@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -78,6 +79,9 @@ class EvalArgs:
     faults: Faults = dataclasses.field(default_factory=Faults)
     events: Path | None = None
     """Write every episode's timeline here (JSON lines)."""
+    workers: int = 0
+    """Processes running episodes side by side (one torch thread each); 0: one per core.
+    Results do not depend on it: each episode is a function of its seed."""
     progress: bool = True
 
 
@@ -128,6 +132,7 @@ def run_eval(args: EvalArgs) -> dict:
         connectors=connectors or None,
         events=args.events,
         progress=args.progress,
+        workers=args.workers or len(os.sched_getaffinity(0)),
     )
     result.update(mode=args.mode, ablation=args.ablation, steps=args.steps, push=args.push)
     return result
@@ -223,7 +228,7 @@ def run_demo(args: DemoArgs) -> dict:
 
     episode = assembly.run(args.seed, on_step, instruction=text)
     bar.close()
-    result = summarize([episode], [assembly.possible], assembly)
+    result = summarize([assembly.outcome(episode)])
     duration = episode.steps * env.spec.control_dt
     (out / "events.jsonl").write_text(
         "".join(

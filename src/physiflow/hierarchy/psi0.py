@@ -72,7 +72,7 @@ class ScriptedSystem1:
         self.expert = ReachExpert(env, max_step_m=max_step_m)
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.poses: np.ndarray | None = None
         self.t0 = 0.0
 
@@ -189,8 +189,10 @@ class Psi0System1:
         self.vla, self.beta = vla, beta
         self.generator = torch.Generator().manual_seed(seed)
 
-    def reset(self) -> None:
-        pass
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode; ``seed``: reseed the flow noise with it."""
+        if seed is not None:
+            self.generator.manual_seed(seed)
 
     @torch.no_grad()
     def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:

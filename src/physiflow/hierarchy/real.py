@@ -10,6 +10,8 @@ deadlines and the real-time factor.
 
 from __future__ import annotations
 
+import gc
+import os
 import socket
 import subprocess
 import sys
@@ -105,7 +107,14 @@ def free_address() -> str:
 class Served:
     """A system's server process started here (killed on ``close``)."""
 
-    def __init__(self, role: str, vla: Path, address: str, timeout_s: float = 120.0):
+    def __init__(
+        self,
+        role: str,
+        vla: Path,
+        address: str,
+        timeout_s: float = 120.0,
+        cpus: set[int] | None = None,
+    ):
         self.role, self.address = role, address
         cmd = [
             sys.executable,
@@ -119,6 +128,9 @@ class Served:
             address,
         ]
         self.process = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        if cpus is not None:  # off System 0's core, and below it in priority
+            os.sched_setaffinity(self.process.pid, cpus)
+            os.setpriority(os.PRIO_PROCESS, self.process.pid, 5)
         deadline = time.time() + timeout_s
         while time.time() < deadline:
             line = self.process.stdout.readline()
@@ -162,6 +174,18 @@ class RealArgs:
     system1_address: str | None = None
     crash2: float | None = None
     """Kill System 2's process at this simulated time of the first episode."""
+    pin: bool = True
+    """Give System 0 a core of its own (the upper systems' local processes share the others,
+    at a lower priority) and keep Python's cycle collector out of the control loop: what a
+    real-time controller on a shared computer does. Needs >= 2 cores; ignored otherwise."""
+
+
+def split_cores(pin: bool) -> tuple[set[int] | None, set[int] | None]:
+    """(System 0's cores, the upper systems' cores), or (None, None): no pinning."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not pin or len(cores) < 2:
+        return None, None
+    return {cores[0]}, set(cores[1:])
 
 
 def run_real(args: RealArgs) -> dict:
@@ -185,11 +209,13 @@ def run_real(args: RealArgs) -> dict:
     executor = Executor(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
     system0 = System0(load_policy(args.system0), env, executor)
     servers: list[Served] = []
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    control, upper = split_cores(args.pin)
     try:
         addresses = {}
         for role, given in (("system2", args.system2_address), ("system1", args.system1_address)):
             if given is None:
-                servers.append(Served(role, args.vla, free_address()))
+                servers.append(Served(role, args.vla, free_address(), cpus=upper))
                 given = servers[-1].address
             addresses[role] = given
         s2, s1 = RemoteChannel(addresses["system2"]), RemoteChannel(addresses["system1"])
@@ -204,6 +230,8 @@ def run_real(args: RealArgs) -> dict:
 
         env.reset(seed=args.seed)
         observe(env, image=True)  # the camera's renderer is made on first use: seconds
+        if control is not None:
+            os.sched_setaffinity(0, control)
         start = time.time()
         while time.time() - start < budget:
             env.reset(seed=args.seed + i)
@@ -219,18 +247,24 @@ def run_real(args: RealArgs) -> dict:
                         server.kill()
                         killed = t
 
-            ep = run_episode_realtime(
-                env,
-                s2,
-                s1,
-                system0,
-                cfg.timings.system2.period_s,
-                cfg.timings.system1.period_s,
-                observe=observe_remote,
-                executor=executor,
-                reset=False,
-                on_step=fault,
-            )
+            if control is not None:  # collect between episodes, never inside one
+                gc.collect()
+                gc.disable()
+            try:
+                ep = run_episode_realtime(
+                    env,
+                    s2,
+                    s1,
+                    system0,
+                    cfg.timings.system2.period_s,
+                    cfg.timings.system1.period_s,
+                    observe=observe_remote,
+                    executor=executor,
+                    reset=False,
+                    on_step=fault,
+                )
+            finally:
+                gc.enable()
             results.append(ep)
             lateness.append(ep.lateness_s)
             work.append(ep.work_s)
@@ -260,8 +294,13 @@ def run_real(args: RealArgs) -> dict:
             "missed_deadlines": int(sum(r.missed_deadlines for r in results)),
             "system2_killed_at_s": killed,
             "mode": args.mode,
+            "cores": {"system0": sorted(control), "upper": sorted(upper)}
+            if control is not None
+            else None,
         }
     finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
         for server in servers:
             server.close()
         env.close()

@@ -241,15 +241,40 @@ def percentiles(seconds: list[float]) -> dict[str, float]:
 
 
 _WORKER: dict = {}
+_POOLS: dict = {}
 
 
-def _worker_init(cfg, options, seed, compositions, templates, connectors) -> None:
-    env = make_env(options, seed, compositions, templates, connectors)
-    _WORKER["assembly"] = Assembly(cfg, env)
+def _assembly(init: tuple) -> Assembly:
+    """This process's assembly for ``init`` (cfg, options, seed, compositions, templates,
+    connectors), built on first use and kept while the same one is asked for."""
+    if _WORKER.get("init") != init:
+        if "assembly" in _WORKER:
+            _WORKER.pop("assembly").env.close()
+        cfg, options, seed, compositions, templates, connectors = init
+        _WORKER["assembly"] = Assembly(
+            cfg, make_env(options, seed, compositions, templates, connectors)
+        )
+        _WORKER["init"] = init
+    return _WORKER["assembly"]
 
 
-def _worker_episode(seed: int) -> Outcome:
-    return _WORKER["assembly"].outcome(_WORKER["assembly"].run(seed))
+def _worker_episode(task: tuple) -> Outcome:
+    init, seed = task
+    a = _assembly(init)
+    return a.outcome(a.run(seed))
+
+
+def _pool(workers: int):
+    """A pool of ``workers`` spawned processes, kept for the next evaluation (a benchmark
+    runs dozens; each worker keeps its last assembly, so the same checkpoints load once)."""
+    import atexit
+    import multiprocessing
+
+    if workers not in _POOLS:
+        pool = multiprocessing.get_context("spawn").Pool(workers)
+        atexit.register(pool.terminate)
+        _POOLS[workers] = pool
+    return _POOLS[workers]
 
 
 def evaluate(
@@ -268,20 +293,15 @@ def evaluate(
     ``events``: also write every episode's timeline there (JSON lines, one event a line).
     ``workers`` > 1 runs the episodes in that many processes (one torch thread each); every
     episode is a function of its seed alone, so the results do not depend on ``workers``."""
-    import multiprocessing
-
     from tqdm import tqdm
 
-    init = (cfg, options, seed, compositions, templates, connectors)
-    seeds = [seed + i for i in range(episodes)]
+    init = (cfg, tuple(options), seed, compositions, templates, connectors)
+    tasks = [(init, seed + i) for i in range(episodes)]
     workers = max(1, min(workers, episodes))
-    pool = None
     if workers == 1:
-        _worker_init(*init)
-        outcomes = map(_worker_episode, seeds)
+        outcomes = map(_worker_episode, tasks)
     else:
-        pool = multiprocessing.get_context("spawn").Pool(workers, _worker_init, init)
-        outcomes = pool.imap(_worker_episode, seeds)
+        outcomes = _pool(workers).imap(_worker_episode, tasks)
     results: list[Outcome] = []
     out = None if events is None else open(events, "w", encoding="utf-8")  # noqa: SIM115
     try:
@@ -295,11 +315,9 @@ def evaluate(
     finally:
         if out is not None:
             out.close()
-        if pool is not None:
-            pool.close()
-            pool.join()
-        elif "assembly" in _WORKER:
+        if "assembly" in _WORKER:  # this process's own (workers == 1)
             _WORKER.pop("assembly").env.close()
+            _WORKER.pop("init")
     return summarize(results)
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -42,9 +43,12 @@ SEED = 20_000  # held-out scenes: demonstrations were recorded from seed 1
 
 
 SCRIPTED = False
+COMMON: dict = {}
+"""Set from the command line: the VLA checkpoint and the number of worker processes."""
 
 
 def _eval(label: str, **kw) -> dict:
+    kw = {**COMMON, **kw}
     if SCRIPTED:
         kw["vla"] = None
     args = EvalArgs(**{"seed": SEED, "progress": False, **kw})
@@ -138,15 +142,19 @@ def ablations(a) -> dict:
 def real(a) -> dict:
     from physiflow.hierarchy.real import RealArgs, run_real
 
-    result = run_real(RealArgs(minutes=a.minutes, seed=SEED, mode=a.mode))
+    result = run_real(RealArgs(vla=a.vla, minutes=a.minutes, seed=SEED, mode=a.mode))
     print(json.dumps(result), flush=True)
     virtual = _eval("virtual, same episodes", episodes=result["episodes"], mode=a.mode)
+    # Simulated seconds per wall-clock second of the whole evaluation, worker start-up included.
     result["virtual_speed_x_real_time"] = round(virtual["sim_s"] / max(virtual["wall_s"], 1e-9), 2)
+    result["virtual_workers"] = a.workers or len(os.sched_getaffinity(0))
     result["virtual_success_rate"] = virtual["success_rate"]
     n, p = virtual["episodes"], virtual["success_rate"]
     half = 1.96 * np.sqrt(max(p * (1 - p), 1e-9) / max(n, 1))
     result["virtual_95ci"] = [round(max(0.0, p - half), 3), round(min(1.0, p + half), 3)]
-    crash = run_real(RealArgs(minutes=0.5, seed=SEED + 500, mode=a.mode, steps=2, crash2=1.0))
+    crash = run_real(
+        RealArgs(vla=a.vla, minutes=0.5, seed=SEED + 500, mode=a.mode, steps=2, crash2=1.0)
+    )
     print(json.dumps(crash), flush=True)
     result["system2_process_killed"] = crash
     return result
@@ -195,9 +203,14 @@ def main() -> None:
         action="store_true",
         help="the scripted expert as System 1 and the env's step as System 2 (results *_scripted)",
     )
+    p.add_argument("--vla", type=Path, default=Path("checkpoints/psi0-vla"))
+    p.add_argument(
+        "--workers", type=int, default=0, help="evaluation processes (default: one per core)"
+    )
     a = p.parse_args()
     global SCRIPTED
     SCRIPTED = a.scripted
+    COMMON.update(vla=a.vla, workers=a.workers)
     result = SECTIONS[a.section](a)
     if a.section != "plot":
         RESULTS.mkdir(parents=True, exist_ok=True)

@@ -29,10 +29,12 @@ DEMO_OPTIONS = (
     "num_steps=1,3",
     "impossible_prob=0.1",
     "episode_s=12",
-    "sim_dt=0.002",
 )
-"""Recording settings: up to three steps, one instruction in ten impossible, 500 Hz physics
-(the systems run at 1 kHz; the arm targets are the same at either rate)."""
+"""Recording settings: up to three steps, one instruction in ten impossible, the hierarchy's
+own 1 kHz physics. Record under the System 0 the hierarchy runs: System 1 reads the arm state
+and System 2 the head camera, and both move with the posture System 0 holds (demonstrations
+recorded at 500 Hz under ``g1-balance`` scored 0.40 single-step under ``system0-reach`` at
+1 kHz and 0.55 under the recording's own System 0 and rate, same model and scenes)."""
 
 
 def _frame(env, obs, action) -> dict[str, np.ndarray]:

@@ -113,14 +113,19 @@ class Executor:
             return upper_body_targets(played, t, self.safe, self.staleness, self.lookahead)
         if self.mode in ("latest", "rtc") or len(self.chunks) == 1:
             return upper_body_targets(newest, t, self.safe, self.staleness, self.lookahead)
-        rows = []
-        for j in range(1 + self.lookahead):
-            tj = t + j * newest.dt
-            live = [c for c in self.chunks if c.t_obs - 1e-9 <= tj < c.end - 1e-9]
-            if not live:
-                rows.append(upper_body_targets(newest, tj, self.safe, self.staleness)[0])
-                continue
-            w = np.exp(-self.m * np.arange(len(live)))
-            acts = np.stack([c.at(tj)[0] for c in live])
-            rows.append((w[:, None] * acts).sum(0) / w.sum())
-        return np.stack(rows)
+        # Every chunk that covers a time votes for it; i counts the live chunks older than it
+        # at that time (all times of the window at once).
+        times = t + np.arange(1 + self.lookahead) * newest.dt
+        t_obs = np.array([c.t_obs for c in self.chunks])[:, None]
+        ends = np.array([c.end for c in self.chunks])[:, None]
+        live = (t_obs - 1e-9 <= times) & (times < ends - 1e-9)
+        w = np.exp(-self.m * (np.cumsum(live, axis=0) - 1)) * live
+        acc = np.zeros((len(times), newest.targets.shape[1]))
+        for c, wc in zip(self.chunks, w, strict=True):
+            k = np.floor((times - c.t_obs) / c.dt + 1e-9).astype(int)
+            acc += wc[:, None] * c.targets[np.clip(k, 0, len(c.targets) - 1)]
+        total = w.sum(0)
+        rows = acc / np.maximum(total, 1e-12)[:, None]
+        for j in np.flatnonzero(total == 0):  # no chunk covers it: hold, then ease to rest
+            rows[j] = upper_body_targets(newest, times[j], self.safe, self.staleness)[0]
+        return rows

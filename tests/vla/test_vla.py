@@ -199,7 +199,9 @@ def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():
     ).eval()
     batch = _batch_like(m)
     with torch.no_grad():
-        kvs, keep, _ = m.encode(batch["image"], batch["lang"], batch["lang_mask"], None)
+        kvs, keep, _ = m.encode(
+            batch["image"], batch["lang"], batch["lang_mask"], None, torch.tensor([0])
+        )
     target = torch.full((1, 6, 2), 0.7)
     weights = torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     plain = m.sample_expert(kvs, keep, batch["state"], torch.Generator().manual_seed(1))
@@ -218,3 +220,54 @@ def _batch_like(m):
         "lang_mask": torch.ones(1, 4, dtype=torch.bool),
         "state": torch.randn(1, c.state_dim),
     }
+
+
+def test_the_prefix_is_computed_for_the_step_and_refused_samples_train_no_flow():
+    """``step_in="prefix"``: System 2's prefix depends on the step (System 1 reads the current
+    step's conditioning); the flow loss ignores impossible instructions' samples and samples
+    that ask the done head about the previous step."""
+    import torch
+
+    from physiflow.vla.model import VLA, VLAConfig
+
+    torch.manual_seed(0)
+    m = VLA(
+        VLAConfig(
+            state_dim=3,
+            action_dim=2,
+            chunk=6,
+            image_size=16,
+            patch=8,
+            width=32,
+            heads=2,
+            depth=1,
+            vit_depth=1,
+            lang_dim=8,
+            state_in="expert",
+            max_steps=2,
+        )
+    )
+    b = {k: torch.cat([v, v]) for k, v in _batch_like(m).items()}
+    with torch.no_grad():
+        k0 = m.encode(b["image"], b["lang"], b["lang_mask"], None, torch.tensor([0, 0]))[0]
+        k1 = m.encode(b["image"], b["lang"], b["lang_mask"], None, torch.tensor([0, 1]))[0]
+    assert torch.equal(k0[0][0][0], k1[0][0][0]) and not torch.equal(k0[0][0][1], k1[0][0][1])
+    b.update(
+        actions=torch.randn(2, 6, 2),
+        step=torch.tensor([0, 1]),
+        done=torch.zeros(2),
+        count=torch.tensor([1, 1]),
+    )
+
+    def flow(refuse, query):
+        g = torch.Generator().manual_seed(3)
+        out = m.loss(
+            {**b, "refuse": torch.tensor(refuse), "query": torch.tensor(query)}, generator=g
+        )
+        return float(out["flow"])
+
+    both = flow([0.0, 0.0], [0, 1])
+    first = flow([0.0, 1.0], [0, 1])  # the second sample's instruction is impossible
+    assert first != both and flow([0.0, 0.0], [0, 0]) == first  # ... or asks about step 0
+    with pytest.raises(ValueError, match="pass step"):
+        m.encode(b["image"], b["lang"], b["lang_mask"], None)

@@ -153,15 +153,13 @@ class Psi0System2:
         m = self.vla.model
         image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
         lang, mask = self.vla.lang(obs["instruction"])
-        kvs, keep, h = m.encode(image, lang, mask, None)
+        kvs, keep, h = m.encode(image, lang, mask, None, torch.tensor([self.step]))
         state = self.vla.state(obs)
         done, refuse, count = m.heads(h, keep, state, torch.tensor([self.step]))
         p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
         steps = int(count.argmax()) + 1
         self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
-        conditioning = {f"k{i}": k for i, (k, _) in enumerate(kvs)}
-        conditioning.update({f"v{i}": v for i, (_, v) in enumerate(kvs)})
-        conditioning["keep"] = keep
+        before = self.step
         # Whether the instruction can be carried out is a property of the scene and the words,
         # which do not change: decided on the running mean of the first calls' answers (a
         # single frame's spike refused 22 % of feasible instructions), then kept.
@@ -170,7 +168,7 @@ class Psi0System2:
             if len(self.refuse_votes) >= 2 and np.mean(self.refuse_votes) > self.threshold:
                 self.refused = "the instruction cannot be carried out here"
         if self.refused is not None:
-            return conditioning, self.step, False, self.refused
+            return self._conditioning(kvs, keep), self.step, False, self.refused
         t = obs["t"]
         if p_done > self.threshold and not self.finished:
             self.since = t if self.since is None else self.since
@@ -181,7 +179,16 @@ class Psi0System2:
                     self.step, self.since = self.step + 1, None
         else:
             self.since = None
-        return conditioning, self.step, self.finished, None
+        if self.step != before and m._step_in_prefix:  # System 1 needs the new step's prefix
+            kvs, keep, _ = m.encode(image, lang, mask, None, torch.tensor([self.step]))
+        return self._conditioning(kvs, keep), self.step, self.finished, None
+
+    @staticmethod
+    def _conditioning(kvs, keep) -> dict:
+        conditioning = {f"k{i}": k for i, (k, _) in enumerate(kvs)}
+        conditioning.update({f"v{i}": v for i, (_, v) in enumerate(kvs)})
+        conditioning["keep"] = keep
+        return conditioning
 
 
 class Psi0System1:

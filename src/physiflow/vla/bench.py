@@ -66,11 +66,11 @@ def split_latency(repeats: int = 30) -> dict:
     mask = torch.ones(1, DEFAULT["lang_tokens"], dtype=torch.bool)
     state, step = torch.randn(1, cfg.state_dim), torch.tensor([0])
     with torch.inference_mode():
-        kvs, keep, _ = model.encode(image, lang, mask, None)
+        kvs, keep, _ = model.encode(image, lang, mask, None, step)
 
     def system2():
         with torch.inference_mode():
-            _, k, h = model.encode(image, lang, mask, None)
+            _, k, h = model.encode(image, lang, mask, None, step)
             model.heads(h, k, state, step)
 
     def system1():

@@ -69,6 +69,12 @@ class VLAConfig:
     and three heads on the prefix: ``done`` (is that step complete, from image, state and
     instruction), ``refuse`` (can the instruction be carried out at all) and ``count`` (how
     many steps it has). 0: none of them."""
+    step_in: Literal["prefix", "expert"] = "prefix"
+    """Multi-step: where the step being carried out enters. ``prefix``: a token of System 2's
+    prefix, so the backbone's fusion of image and words is computed for that step (the
+    conditioning System 1 reads is the current step's); ``expert``: an embedding added to the
+    expert's state token (measured: it moved a chunk by 0.1 rad where the flow noise moved it
+    by 0.3-0.6, and the arm went back home from near the ball as it does after a step)."""
     aux_coef: float = 1.0
     """Weight of the done and refuse heads' cross-entropies in the loss."""
     film: bool = True
@@ -143,11 +149,21 @@ class VLA(nn.Module):
         kvs, keep, _ = self.encode(image, lang, lang_mask, state)
         return kvs, keep
 
-    def encode(self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor | None):
+    def encode(
+        self,
+        image: Tensor,
+        lang: Tensor,
+        lang_mask: Tensor,
+        state: Tensor | None,
+        step: Tensor | None = None,
+    ):
         """``encode_prefix``, and the prefix's last hidden states [B, P, W] (what the done and
-        refuse heads read)."""
+        refuse heads read). ``step`` [B]: the step being carried out (``step_in="prefix"``)."""
         b = image.shape[0]
         in_prefix = self.cfg.state_in == "prefix"
+        step_token = self._step_in_prefix
+        if step_token and step is None:
+            raise ValueError("this VLA's prefix is computed for a step: pass step")
         x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)  # [B, N, W]
         x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
         if self.cfg.film:
@@ -163,6 +179,8 @@ class VLA(nn.Module):
         ]
         if in_prefix:
             parts.append(self.state_mlp(state)[:, None] + self.modality.weight[STATE])
+        if step_token:
+            parts.append(self.step_embed(step)[:, None] + self.modality.weight[LANGUAGE])
         tokens = torch.cat(parts, dim=1)
         pos = torch.arange(tokens.shape[1], device=tokens.device)
         h = tokens + sinusoidal(pos, self.cfg.width)
@@ -170,7 +188,7 @@ class VLA(nn.Module):
             [
                 torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device),
                 lang_mask.bool(),
-                torch.ones(b, int(in_prefix), dtype=torch.bool, device=x.device),
+                torch.ones(b, int(in_prefix) + int(step_token), dtype=torch.bool, device=x.device),
             ],
             dim=1,
         )
@@ -196,13 +214,17 @@ class VLA(nn.Module):
         done = self.done_head(torch.cat([pooled, self.state_mlp(state), self.step_embed(step)], -1))
         return done[:, 0], self.refuse_head(pooled)[:, 0], self.count_head(pooled)
 
+    @property
+    def _step_in_prefix(self) -> bool:
+        return bool(self.cfg.max_steps) and self.cfg.step_in == "prefix"
+
     def _suffix(self, state: Tensor | None, step: Tensor | None) -> Tensor | None:
         """The expert's conditioning token [B, 1, W] (the state of now, and the step being
         carried out), or None when the expert has none."""
         if self.cfg.state_in != "expert":
             return None
         tok = self.state_mlp(state) + self.modality.weight[STATE]
-        if self.cfg.max_steps:
+        if self.cfg.max_steps and not self._step_in_prefix:
             tok = tok + self.step_embed(step)
         return tok[:, None]
 
@@ -279,7 +301,10 @@ class VLA(nn.Module):
             buffers.append((kb, vb))
         return {"positions": positions, "kv": buffers, "in_weight": in_weight, "in_bias": in_bias}
 
-    def flow_loss(self, kvs, keep, actions: Tensor, generator=None, cond=None) -> Tensor:
+    def flow_loss(
+        self, kvs, keep, actions: Tensor, generator=None, cond=None, weight=None
+    ) -> Tensor:
+        """The flow-matching loss; ``weight`` [B]: per sample (0 drops one)."""
         noise = torch.randn(actions.shape, generator=generator).to(actions)
         tau = sample_tau(actions.shape[0], generator=generator).to(actions)
         x_tau = interpolate(actions, noise, tau)
@@ -288,7 +313,10 @@ class VLA(nn.Module):
             if cond is None
             else self.velocity(kvs, keep, x_tau, tau, cond=cond)
         )
-        return F.mse_loss(v, velocity_target(actions, noise))
+        if weight is None:
+            return F.mse_loss(v, velocity_target(actions, noise))
+        per = ((v - velocity_target(actions, noise)) ** 2).mean((1, 2))
+        return (per * weight).sum() / weight.sum().clamp(min=1.0)
 
     @torch.no_grad()
     def sample_flow(self, image, lang, lang_mask, state, generator=None, step=None) -> Tensor:
@@ -414,11 +442,21 @@ class VLA(nn.Module):
     ) -> dict[str, Tensor]:
         """L = CE(tokens) + alpha * L_flow. ``batch`` holds image, lang, lang_mask, state and
         actions [B, H, D] (normalised); ``tokens`` [B, H * D] are the discretised actions."""
+        step = batch.get("step")
+        # With the step in the prefix, the prefix is computed for the step the done head is
+        # asked about; the actions belong to the expert's step, so a sample asking about the
+        # previous step trains no flow.
+        prefix_step = batch["query"] if self._step_in_prefix else None
         kvs, keep, h = self.encode(
-            batch["image"], batch["lang"], batch["lang_mask"], batch["state"]
+            batch["image"], batch["lang"], batch["lang_mask"], batch["state"], prefix_step
         )
         out: dict[str, Tensor] = {}
-        step = batch.get("step")
+        weight = None
+        if self.cfg.max_steps:
+            # System 1 never acts on an instruction System 2 refuses: no flow for those.
+            weight = 1.0 - batch["refuse"]
+            if prefix_step is not None:
+                weight = weight * (prefix_step == step).to(weight.dtype)
         total = torch.zeros((), device=batch["state"].device)
         if self.cfg.head in ("tokens", "both"):
             logits = self.token_logits(kvs, keep, tokens)
@@ -426,7 +464,7 @@ class VLA(nn.Module):
             total = total + out["ce"]
         if self.cfg.head in ("flow", "both") and use_flow:
             cond = self._suffix(batch["state"], step)
-            out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator, cond)
+            out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator, cond, weight)
             total = total + self.cfg.alpha * out["flow"]
         if self.cfg.max_steps:
             done, refuse, count = self.heads(h, keep, batch["state"], batch["query"])

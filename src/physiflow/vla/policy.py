@@ -29,7 +29,8 @@ def load_vla_model(c: ckpt.Checkpoint) -> VLA:
     # subnormal range makes every elementwise op on it an order of magnitude slower (measured:
     # the feed-forward ReLU went from 26 to 378 us a call); at these sizes they carry nothing.
     torch.set_flush_denormal(True)
-    cfg = VLAConfig(**{"film": False, **c.meta["vla_config"]})  # older runs had no FiLM
+    # Older runs had no FiLM, and their step (if any) entered the expert.
+    cfg = VLAConfig(**{"film": False, "step_in": "expert", **c.meta["vla_config"]})
     model = VLA(cfg)
     ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)
     return model.eval()

@@ -85,6 +85,7 @@ class VLATrainConfig:
         model = dict(d.get("model") or {})
         model.update({k: v for k, v in d.items() if k in arch and k not in own})
         model.setdefault("film", False)  # runs from before FiLM conditioning
+        model.setdefault("step_in", "expert")  # runs from before the step entered the prefix
         if "insulate" in d and "model" not in d:
             model["insulate"] = d["insulate"]
         kw = {k: v for k, v in d.items() if k in own}

@@ -1,9 +1,10 @@
 """Psi_0's assembly on the free-standing G1 (``g1-reach-standing``), and the scripted roles
 that stand in for learned ones.
 
-- **System 2**, ``Psi0System2``: the VLA's backbone. From the head camera and the instruction
-  it computes the prefix (its per-layer keys and values: the conditioning System 1 attends
-  to); from the prefix and the arm state its heads say whether the instruction can be carried
+- **System 2**, ``Psi0System2``: the VLA's backbone. From the head camera, the instruction
+  and the step it is on, it computes the prefix (its per-layer keys and values: the
+  conditioning System 1 attends to, for that step); from the prefix and the arm state its
+  heads say whether the instruction can be carried
   out at all (decided on the mean of its first three answers, then kept), how many steps it
   has, and whether the step being carried out is done. It moves
   to the next step once "done" has held for ``hold_s`` (what the env's own success test asks

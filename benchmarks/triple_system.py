@@ -216,7 +216,9 @@ def main() -> None:
         RESULTS.mkdir(parents=True, exist_ok=True)
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
         name = a.section + ("_scripted" if a.scripted else "")
-        (RESULTS / f"{name}.json").write_text(json.dumps({**meta, **result}, indent=2) + "\n")
+        (RESULTS / f"{name}.json").write_text(
+            json.dumps({**meta, **result}, indent=2, default=str) + "\n"
+        )
 
 
 if __name__ == "__main__":

@@ -264,7 +264,7 @@ def test_the_prefix_is_computed_for_the_step_and_refused_samples_train_no_flow()
         out = m.loss(
             {**b, "refuse": torch.tensor(refuse), "query": torch.tensor(query)}, generator=g
         )
-        return float(out["flow"])
+        return float(out["flow"].detach())
 
     both = flow([0.0, 0.0], [0, 1])
     first = flow([0.0, 1.0], [0, 1])  # the second sample's instruction is impossible

@@ -178,17 +178,16 @@ def test_the_cached_expert_samples_exactly_what_the_plain_one_does():
     assert torch.allclose(cached, plain, atol=1e-5, rtol=1e-5)
 
 
-def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():
-    from physiflow.vla.model import VLA, VLAConfig
-
+def _tiny_split_vla(width: int) -> VLA:
+    """A tiny Psi0-split VLA (state in the expert, two-step heads), seeded."""
     torch.manual_seed(0)
-    m = VLA(
+    return VLA(
         VLAConfig(
             state_dim=3,
             action_dim=2,
             chunk=6,
             image_size=16,
-            width=16,
+            width=width,
             heads=2,
             depth=1,
             vit_depth=1,
@@ -196,7 +195,11 @@ def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():
             state_in="expert",
             max_steps=2,
         )
-    ).eval()
+    )
+
+
+def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():
+    m = _tiny_split_vla(16).eval()
     batch = _batch_like(m)
     with torch.no_grad():
         kvs, keep, _ = m.encode(
@@ -226,27 +229,7 @@ def test_the_prefix_is_computed_for_the_step_and_refused_samples_train_no_flow()
     """``step_in="prefix"``: System 2's prefix depends on the step (System 1 reads the current
     step's conditioning); the flow loss ignores impossible instructions' samples and samples
     that ask the done head about the previous step."""
-    import torch
-
-    from physiflow.vla.model import VLA, VLAConfig
-
-    torch.manual_seed(0)
-    m = VLA(
-        VLAConfig(
-            state_dim=3,
-            action_dim=2,
-            chunk=6,
-            image_size=16,
-            patch=8,
-            width=32,
-            heads=2,
-            depth=1,
-            vit_depth=1,
-            lang_dim=8,
-            state_in="expert",
-            max_steps=2,
-        )
-    )
+    m = _tiny_split_vla(32)
     b = {k: torch.cat([v, v]) for k, v in _batch_like(m).items()}
     with torch.no_grad():
         k0 = m.encode(b["image"], b["lang"], b["lang_mask"], None, torch.tensor([0, 0]))[0]

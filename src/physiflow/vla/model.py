@@ -47,6 +47,10 @@ class VLAConfig:
     chunk under 15 ms on a 2-core laptop CPU (10.8-13.0 ms measured over two sessions;
     13-18 ms at width 128)."""
     vit_depth: int = 2
+    max_tokens: int = 48
+    """Instruction tokens the model reads (MiniLM's [CLS] and [SEP] included); the rest are
+    cut. A two-touch two-step instruction is 22 tokens, a three-step one up to 32. Runs
+    before this field read 16, which cut the second clause off most two-step instructions."""
     lang_dim: Annotated[int, tyro.conf.Suppress] = 768
     """Width of the language features fed in (MiniLM: layer-0 and layer-6 token features,
     384 each)."""
@@ -90,7 +94,7 @@ class VLAConfig:
             raise UserError(
                 f"image size {self.image_size} must be a multiple of --patch {self.patch}"
             )
-        for name in ("chunk", "patch", "width", "heads", "depth", "vit_depth", "bins"):
+        for name in ("chunk", "patch", "width", "heads", "depth", "vit_depth", "bins", "max_tokens"):
             if getattr(self, name) < 1:
                 raise UserError(
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"

@@ -29,8 +29,10 @@ def load_vla_model(c: ckpt.Checkpoint) -> VLA:
     # subnormal range makes every elementwise op on it an order of magnitude slower (measured:
     # the feed-forward ReLU went from 26 to 378 us a call); at these sizes they carry nothing.
     torch.set_flush_denormal(True)
-    # Older runs had no FiLM, and their step (if any) entered the expert.
-    cfg = VLAConfig(**{"film": False, "step_in": "expert", **c.meta["vla_config"]})
+    # Older runs had no FiLM, their step (if any) entered the expert, and they read 16 tokens.
+    cfg = VLAConfig(
+        **{"film": False, "step_in": "expert", "max_tokens": 16, **c.meta["vla_config"]}
+    )
     model = VLA(cfg)
     ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)
     return model.eval()
@@ -40,7 +42,7 @@ def load_language(c: ckpt.Checkpoint, cfg: VLAConfig):
     """The instruction encoder the VLA was trained with: its learned word embedding, or the
     frozen MiniLM (loaded from its wheel, a few seconds)."""
     if c.meta["language"] == "learned":
-        words = WordEmbedding(c.meta["vocabulary"][1:])
+        words = WordEmbedding(c.meta["vocabulary"][1:], max_len=cfg.max_tokens)
         ckpt.load_into(
             words, {k[6:]: v for k, v in c.model.items() if k.startswith("words.")}, c.path
         )
@@ -50,7 +52,7 @@ def load_language(c: ckpt.Checkpoint, cfg: VLAConfig):
             f"{c.path}: trained on {cfg.lang_dim}-wide language features, this physiflow's "
             f"MiniLM gives {MINILM_DIM}; retrain it (physiflow train vla)"
         )
-    return MiniLM()
+    return MiniLM(max_len=cfg.max_tokens)
 
 
 class ChunkQueue:

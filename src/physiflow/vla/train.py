@@ -203,7 +203,9 @@ def build(
         lang_dim=MINILM_DIM,
     )
     model = VLA(vcfg)
-    words_module = WordEmbedding(vocabulary) if cfg.language == "learned" else None
+    words_module = (
+        WordEmbedding(vocabulary, max_len=vcfg.max_tokens) if cfg.language == "learned" else None
+    )
     return model, words_module
 
 
@@ -297,7 +299,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     objective = wrap_ddp(_Objective(model, word_emb), run.world, find_unused=unused)
     opt = adamw(modules, cfg.lr, cfg.weight_decay)
     params = [p for m in modules for p in m.parameters()]
-    language = word_emb if word_emb is not None else MiniLM()
+    language = word_emb if word_emb is not None else MiniLM(max_len=model.cfg.max_tokens)
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
     step, wall_before = 0, 0.0
     c = run.latest()

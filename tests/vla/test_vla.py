@@ -277,3 +277,35 @@ def test_the_longest_instruction_the_scene_composes_fits_the_token_budget():
     # and the encoder keeps every one of them (the learned-words encoder here: no model load)
     feats, mask = WordEmbedding(longest.replace(",", " ").split())([longest])
     assert int(mask.sum()) == len(longest.replace(",", " ").split())
+
+
+@pytest.mark.parametrize("state_in", ["prefix", "expert"])
+def test_the_onnx_expert_samples_what_the_eager_one_does(state_in):
+    """System 1's onnxruntime graph: the same chunk as ``sample_expert`` from the same noise,
+    for prefixes of another length than the one it was exported with; a padded batch falls
+    back to the model."""
+    from physiflow.vla.export import OnnxExpert
+
+    model = _tiny("flow", state_in=state_in, **({"max_steps": 2} if state_in == "expert" else {}))
+    expert = OnnxExpert(model, threads=1)
+    assert expert.model is model
+    b = _batch(b=2)
+    step = torch.tensor([1]) if state_in == "expert" else None
+    for row, n in ((1, 4), (1, 2)):  # prefix lengths 4 + 4 and 4 + 2 tokens (+ step)
+        one = {k: v[row : row + 1] for k, v in b.items()}
+        with torch.no_grad():
+            kvs, keep, _ = model.encode(
+                one["image"], one["lang"][:, :n], one["lang_mask"][:, :n], one["state"], step
+            )
+            eager = model.sample_expert(
+                kvs, keep, one["state"], torch.Generator().manual_seed(5), step
+            )
+        graph = expert(kvs, keep, one["state"], torch.Generator().manual_seed(5), step)
+        assert graph.shape == eager.shape == (1, 4, 3)
+        assert torch.allclose(graph, eager, atol=1e-5), (graph - eager).abs().max()
+    steps = None if step is None else step.expand(2)
+    with torch.no_grad():  # a batch with a padded instruction: the model's own sampler
+        kvs, keep, _ = model.encode(b["image"], b["lang"], b["lang_mask"], b["state"], steps)
+        eager = model.sample_expert(kvs, keep, b["state"], torch.Generator().manual_seed(2), steps)
+    graph = expert(kvs, keep, b["state"], torch.Generator().manual_seed(2), steps)
+    assert torch.equal(graph, eager)

@@ -194,8 +194,12 @@ class Psi0System2:
 
 class Psi0System1:
     def __init__(self, vla: _VLA, seed: int = 0, beta: float = 5.0):
+        from physiflow.vla.export import onnx_expert
+
         self.vla, self.beta = vla, beta
         self.generator = torch.Generator().manual_seed(seed)
+        # The expert's Euler steps as one onnxruntime graph (half the eager time per chunk).
+        self.sample = onnx_expert(vla.model)
 
     def reset(self, seed: int | None = None) -> None:
         """A new episode; ``seed``: reseed the flow noise with it."""
@@ -212,7 +216,7 @@ class Psi0System1:
             return np.repeat(obs["command"][None], self.vla.model.cfg.chunk, axis=0)
         m, state, step = self.vla.model, self.vla.state(obs), torch.tensor([plan.step])
         if guide is None:
-            chunk = m.sample_expert(kvs, keep, state, self.generator, step)
+            chunk = self.sample(kvs, keep, state, self.generator, step)
         else:
             h = m.cfg.chunk
             target = np.repeat(guide.targets[-1:], h, axis=0)

@@ -9,6 +9,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from physiflow.vla.export import onnx_expert
 from physiflow.vla.model import VLA, VLAConfig
 
 
@@ -31,27 +32,40 @@ DEFAULT = dict(state_dim=34, action_dim=14, chunk=50, image_size=64, lang_tokens
 
 def chunk_latency(model: VLA, batch: dict, head: str, repeats: int = 30) -> dict:
     """Median and p95 milliseconds to produce one chunk with ``head`` for a batch of one
-    observation (image, lang, lang_mask, state); two warm-up calls first."""
-    sample = model.sample_flow if head != "tokens" else model.sample_tokens
-    for _ in range(2):
-        sample(**batch)
-    times = []
+    observation (image, lang, lang_mask, state); two warm-up calls first. The flow head is
+    timed twice, interleaved: in eager PyTorch (``chunk_latency_ms_*``) and with the expert's
+    Euler steps as one onnxruntime graph (``onnx_chunk_latency_ms_*``, what System 1 runs)."""
+    samplers = {"chunk_latency": model.sample_flow if head != "tokens" else model.sample_tokens}
+    if head != "tokens":
+        expert = onnx_expert(model)
+
+        @torch.no_grad()
+        def onnx_chunk(image, lang, lang_mask, state):
+            kvs, keep = model.encode_prefix(image, lang, lang_mask, state)
+            return expert(kvs, keep, state)
+
+        samplers["onnx_chunk_latency"] = onnx_chunk
+    times: dict[str, list[float]] = {name: [] for name in samplers}
+    for sample in samplers.values():
+        for _ in range(2):
+            sample(**batch)
     for _ in range(repeats):
-        start = time.perf_counter()
-        sample(**batch)
-        times.append((time.perf_counter() - start) * 1e3)
-    return {
-        "chunk_latency_ms_median": round(float(np.median(times)), 2),
-        "chunk_latency_ms_p95": round(float(np.percentile(times, 95)), 2),
-        "repeats": repeats,
-        "torch_threads": torch.get_num_threads(),
-    }
+        for name, sample in samplers.items():
+            start = time.perf_counter()
+            sample(**batch)
+            times[name].append((time.perf_counter() - start) * 1e3)
+    out = {}
+    for name, t in times.items():
+        out[f"{name}_ms_median"] = round(float(np.median(t)), 2)
+        out[f"{name}_ms_p95"] = round(float(np.percentile(t, 95)), 2)
+    return {**out, "repeats": repeats, "torch_threads": torch.get_num_threads()}
 
 
 def split_latency(repeats: int = 30) -> dict:
     """Psi0's split (``state_in="expert"``, multi-step heads): System 2's cost (the prefix from
     image and instruction, and its heads) and System 1's own (the flow expert alone, on a
-    cached prefix, with the current state), batch of one, medians of interleaved calls."""
+    cached prefix, with the current state: eager, and the onnxruntime graph System 1 runs),
+    batch of one, medians of interleaved calls."""
     cfg = VLAConfig(
         state_dim=DEFAULT["state_dim"],
         action_dim=DEFAULT["action_dim"],
@@ -73,14 +87,21 @@ def split_latency(repeats: int = 30) -> dict:
             _, k, h = model.encode(image, lang, mask, None, step)
             model.heads(h, k, state, step)
 
+    expert = onnx_expert(model)
+
     def system1():
         model.sample_expert(kvs, keep, state, None, step)
 
-    times: dict[str, list[float]] = {"system2": [], "system1": []}
+    def system1_onnx():
+        expert(kvs, keep, state, None, step)
+
+    calls = (("system2", system2), ("system1", system1), ("system1_onnx", system1_onnx))
+    times: dict[str, list[float]] = {name: [] for name, _ in calls}
     for _ in range(2):
-        system2(), system1()
+        for _, f in calls:
+            f()
     for _ in range(repeats):
-        for name, f in (("system2", system2), ("system1", system1)):
+        for name, f in calls:
             start = time.perf_counter()
             f()
             times[name].append((time.perf_counter() - start) * 1e3)

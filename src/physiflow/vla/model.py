@@ -94,7 +94,16 @@ class VLAConfig:
             raise UserError(
                 f"image size {self.image_size} must be a multiple of --patch {self.patch}"
             )
-        for name in ("chunk", "patch", "width", "heads", "depth", "vit_depth", "bins", "max_tokens"):
+        for name in (
+            "chunk",
+            "patch",
+            "width",
+            "heads",
+            "depth",
+            "vit_depth",
+            "bins",
+            "max_tokens",
+        ):
             if getattr(self, name) < 1:
                 raise UserError(
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
@@ -245,7 +254,7 @@ class VLA(nn.Module):
     def velocity(
         self,
         kvs,
-        keep: Tensor,
+        keep: Tensor | None,
         x_tau: Tensor,
         tau: Tensor,
         mask: Tensor | None = None,
@@ -275,7 +284,7 @@ class VLA(nn.Module):
             h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), w)
         if cond is not None:
             h = torch.cat([cond, h], 1)
-        if mask is None:
+        if mask is None and keep is not None:  # keep None: every prefix key is real
             mask = self._mask(keep, h.shape[1], causal=False)
         # Knowledge insulation needs the token loss to train the backbone: with the flow head
         # alone, the expert's gradient is the only thing that trains the prefix.

@@ -100,3 +100,43 @@ def test_bad_command_ranges_are_one_line_errors():
         WholeBodyConfig(command_height=(0.3, 0.78))
     with pytest.raises(UserError, match="curriculum start"):
         WholeBodyConfig(curriculum=Curriculum(start=0.0))
+
+
+def test_reaching_motions_go_out_hold_and_come_back(env):
+    """A reaching env's arm reference: home for 0.5 s, out to the cycle's library pose by a
+    smoothstep (no jump between control steps), held, back home, one hand at a time; the
+    library's poses put the palm in front of the robot, towards the drawn points."""
+    import mujoco
+
+    from physiflow.envs.g1.balance import ARM_JOINTS
+
+    i = 0
+    env.reaching[:] = False
+    env.reaching[i] = True
+    env.reach_hand[i, 0], env.reach_pose[i, 0] = 1, 5  # right hand, pose 5
+    env.reach_out[i], env.reach_hold[i] = 0.8, 0.4
+    ts = np.arange(0.0, 0.5 + 3 * 0.8 + 0.4, 0.02)
+    refs = np.stack([env.arm_reference(np.full(3, t))[i] - env.arm_default for t in ts])
+    np.testing.assert_allclose(refs[ts <= 0.5], 0.0, atol=1e-12)  # home first
+    pose = env.reach_library[1, 5]
+    held = (ts >= 0.5 + 0.8) & (ts <= 0.5 + 0.8 + 0.4)
+    np.testing.assert_allclose(refs[held][:, 7:], np.tile(pose, (held.sum(), 1)), atol=1e-9)
+    np.testing.assert_allclose(refs[:, :7], 0.0)  # the other hand stays home
+    back = (ts >= 0.5 + 2 * 0.8 + 0.4) & (ts < 0.5 + 3 * 0.8 + 0.4)
+    np.testing.assert_allclose(refs[back], 0.0, atol=1e-9)  # home again before the next reach
+    assert np.abs(np.diff(refs, axis=0)).max() < 0.1  # smooth: at most 0.1 rad a control step
+    # Forward kinematics of library poses: the right palm moves forward of where it was.
+    m, r = env.robot.model, env.robot
+    d = mujoco.MjData(m)
+    cols = r.qpos_adr[[r.joint_names.index(j) for j in ARM_JOINTS[7:]]]
+    site = m.site("right_palm").id
+    d.qpos[:] = r.default_qpos
+    mujoco.mj_kinematics(m, d)
+    home = d.site_xpos[site].copy()
+    ahead = []
+    for p in env.reach_library[1]:
+        d.qpos[:] = r.default_qpos
+        d.qpos[cols] += p
+        mujoco.mj_kinematics(m, d)
+        ahead.append(d.site_xpos[site][0] - home[0])
+    assert np.median(ahead) > 0.1, np.median(ahead)

@@ -436,12 +436,15 @@ def _g1_wholebody() -> TrainConfig:
     # The teacher of the whole-body System 0: g1-stand's recipe, its actor also reading the
     # privileged state (true base velocity, height, foot forces, push force, physics
     # parameters); a student on proprioception is distilled from it with DAgger (``physiflow
-    # train distill``). The task steps its physics at 1 kHz.
+    # train distill``). The task steps its physics at 1 kHz. The actor starts from g1-walk's
+    # (its observations are a prefix of this task's; the new inputs' weights start at zero),
+    # so the teacher begins from a gait instead of from standing still.
     cfg = _g1_stand()
     return dataclasses.replace(
         cfg,
         env="g1-wholebody",
         total_steps=200_000_000,
+        init_actor=Path("training/g1-walk"),
         ppo=dataclasses.replace(
             cfg.ppo,
             actor_obs=("policy", "velocity", "privileged"),

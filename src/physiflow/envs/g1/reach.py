@@ -30,7 +30,7 @@ import numpy as np
 
 from physiflow.envs.base import Obs
 from physiflow.envs.g1.base import G1Config, G1Env
-from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM
+from physiflow.envs.g1.robot import LEFT_ARM, RIGHT_ARM, ik_step
 from physiflow.envs.options import check_positive, check_range
 from physiflow.errors import UserError
 
@@ -692,14 +692,6 @@ class G1Reach(ReachTask, G1Env):
         }
 
 
-def _ik_step(m, d, jac: np.ndarray, site: int, dofs: np.ndarray, err: np.ndarray, damping: float):
-    """Damped least squares: the joint step [len(dofs)] that moves ``site`` by ``err``, with
-    ``d``'s kinematics and ``comPos`` computed."""
-    mujoco.mj_jacSite(m, d, jac, None, site)
-    j = jac[:, dofs]
-    return j.T @ np.linalg.solve(j @ j.T + damping**2 * np.eye(3), err)
-
-
 class ReachExpert:
     """Scripted expert for the reach tasks: damped least-squares inverse kinematics on the
     named arm's 7-joint chain (MuJoCo site Jacobians at the measured configuration). The error
@@ -756,7 +748,7 @@ class ReachExpert:
             hand = env.hand[i]
             other = "right" if hand == "left" else "left"
             self._pose(env.sim.qpos[i])
-            dq = _ik_step(
+            dq = ik_step(
                 m,
                 self.data,
                 jac,
@@ -812,7 +804,7 @@ class ReachExpert:
                 norm = np.linalg.norm(err)
                 if norm > self.max_step:
                     err *= self.max_step / norm
-                dq = _ik_step(m, d, jac, self.site[hand], self.dofs[hand], err, self.damping)
+                dq = ik_step(m, d, jac, self.site[hand], self.dofs[hand], err, self.damping)
                 pose[self.cols[hand]] += dq
                 pose[self.cols[other]] *= 0.9
                 poses[k] = pose = np.clip(pose, self.low, self.high)

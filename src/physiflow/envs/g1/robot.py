@@ -190,3 +190,11 @@ class G1Model:
     def group_indices(self, group: str) -> np.ndarray:
         """Actuator indices of a joint group (legs, waist, left_arm, right_arm)."""
         return np.array([self.joint_names.index(n) for n in JOINT_GROUPS[group]])
+
+
+def ik_step(m, d, jac: np.ndarray, site: int, dofs: np.ndarray, err: np.ndarray, damping: float):
+    """Damped least squares: the joint step [len(dofs)] that moves ``site`` by ``err``, with
+    ``d``'s kinematics and ``comPos`` computed."""
+    mujoco.mj_jacSite(m, d, jac, None, site)
+    j = jac[:, dofs]
+    return j.T @ np.linalg.solve(j @ j.T + damping**2 * np.eye(3), err)

@@ -8,7 +8,10 @@ and waist (15 DoF) at 50 Hz over the PD loop at 1 kHz and follows, at once,
 - a torso orientation (roll and pitch against gravity, yaw against the pelvis's heading) and
   a pelvis height: leaning to reach far, crouching to reach low;
 - the arms' joint targets, which their PD loops follow as in ``g1-balance`` (random smooth
-  motions and scripted gestures), seen now and ``lookahead_s`` ahead.
+  motions and scripted gestures) and, in ``reach_prob`` of the episodes, reaching motions:
+  a hand goes to a point in front of the robot (near or beyond arm's length, high or down to
+  the knees), stays, comes back, and the next reach follows; seen now and ``lookahead_s``
+  ahead.
 
 A command curriculum widens every command range together: the ranges are ``level`` times the
 configured ones, and ``level`` rises after a block of episodes that mostly did not fall and
@@ -25,8 +28,9 @@ import mujoco
 import numpy as np
 
 from physiflow.envs.g1 import rewards as rw
-from physiflow.envs.g1.balance import BalanceConfig, G1Balance
+from physiflow.envs.g1.balance import ARM_JOINTS, BalanceConfig, G1Balance
 from physiflow.envs.g1.math import gravity_in_body, rotate_inverse
+from physiflow.envs.g1.robot import ik_step
 from physiflow.envs.g1.stand import PushConfig
 from physiflow.envs.g1.walk import G1Walk, WalkConfig
 from physiflow.envs.options import check_positive, check_range
@@ -84,6 +88,12 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
     """Episodes (and resamples) whose base velocity command is 0: standing still."""
     neutral_torso_prob: float = 0.2
     """Episodes (and resamples) whose torso command is upright at standing height."""
+    reach_prob: float = 0.3
+    """Episodes whose arms play reaching motions (``reach_poses``) instead of ``g1-balance``'s
+    random motions and gestures."""
+    reach_s: tuple[float, float] = (0.6, 1.2)
+    """Time for a hand to go out to a reach pose (and back), seconds."""
+    reach_hold_s: tuple[float, float] = (0.3, 1.5)
     fall_height: float = 0.4
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(30.0, 100.0)))
     curriculum: Curriculum = field(default_factory=Curriculum)
@@ -102,6 +112,10 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
                 f"curriculum start and step must lie in (0, 1], got {c.start} and {c.step}"
             )
         check_positive("curriculum.episodes", c.episodes)
+        if not 0.0 <= self.reach_prob <= 1.0:
+            raise UserError(f"reach_prob must lie in [0, 1], got {self.reach_prob}")
+        check_range("reach_s", self.reach_s, 0.0, strict=True)
+        check_range("reach_hold_s", self.reach_hold_s, 0.0)
 
 
 class G1WholeBody(G1Walk, G1Balance):
@@ -127,6 +141,15 @@ class G1WholeBody(G1Walk, G1Balance):
         self.level = self.cfg.curriculum.start if self.cfg.curriculum.enabled else 1.0
         self._score = np.zeros(n)  # summed tracking reward of the running episode
         self._block: list[tuple[bool, bool]] = []  # (lasted, tracked well) per finished episode
+        # Reaching motions: a library of arm poses, then per env its hand, poses and timing.
+        if REACH_POSES not in _LIBRARY:  # the same kinematics in every g1-wholebody env
+            _LIBRARY[REACH_POSES] = reach_poses(self.robot, REACH_POSES)
+        self.reach_library = _LIBRARY[REACH_POSES]
+        self.reaching = np.zeros(n, dtype=bool)
+        self.reach_hand = np.zeros((n, REACH_CYCLES), dtype=np.int64)
+        self.reach_pose = np.zeros((n, REACH_CYCLES), dtype=np.int64)
+        self.reach_out = np.ones(n)
+        self.reach_hold = np.ones(n)
         super()._setup()
         self.command[:] = 0.0
         self.torso_adr = self.robot.sensor_adr["torso_quat"]
@@ -163,8 +186,38 @@ class G1WholeBody(G1Walk, G1Balance):
 
     def _reset_task(self, idx: np.ndarray) -> None:
         G1Balance._reset_task(self, idx)  # the arms' motions
+        cfg, k = self.cfg, len(idx)
+        if hasattr(self, "reach_library"):  # (g1-balance's setup resets tasks before ours)
+            self.reaching[idx] = self.rng.random(k) < cfg.reach_prob
+            self.reach_hand[idx] = self.rng.integers(2, size=(k, REACH_CYCLES))
+            self.reach_pose[idx] = self.rng.integers(REACH_POSES, size=(k, REACH_CYCLES))
+            self.reach_out[idx] = self.rng.uniform(*cfg.reach_s, size=k)
+            self.reach_hold[idx] = self.rng.uniform(*cfg.reach_hold_s, size=k)
         self._draw_commands(idx)  # velocity, torso and height
         self._score[idx] = 0.0
+
+    def arm_reference(self, t: np.ndarray) -> np.ndarray:
+        """``g1-balance``'s references, and for the reaching envs: after 0.5 s at home, cycles
+        of out (smoothstep to the cycle's pose), hold, back, and a pause as long as the way
+        out."""
+        ref = G1Balance.arm_reference(self, t)
+        rows = np.flatnonzero(self.reaching)
+        if not len(rows):
+            return ref
+        out, hold = self.reach_out[rows], self.reach_hold[rows]
+        period = 3.0 * out + hold
+        tt = np.maximum(t[rows] - 0.5, 0.0)
+        cycle = np.minimum((tt // period).astype(np.int64), REACH_CYCLES - 1)
+        phase = tt - cycle * period
+        s = np.clip(np.minimum(phase / out, (2.0 * out + hold - phase) / out), 0.0, 1.0)
+        s = s * s * (3.0 - 2.0 * s)  # smoothstep: no velocity jump at either end
+        hand = self.reach_hand[rows, cycle]
+        pose = self.reach_library[hand, self.reach_pose[rows, cycle]]  # [k, 7] offsets
+        offset = np.zeros((len(rows), 14))
+        cols = hand[:, None] * 7 + np.arange(7)
+        np.put_along_axis(offset, cols, s[:, None] * pose, axis=1)
+        ref[rows] = np.clip(self.arm_default + offset, self.arm_low, self.arm_high)
+        return ref
 
     # -- observation --------------------------------------------------------------------------
     def _task_obs_dim(self) -> int:
@@ -261,6 +314,61 @@ class G1WholeBody(G1Walk, G1Balance):
 
     def load_state_dict(self, state: dict) -> None:
         self.level = float(state["level"])
+
+
+REACH_POSES = 64
+"""Poses per hand in the reaching library."""
+REACH_CYCLES = 8
+"""Reaches per episode (the last is held on if an episode outlasts them)."""
+_LIBRARY: dict[int, np.ndarray] = {}
+
+
+def reach_poses(
+    robot,
+    n: int,
+    seed: int = 0,
+    low: tuple[float, float, float] = (0.15, -0.15, -0.45),
+    high: tuple[float, float, float] = (0.65, 0.45, 0.35),
+    iterations: int = 60,
+) -> np.ndarray:
+    """[2, n, 7] arm poses (offsets from the default pose; left hand first, joints in
+    ``LEFT_ARM`` / ``RIGHT_ARM`` order) that bring the palm towards points drawn uniformly in
+    a box around the robot's front, in the pelvis frame of the home pose (x forward from
+    0.15 to 0.65 m, y towards the hand's side from -0.15 to 0.45 m, z from 0.45 m below the
+    pelvis to 0.35 m above it): near and beyond arm's length, up high and down to the knees.
+    Damped least squares on the arm's 7 joints from the home pose, joint limits enforced; a
+    point out of reach (measured: the palms end between 0.15 m below the pelvis and 0.35 m
+    above it, up to 0.46 m in front) gives the arm stretched towards it, the pose in which
+    an upper layer would ask System 0 to lean or crouch."""
+    m = robot.model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    jac = np.zeros((3, m.nv))
+    arm_idx = np.array([robot.joint_names.index(j) for j in ARM_JOINTS])
+    out = np.zeros((2, n, 7))
+    home = robot.default_qpos
+    for h, side in enumerate(("left", "right")):
+        site = m.site(f"{side}_palm").id
+        cols = arm_idx[7 * h : 7 * h + 7]
+        qadr, dofs = robot.qpos_adr[cols], robot.qvel_adr[cols]
+        lo, hi = robot.joint_low[cols], robot.joint_high[cols]
+        points = rng.uniform(low, high, size=(n, 3))
+        if side == "right":
+            points[:, 1] *= -1.0
+        for i, p in enumerate(points):
+            target = home[:3] + p
+            d.qpos[:] = home
+            for _ in range(iterations):
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_comPos(m, d)
+                err = target - d.site_xpos[site]
+                norm = np.linalg.norm(err)
+                if norm < 1e-3:
+                    break
+                dq = ik_step(m, d, jac, site, dofs, err * min(1.0, 0.05 / norm), 0.05)
+                d.qpos[qadr] = np.clip(d.qpos[qadr] + dq, lo, hi)
+            out[h, i] = d.qpos[qadr] - home[qadr]
+    return out
 
 
 def _yaw(quat: np.ndarray) -> np.ndarray:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from physiflow.envs import make
 from physiflow.envs.g1.wholebody import Curriculum, G1WholeBody, WholeBodyConfig
 from physiflow.errors import UserError
 
@@ -140,3 +141,23 @@ def test_reaching_motions_go_out_hold_and_come_back(env):
         mujoco.mj_kinematics(m, d)
         ahead.append(d.site_xpos[site][0] - home[0])
     assert np.median(ahead) > 0.1, np.median(ahead)
+
+
+def test_the_walk_and_balance_views_are_their_tasks_observations():
+    """g1-walk's and g1-balance's policies run on g1-wholebody episodes through
+    ``policy_view``: proprioception, then the walk task's command and gait clock, or the
+    arm references now and ahead, column for column."""
+    from physiflow.envs.g1.balance import G1Balance
+    from physiflow.envs.g1.walk import G1Walk
+
+    e = make("g1-wholebody", num_envs=2, seed=4, options=("randomization.obs_noise=0",))
+    obs = e.reset()["policy"]
+    for _ in range(3):
+        obs = e.step(np.zeros((2, e.spec.action_space.dim)))[0]["policy"]
+    common = obs.shape[1] - e._task_obs_dim()
+    walk, arms = obs[:, e.policy_view("g1-walk")], obs[:, e.policy_view("g1-balance")]
+    np.testing.assert_array_equal(walk[:, :common], obs[:, :common])
+    np.testing.assert_allclose(walk[:, common:], G1Walk._task_obs(e), atol=1e-6)
+    np.testing.assert_allclose(arms[:, common:], G1Balance._task_obs(e), atol=1e-6)
+    with pytest.raises(UserError, match="no view for 'g1-stand'"):
+        e.policy_view("g1-stand")

@@ -228,6 +228,20 @@ class G1WholeBody(G1Walk, G1Balance):
         torso[:, 3] -= self.cfg.command_height[1]
         return np.concatenate([G1Walk._task_obs(self), G1Balance._task_obs(self), torso], 1)
 
+    def policy_view(self, task: str) -> np.ndarray:
+        """The columns of this task's ``policy`` observation that form ``task``'s (``g1-walk``:
+        proprioception and the velocity command with its gait clock; ``g1-balance``:
+        proprioception and the arm references), so that those tasks' policies run on the same
+        episodes (their ``velocity`` and ``privileged`` groups are this task's)."""
+        walk = G1Walk._task_obs_dim(self)
+        arms = G1Balance._task_obs_dim(self)
+        common = self.spec.obs_shapes["policy"][0] - self._task_obs_dim()
+        if task == "g1-walk":
+            return np.arange(common + walk)
+        if task == "g1-balance":
+            return np.r_[np.arange(common), common + walk + np.arange(arms)]
+        raise UserError(f"g1-wholebody has no view for {task!r}; expected g1-walk or g1-balance")
+
     # -- measurement --------------------------------------------------------------------------
     def torso_angles(self) -> np.ndarray:
         """[N, 3] the torso's roll and pitch against gravity and its yaw against the pelvis."""

@@ -172,7 +172,8 @@ class PPORunner:
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.recent_lengths: deque[int] = deque(maxlen=100)
         self.interval_returns: list[float] = []  # episodes finished since the last log row
-        self.term_sums: dict[str, float] = {}  # named reward terms, summed since the last log
+        # named reward terms and task metrics, summed since the last log
+        self.term_sums: dict[str, float] = {}
         self.term_count = 0
         self.success_sum = self.success_count = 0
         self.obs = self._to_torch(self.env.reset())
@@ -207,8 +208,11 @@ class PPORunner:
                 self.model.env_action(action).cpu().numpy()
             )
             done = terminated | truncated
-            for name, term in info.get("reward_terms", {}).items():
-                self.term_sums[name] = self.term_sums.get(name, 0.0) + float(term.sum())
+            for group in ("reward_terms", "metrics"):  # logged as reward/NAME, metrics/NAME
+                prefix = "reward/" if group == "reward_terms" else "metrics/"
+                for name, term in info.get(group, {}).items():
+                    key = prefix + name
+                    self.term_sums[key] = self.term_sums.get(key, 0.0) + float(np.sum(term))
             self.term_count += len(reward)
             self.ep_return += reward
             self.ep_length += 1
@@ -296,10 +300,7 @@ class PPORunner:
                         "episode_length_100": _mean(self.recent_lengths),
                         "episodes": self.episodes,
                         **stats,
-                        **{
-                            f"reward/{k}": v / max(self.term_count, 1)
-                            for k, v in self.term_sums.items()
-                        },
+                        **{k: v / max(self.term_count, 1) for k, v in self.term_sums.items()},
                     }
                     if self.success_count:
                         row["success_rate"] = self.success_sum / self.success_count

@@ -1,0 +1,193 @@
+"""The whole-body System 0 (``g1-wholebody``): learning curves, the tracking table beside
+``g1-walk``'s and ``g1-balance``'s policies on the same episodes, walking while the arms reach,
+and a video.
+
+The policies are trained with the CLI (resumable; kill and ``--resume`` at will):
+
+    physiflow train ppo --preset g1-wholebody --out training/g1-wholebody-teacher
+    physiflow train distill --teacher training/g1-wholebody-teacher \\
+        --out training/g1-wholebody-student
+    physiflow export checkpoint training/g1-wholebody-student -o checkpoints/g1-wholebody
+
+then measured here:
+
+    python benchmarks/g1_wholebody.py [--episodes 100] [--seeds 3] [--sections ...]
+
+Sections: ``table`` (every policy on the same 20 s episodes of the full command ranges, with
+pushes of 30-100 N, domain randomisation, random arm motions, gestures and reaches;
+evaluation seeds 10,000 + 100,000 k, never used in training), ``walk-reach`` (velocity
+commands up to 0.5 m/s, every episode reaching), ``curves`` (docs/g1_wholebody.png) and
+``video`` (docs/g1-wholebody.mp4). ``g1-walk`` and ``g1-balance`` read their own columns of
+the same observation (``G1WholeBody.policy_view``); they were trained at 500 Hz physics and
+run here at the task's 1 kHz. Results: ``results/g1_wholebody.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physiflow.rl.evaluate import evaluate, policy_actor, record_video
+from physiflow.utils.loaders import load_policy
+from physiflow.utils.logging import read_metrics
+
+HERE = Path(__file__).parent
+ROOT = HERE.parent
+RESULT = HERE / "results" / "g1_wholebody.json"
+POLICIES = {
+    "wholebody (student)": ROOT / "checkpoints" / "g1-wholebody",
+    "wholebody (teacher)": ROOT / "training" / "g1-wholebody-teacher",
+    "g1-walk": ROOT / "training" / "g1-walk",
+    "g1-balance": ROOT / "checkpoints" / "g1-balance",
+}
+EVAL = ("curriculum.enabled=false",)
+"""Evaluation: every command range at its full span."""
+WALK_REACH = (
+    *EVAL,
+    "reach_prob=1",
+    "zero_command_prob=0",
+    "command_vx=-0.5,0.5",
+    "command_vy=-0.3,0.3",
+)
+METRICS = (
+    "lin_vel_error",
+    "yaw_rate_error",
+    "torso_error_rad",
+    "height_error_m",
+    "arm_tracking_error_rad",
+)
+GOALS = {
+    "no_fall": 0.97,
+    "lin_vel_error": 0.15,
+    "yaw_rate_error": 0.3,
+    "torso_error_rad": 0.1,
+    "height_error_m": 0.03,
+    "arm_tracking_error_rad": 0.05,
+}
+"""The task's targets: no fall in at least 97 % of episodes, errors at most these."""
+
+
+def actor_for(name: str, path: Path):
+    """A factory env -> act for the policy at ``path`` on g1-wholebody episodes: its own
+    actor, or, for the other tasks' policies, their view of the observation."""
+    loaded = load_policy(path)
+    if name in ("g1-walk", "g1-balance"):
+        act = policy_actor(loaded.model)
+
+        def factory(env):
+            cols = env.policy_view(name)
+            return lambda obs: act({**obs, "policy": obs["policy"][:, cols]})
+
+        return factory
+    return loaded.actor
+
+
+def measure(options: tuple[str, ...], episodes: int, seeds: int) -> dict:
+    """Every available policy on the same episodes (``seeds`` evaluation seeds)."""
+    out = {}
+    for name, path in POLICIES.items():
+        if not path.exists():
+            out[name] = {"missing": str(path.relative_to(ROOT))}
+            continue
+        factory = actor_for(name, path)
+        per_seed = []
+        start = time.perf_counter()
+        for k in range(seeds):
+            r = evaluate(
+                factory,
+                "g1-wholebody",
+                episodes,
+                seed=10_000 + 100_000 * k,
+                bind_to_env=True,
+                env_kwargs={"options": options},
+            )
+            per_seed.append({"no_fall": r["success_rate"], **{m: r[m] for m in METRICS}})
+        row = {key: round(float(np.mean([s[key] for s in per_seed])), 4) for key in per_seed[0]}
+        row["no_fall_per_seed"] = [s["no_fall"] for s in per_seed]
+        row["wall_s"] = round(time.perf_counter() - start, 1)
+        out[name] = row
+        print(name, json.dumps(row), flush=True)
+    return out
+
+
+def curves(png: Path) -> dict:
+    """Teacher's episode return and no-fall share, student's DAgger loss and falls."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    teacher = ROOT / "training" / "g1-wholebody-teacher" / "metrics.jsonl"
+    student = ROOT / "training" / "g1-wholebody-student" / "metrics.jsonl"
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    drawn = {}
+    if teacher.exists():
+        rows = read_metrics(teacher)
+        steps = [r["step"] / 1e6 for r in rows]
+        axes[0].plot(steps, [r.get("episode_return_100", np.nan) for r in rows])
+        axes[0].set(xlabel="teacher env steps (M)", ylabel="episode return (last 100)")
+        axes[1].plot(steps, [r.get("metrics/curriculum_level", np.nan) for r in rows])
+        axes[1].set(xlabel="teacher env steps (M)", ylabel="command curriculum level")
+        drawn["teacher_steps"] = rows[-1]["step"]
+    if student.exists():
+        rows = read_metrics(student)
+        it = [r["iteration"] for r in rows]
+        axes[2].plot(it, [r["loss/distill"] for r in rows], label="DAgger loss")
+        axes[2].set(xlabel="DAgger iteration", ylabel="loss (normalised actions)")
+        drawn["student_iterations"] = rows[-1]["iteration"]
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle("g1-wholebody: the privileged teacher (PPO) and its student (DAgger)")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return {"png": str(png.relative_to(ROOT)), **drawn}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--sections",
+        nargs="+",
+        default=["table", "walk-reach", "curves", "video"],
+        choices=["table", "walk-reach", "curves", "video"],
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    result = json.loads(RESULT.read_text()) if RESULT.exists() else {}
+    result.update(
+        date=time.strftime("%Y-%m-%d %H:%M"), episodes=args.episodes, seeds=args.seeds, goals=GOALS
+    )
+    if "table" in args.sections:
+        result["table"] = measure(EVAL, args.episodes, args.seeds)
+    if "walk-reach" in args.sections:
+        result["walk_reach"] = measure(WALK_REACH, args.episodes, 1)
+    if "curves" in args.sections:
+        result["curves"] = curves(ROOT / "docs" / "g1_wholebody.png")
+    if "video" in args.sections:
+        name = next((n for n, p in POLICIES.items() if p.exists() and "wholebody" in n), None)
+        if name is not None:
+            mp4 = ROOT / "docs" / "g1-wholebody.mp4"
+            frames = record_video(
+                actor_for(name, POLICIES[name]),
+                "g1-wholebody",
+                mp4,
+                seed=10_001,
+                env_kwargs={"options": (*EVAL, "reach_prob=1")},
+            )
+            result["video"] = {"policy": name, "path": str(mp4.relative_to(ROOT)), "frames": frames}
+    RESULT.parent.mkdir(parents=True, exist_ok=True)
+    RESULT.write_text(json.dumps(result, indent=1))
+    print(json.dumps({k: v for k, v in result.items() if k not in ("table", "walk_reach")}))
+
+
+if __name__ == "__main__":
+    main()

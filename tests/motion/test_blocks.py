@@ -1,0 +1,134 @@
+"""PhysiFlow's upper-system pieces against numbers worked out by hand: the CVAE's KL and
+reparameterisation, the SigLIP loss, Gemma's blocks and RoPE."""
+
+import math
+
+import pytest
+import torch
+
+from physiflow.errors import UserError
+from physiflow.motion.cvae import CurriculumConfig, SemanticCVAE, gaussian_kl, reparameterize
+from physiflow.motion.gemma import GemmaStack, MultiQueryAttention, RMSNorm, apply_rope, rope_angles
+from physiflow.motion.siglip import SigLIP, ViT, siglip_loss
+
+
+def test_gaussian_kl_by_hand():
+    # dim 0: N(1, 1) against N(0, 2^2): log 2 + (1 + 1) / 8 - 1/2 = 0.4431472
+    # dim 1: the same Gaussian on both sides: 0
+    mu_q, logvar_q = torch.tensor([1.0, 0.3]), torch.tensor([0.0, -1.0])
+    mu_p, logvar_p = torch.tensor([0.0, 0.3]), torch.tensor([math.log(4.0), -1.0])
+    kl = gaussian_kl(mu_q, logvar_q, mu_p, logvar_p)
+    assert kl.item() == pytest.approx(math.log(2.0) + 0.25 - 0.5, abs=1e-6)
+    # and against a Monte-Carlo estimate of E_q[log q - log p]
+    q = torch.distributions.Normal(mu_q, (0.5 * logvar_q).exp())
+    p = torch.distributions.Normal(mu_p, (0.5 * logvar_p).exp())
+    z = q.sample(torch.Size([200_000]))
+    mc = (q.log_prob(z) - p.log_prob(z)).sum(-1).mean()
+    assert mc.item() == pytest.approx(kl.item(), abs=0.01)
+
+
+def test_reparameterisation_by_hand():
+    # z = mu + exp(logvar / 2) eps: [1 + 2 * 0.5, -2 + 1 * (-1)] = [2, -3];
+    # dz/dmu = 1, dz/dlogvar = eps * sigma / 2 = [0.5, -0.5]
+    mu = torch.tensor([1.0, -2.0], requires_grad=True)
+    logvar = torch.tensor([math.log(4.0), 0.0], requires_grad=True)
+    z = reparameterize(mu, logvar, torch.tensor([0.5, -1.0]))
+    assert torch.allclose(z, torch.tensor([2.0, -3.0]))
+    z.sum().backward()
+    assert torch.allclose(mu.grad, torch.ones(2))
+    assert torch.allclose(logvar.grad, torch.tensor([0.5, -0.5]))
+
+
+def test_siglip_loss_on_a_two_by_two_batch_by_hand():
+    # x = y = the unit vectors e1, e2; t = 1, b = 0: logits = identity.
+    # Positives: log sigmoid(1) = -0.3132617 twice; negatives: log sigmoid(-(0)) = -log 2 twice.
+    # L = (2 * 0.3132617 + 2 * 0.6931472) / 2 = 1.0064089
+    x = torch.eye(2) * 3.0  # normalised inside
+    y = torch.eye(2)
+    loss = siglip_loss(x, y, torch.tensor(0.0), torch.tensor(0.0))
+    assert loss.item() == pytest.approx(1.0064089, abs=1e-6)
+    # At SigLIP's initialisation (t = 10, b = -10): positives at logit 0, negatives at -10.
+    loss = siglip_loss(x, y, torch.tensor(math.log(10.0)), torch.tensor(-10.0))
+    expect = (2 * math.log(2.0) + 2 * math.log1p(math.exp(-10.0))) / 2
+    assert loss.item() == pytest.approx(expect, abs=1e-6)
+
+
+def test_siglip_towers_train_towards_matching_pairs():
+    torch.manual_seed(0)
+    model = SigLIP(ViT(image_size=16, patch=8, width=16, heads=2, depth=1), text_dim=8, embed=8)
+    image = torch.rand(4, 3, 16, 16)
+    feats, mask = torch.randn(4, 3, 8), torch.ones(4, 3, dtype=torch.bool)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    first = model.loss(image, feats, mask).item()
+    for _ in range(60):
+        loss = model.loss(image, feats, mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.5 * first
+    # shared texts: explicit labels
+    labels = torch.tensor([[1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, 1.0]])
+    assert model.loss(image, feats[:2], mask[:2], labels).isfinite()
+
+
+def test_rmsnorm_by_hand():
+    # x = [3, 4]: rms = sqrt(12.5) = 3.5355339, x / rms = [0.8485281, 1.1313708]; weight 0: scale 1
+    norm = RMSNorm(2, eps=0.0)
+    assert torch.allclose(norm(torch.tensor([3.0, 4.0])), torch.tensor([0.8485281, 1.1313708]))
+    with torch.no_grad():
+        norm.weight.fill_(1.0)  # scale 1 + w = 2
+    assert torch.allclose(norm(torch.tensor([3.0, 4.0])), torch.tensor([1.6970563, 2.2627417]))
+
+
+def test_rope_rotates_by_position_and_attention_sees_only_offsets():
+    torch.manual_seed(0)
+    d = 8
+    q, k = torch.randn(d), torch.randn(d)
+    cos, sin = rope_angles(torch.arange(12.0), d)
+
+    def at(x, p):
+        return apply_rope(x[None], cos[p : p + 1], sin[p : p + 1])[0]
+
+    assert torch.allclose(at(q, 0), q)  # position 0: no rotation
+    assert torch.allclose(at(q, 5).norm(), q.norm())  # a rotation
+    # <rope(q, m), rope(k, n)> depends on m - n only
+    for m, n, s in ((3, 1, 4), (7, 7, 2), (2, 6, 5)):
+        assert torch.allclose(at(q, m) @ at(k, n), at(q, m + s) @ at(k, n + s), atol=1e-5)
+    # the first pair rotates by exactly the position (frequency base^0 = 1)
+    c, s_ = math.cos(3.0), math.sin(3.0)
+    x = torch.tensor([1.0, 0.0] + [0.0] * (d - 2))
+    assert torch.allclose(at(x, 3)[:2], torch.tensor([c, s_]), atol=1e-6)
+    with pytest.raises(ValueError, match="even"):
+        rope_angles(torch.arange(3.0), 5)
+
+
+def test_gemma_blocks_shapes_one_kv_head_and_causality():
+    torch.manual_seed(0)
+    attn = MultiQueryAttention(dim=16, heads=4)
+    assert attn.kv.out_features == 2 * 4  # one key head and one value head of width 16 / 4
+    stack = GemmaStack(dim=16, heads=4, depth=2, causal=True)
+    x = torch.randn(2, 5, 16)
+    y = stack(x)
+    assert y.shape == (2, 5, 16)
+    x2 = x.clone()
+    x2[:, 3:] += 1.0  # later tokens change: earlier outputs must not
+    y2 = stack(x2)
+    assert torch.allclose(y[:, :3], y2[:, :3], atol=1e-6)
+    assert not torch.allclose(y[:, 3:], y2[:, 3:])
+    full = GemmaStack(dim=16, heads=4, depth=1, causal=False)
+    assert not torch.allclose(full(x)[:, :3], full(x2)[:, :3])
+
+
+def test_the_cvae_prior_and_posterior_and_the_curriculum():
+    torch.manual_seed(0)
+    cvae = SemanticCVAE(width=16, latent=4, motion_dim=3, heads=2, depth=1)
+    motion, c = torch.randn(2, 10, 3), torch.randn(2, 16)
+    z, kl = cvae.loss_terms(motion, c, torch.zeros(2, 4))
+    mu_q, _ = cvae.posterior_of(motion, c)
+    assert torch.allclose(z, mu_q)  # eps = 0: the posterior mean
+    assert kl.shape == (2,) and (kl >= 0).all()
+    cur = CurriculumConfig(beta=0.1, kl_start=10, kl_warmup=20, steps_schedule=(0, 5, 50))
+    assert [cur.kl_weight(s) for s in (0, 10, 20, 30, 99)] == pytest.approx([0, 0, 0.05, 0.1, 0.1])
+    assert [cur.max_instruction_steps(s) for s in (0, 4, 5, 49, 50)] == [1, 1, 2, 2, 3]
+    with pytest.raises(UserError, match="steps_schedule must start at 0"):
+        CurriculumConfig(steps_schedule=(1, 2))

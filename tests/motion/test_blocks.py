@@ -132,3 +132,29 @@ def test_the_cvae_prior_and_posterior_and_the_curriculum():
     assert [cur.max_instruction_steps(s) for s in (0, 4, 5, 49, 50)] == [1, 1, 2, 2, 3]
     with pytest.raises(UserError, match="steps_schedule must start at 0"):
         CurriculumConfig(steps_schedule=(1, 2))
+
+
+def test_the_latent_flow_learns_a_chunk_per_latent_and_samples_it():
+    """System 1: two latents, two target chunks; after a short fit the sampler (the shared
+    Euler integrator of vla/flow.py) lands near each latent's chunk, and the conditioning
+    tokens never read the noisy actions."""
+    from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
+
+    torch.manual_seed(0)
+    cfg = LatentFlowConfig(latent=2, state_dim=3, motion_dim=2, chunk=4, width=32, heads=2, depth=1)
+    model = LatentFlow(cfg)
+    z = torch.eye(2)
+    state = torch.zeros(2, 3)
+    target = torch.stack([torch.full((4, 2), 0.8), torch.full((4, 2), -0.8)])
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(400):
+        zz, tt = z.repeat(16, 1), target.repeat(16, 1, 1)
+        loss = model.flow_loss(zz, state.repeat(16, 1), tt, generator=g).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    chunk = model.sample(z, state, generator=torch.Generator().manual_seed(2))
+    assert chunk.shape == (2, 4, 2)
+    assert (chunk - target).abs().mean() < 0.2, (chunk - target).abs().mean()
+    assert not model.mask[:2, 2:].any() and model.mask[2:].all()

@@ -1,0 +1,85 @@
+"""PhysiFlow's System 1: latent flow matching. A small Gemma transformer turns System 2's
+semantic-motion latent z and the robot's state of now into a chunk of H whole-body motion
+targets at 50 Hz (arm joints, torso orientation and height, base velocity: the command space
+of the whole-body System 0), by flow matching in the convention of ``vla/flow.py`` (tau = 0
+is noise; the sampler and the loss's pieces are that module's).
+
+"Latent": the flow is conditioned on z, System 2's latent, rather than run in the latent
+space of a separate motion autoencoder: the CVAE's posterior already compresses the upcoming
+motion into z, and a second autoencoder would add a model and a training stage between
+System 2's intent and the motion without a measured gain here.
+
+Tokens: [z, state, a_1 .. a_H]. The two conditioning tokens attend to each other; the action
+tokens attend to both and to every action token (a prefix-LM mask: the chunk is denoised as
+a whole, as pi0's action expert does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from physiflow.motion.gemma import GemmaBlock, RMSNorm, rope_angles
+from physiflow.vla.blocks import sinusoidal
+from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
+
+
+@dataclass(frozen=True)
+class LatentFlowConfig:
+    latent: int = 32
+    state_dim: int = 34
+    motion_dim: int = 21
+    chunk: int = 50
+    width: int = 96
+    heads: int = 4
+    depth: int = 3
+    flow_steps: int = 10
+
+
+class LatentFlow(nn.Module):
+    def __init__(self, cfg: LatentFlowConfig):
+        super().__init__()
+        self.cfg = c = cfg
+        w = c.width
+        self.z_in = nn.Linear(c.latent, w)
+        self.state_in = nn.Linear(c.state_dim, w)
+        self.action_in = nn.Linear(c.motion_dim, w)
+        self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
+        self.blocks = nn.ModuleList(GemmaBlock(w, c.heads) for _ in range(c.depth))
+        self.norm = RMSNorm(w)
+        self.action_out = nn.Linear(w, c.motion_dim)
+        n = c.chunk + 2
+        mask = torch.ones(n, n, dtype=torch.bool)
+        mask[:2, 2:] = False  # the conditioning tokens do not read the noisy actions
+        self.register_buffer("mask", mask, persistent=False)
+        cos, sin = rope_angles(torch.arange(n), w // c.heads)
+        self.register_buffer("cos", cos, persistent=False)
+        self.register_buffer("sin", sin, persistent=False)
+
+    def velocity(self, z: Tensor, state: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
+        """v(a^tau, tau | z, state): [B, H, D] -> [B, H, D]."""
+        w = self.cfg.width
+        t = sinusoidal(tau * 1000.0, w)[:, None].expand(-1, x_tau.shape[1], -1)
+        actions = self.time_mlp(torch.cat([self.action_in(x_tau), t], -1))
+        h = torch.cat([self.z_in(z)[:, None], self.state_in(state)[:, None], actions], 1)
+        for blk in self.blocks:
+            h = blk(h, self.cos, self.sin, self.mask)
+        return self.action_out(self.norm(h)[:, 2:])
+
+    def flow_loss(self, z: Tensor, state: Tensor, motion: Tensor, generator=None) -> Tensor:
+        """|| v(a^tau, tau) - (a - w) ||^2 averaged, tau from ``sample_tau``; [B] per sample."""
+        noise = torch.randn(motion.shape, generator=generator).to(motion)
+        tau = sample_tau(motion.shape[0], generator=generator).to(motion)
+        v = self.velocity(z, state, interpolate(motion, noise, tau), tau)
+        return F.mse_loss(v, velocity_target(motion, noise), reduction="none").mean((1, 2))
+
+    @torch.no_grad()
+    def sample(self, z: Tensor, state: Tensor, generator=None, noise: Tensor | None = None):
+        """A motion chunk [B, H, D]: ``flow_steps`` Euler steps from Gaussian noise."""
+        c = self.cfg
+        if noise is None:
+            noise = torch.randn(z.shape[0], c.chunk, c.motion_dim, generator=generator).to(z)
+        return euler(lambda x, t: self.velocity(z, state, x, t), noise, c.flow_steps)

@@ -139,7 +139,8 @@ def test_chunk_queue_blends_overlapping_chunks():
 
 
 def test_cosine_schedule_warms_up_and_ends_at_a_tenth():
-    from physiflow.vla.train import VLATrainConfig, learning_rate
+    from physiflow.utils.fit import learning_rate
+    from physiflow.vla.train import VLATrainConfig
 
     cfg = VLATrainConfig(lr=1e-3, steps=1000)
     assert learning_rate(cfg, 0, 0.0) == pytest.approx(1e-3 / 200)

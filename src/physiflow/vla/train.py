@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -15,10 +14,9 @@ from torch import nn
 
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
-from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
-from physiflow.utils.distributed import broadcast_float, parameter_checksum, wrap_ddp
-from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
+from physiflow.utils.distributed import wrap_ddp
+from physiflow.utils.fit import Fit, fit
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding, words
@@ -209,44 +207,6 @@ def build(
     return model, words_module
 
 
-def learning_rate(cfg: VLATrainConfig, step: int, time_fraction: float) -> float:
-    """The step size at ``step``; ``time_fraction`` is the share of the time budget used."""
-    warm = min(1.0, (step + 1) / 200)
-    if cfg.lr_schedule == "constant":
-        return cfg.lr * warm
-    progress = min(1.0, max(step / max(cfg.steps, 1), time_fraction))
-    return cfg.lr * warm * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress)))
-
-
-def step_generator(seed: int, rank: int, step: int) -> torch.Generator:
-    """The randomness of one training step (flow noise and tau) on one rank: seeded by
-    (seed, rank, step), so a resumed run draws exactly what the uninterrupted one would
-    have, on any number of ranks, without saving generator states."""
-    return torch.Generator().manual_seed((seed * 1_000_003 + rank) * 1_000_033 + step)
-
-
-class Batches:
-    """Each rank's share of every epoch's permutation (DistributedSampler, seeded by seed and
-    epoch), ``per_rank`` samples a step; ``at(step)`` is a pure function of the step."""
-
-    def __init__(self, n: int, per_rank: int, world: int, rank: int, seed: int):
-        from torch.utils.data.distributed import DistributedSampler
-
-        self.sampler = DistributedSampler(
-            range(n), num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True
-        )
-        self.per_rank = min(per_rank, len(self.sampler))
-        self.per_epoch = len(self.sampler) // self.per_rank
-        self._epoch, self._order = -1, np.zeros(0, dtype=np.int64)
-
-    def at(self, step: int) -> np.ndarray:
-        epoch, k = divmod(step, self.per_epoch)
-        if epoch != self._epoch:
-            self.sampler.set_epoch(epoch)
-            self._epoch, self._order = epoch, np.fromiter(iter(self.sampler), dtype=np.int64)
-        return self._order[k * self.per_rank : (k + 1) * self.per_rank]
-
-
 def train_vla(cfg: VLATrainConfig) -> dict:
     resume = cfg.resume is not None
     if resume:
@@ -289,54 +249,29 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         vocab,
         int(data.count.max()) if data.multistep else 0,
     )
-    modules = [model] + ([word_emb] if word_emb is not None else [])
-    for m in modules:
-        m.to(run.device)
+    modules = {"model": model} | ({"words": word_emb} if word_emb is not None else {})
     # The flow expert reads only the keys and values of the backbone's last layer, so that
     # layer's output half gets no gradient; with head "both" the expert also sits out the
     # token pre-training steps.
     unused = cfg.model.head != "tokens"
     objective = wrap_ddp(_Objective(model, word_emb), run.world, find_unused=unused)
-    opt = adamw(modules, cfg.lr, cfg.weight_decay)
-    params = [p for m in modules for p in m.parameters()]
     language = word_emb if word_emb is not None else MiniLM(max_len=model.cfg.max_tokens)
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
-    step, wall_before = 0, 0.0
-    c = run.latest()
-    if c is not None:
-        ckpt.load_into(
-            model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path
+
+    def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
+        b = data.batch(idx, np.random.default_rng([cfg.seed, run.rank, step]))
+        if word_emb is None:
+            b["lang"], b["lang_mask"] = language(b["texts"])
+        b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}
+        tokens = (
+            tokenizer.encode(b["actions"].cpu()).reshape(len(idx), -1).to(run.device)
+            if cfg.model.head != "flow"
+            else None
         )
-        if word_emb is not None:
-            ckpt.load_into(
-                word_emb, {k[6:]: v for k, v in c.model.items() if k.startswith("words.")}, c.path
-            )
-        load_optimizer_state(opt, c.trainer)
-        step, wall_before = int(c.meta["step"]), float(c.trainer_extra["wall_s"])
-        if step >= cfg.steps:
-            import logging
+        return b, tokens, step >= cfg.token_pretrain_steps, generator
 
-            logging.getLogger("physiflow").warning(
-                f"the run is already at step {step} and --steps is {cfg.steps}: nothing to "
-                "train (pass a larger --steps to go on)"
-            )
-    run.begin()
-    batches = Batches(
-        len(ds), max(1, cfg.batch_size // run.world_size), run.world_size, run.rank, cfg.seed
-    )
-    start = time.perf_counter()
-
-    def wall() -> float:  # training seconds, over every session of this run
-        return wall_before + time.perf_counter() - start
-
-    saved = {"step": step}
-
-    def save() -> None:
-        saved["step"] = step
-        state = {f"model.{k}": v for k, v in model.state_dict().items()}
-        if word_emb is not None:
-            state.update({f"words.{k}": v for k, v in word_emb.state_dict().items()})
-        meta = {
+    def meta() -> dict:
+        return {
             "kind": "vla",
             "env": "g1-reach-standing" if data.multistep else "g1-reach",
             "vla_config": dataclasses.asdict(model.cfg),
@@ -347,69 +282,5 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             "q01": data.q01.tolist(),
             "q99": data.q99.tolist(),
         }
-        run.save(
-            step, model=state, trainer=optimizer_state(opt), extra={"wall_s": wall()}, meta=meta
-        )
 
-    limit = float("inf") if cfg.minutes is None else cfg.minutes * 60.0
-    sums: dict[str, torch.Tensor] = {}
-    # With a time budget the bar counts training seconds (the step limit may be far away).
-    timed = cfg.minutes is not None
-    bar = run.progress(
-        round(limit) if timed else cfg.steps,
-        round(wall()) if timed else step,
-        desc=f"vla {cfg.model.head}",
-        unit="s" if timed else "it",
-        enabled=cfg.progress,
-    )
-
-    def time_used() -> float:  # share of the time budget; rank 0's clock on every rank, so
-        # that all ranks stop at the same step and use the same step size
-        return broadcast_float(wall() / limit)
-
-    # One read of the clock per step (under torchrun, one broadcast): it decides both whether
-    # the budget is spent and the step size.
-    while step < cfg.steps and (used := time_used()) < 1.0:
-        idx = batches.at(step)
-        b = data.batch(idx, np.random.default_rng([cfg.seed, run.rank, step]))
-        if word_emb is None:
-            b["lang"], b["lang_mask"] = language(b["texts"])
-        b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}
-        tokens = (
-            tokenizer.encode(b["actions"].cpu()).reshape(len(idx), -1).to(run.device)
-            if cfg.model.head != "flow"
-            else None
-        )
-        use_flow = step >= cfg.token_pretrain_steps
-        out = objective(b, tokens, use_flow, step_generator(cfg.seed, run.rank, step))
-        opt.zero_grad()
-        out["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        set_lr(opt, learning_rate(cfg, step, used))
-        opt.step()
-        step += 1
-        for k, v in out.items():
-            sums[k] = sums.get(k, 0.0) + v.detach()
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
-            means = {k: float(v) / n for k, v in sums.items()}
-            run.log(
-                {
-                    "step": step,
-                    "wall_s": round(wall(), 3),
-                    "lr": opt.param_groups[0]["lr"],
-                    **{f"loss/{k}": v for k, v in means.items()},
-                }
-            )
-            bar.set_postfix(step=step, loss=f"{means['loss']:.3f}")
-            sums = {}
-        if step % cfg.save_every == 0 or step == cfg.steps:
-            save()
-        bar.update(min(round(wall()), bar.total) - bar.n if timed else 1)
-    if saved["step"] != step:
-        save()  # stopped by the time limit between saves
-    bar.close()
-    summary = {"final_step": step, "wall_s": round(wall(), 1), "world_size": run.world_size}
-    if run.world_size > 1:  # every rank reports its weights' checksum: they must agree
-        summary.update(rank=run.rank, param_checksum=parameter_checksum(model))
-    return run.finish(summary)
+    return fit(cfg, run, Fit(modules, objective, inputs, meta, len(ds), f"vla {cfg.model.head}"))

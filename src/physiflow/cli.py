@@ -26,6 +26,8 @@ commands:
   train bc    behaviour cloning from a dataset
   train distill  DAgger: a privileged teacher distilled into a student
   train vla   a vision-language-action model on a g1-reach dataset
+  train siglip     PhysiFlow's System 2 ViT, SigLIP's image-text loss on recorded scenes
+  train physiflow  PhysiFlow's System 2 (CVAE latents, step heads) and System 1 (latent flow)
   record      roll out an expert policy into a LeRobot-layout dataset
   eval DIR    evaluate a run or checkpoint directory; prints one JSON object
   plot DIR... plot learning curves to a PNG
@@ -266,6 +268,32 @@ def _train_vla(argv: list[str]) -> int:
     return 0
 
 
+def _train_siglip(argv: list[str]) -> int:
+    from physiflow.motion.train import SigLIPTrainConfig, train_siglip
+
+    cfg = tyro.cli(
+        SigLIPTrainConfig,
+        args=argv,
+        prog="physiflow train siglip",
+        config=(tyro.conf.OmitArgPrefixes,),
+    )
+    print(json.dumps(train_siglip(cfg)))
+    return 0
+
+
+def _train_physiflow(argv: list[str]) -> int:
+    from physiflow.motion.train import PhysiFlowTrainConfig, train_physiflow
+
+    cfg = tyro.cli(
+        PhysiFlowTrainConfig,
+        args=argv,
+        prog="physiflow train physiflow",
+        config=(tyro.conf.OmitArgPrefixes,),
+    )
+    print(json.dumps(train_physiflow(cfg)))
+    return 0
+
+
 def _eval(argv: list[str]) -> int:
     from physiflow.rl.evaluate import evaluate, record_video, zero_action
     from physiflow.utils.loaders import ActOptions, load_policy
@@ -462,6 +490,8 @@ def main(argv: list[str] | None = None) -> int:
                 "bc": _train_bc,
                 "distill": _train_distill,
                 "vla": _train_vla,
+                "siglip": _train_siglip,
+                "physiflow": _train_physiflow,
             }
             if not rest or rest[0] not in algos:
                 got = rest[0] if rest else "nothing"

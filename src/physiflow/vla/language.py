@@ -33,13 +33,14 @@ class MiniLM:
 
     @torch.no_grad()
     def __call__(self, texts: list[str]) -> tuple[Tensor, Tensor]:
-        new = [t for t in dict.fromkeys(texts) if t not in self.cache]
-        if new:
-            enc = self.tokenizer(new, return_tensors="pt", padding=True, truncation=True)
-            out = self.encoder(**enc, output_hidden_states=True).hidden_states
-            feats = torch.cat([out[0], out[-1]], -1).float().cpu()
-            for t, f, m in zip(new, feats, enc["attention_mask"].bool(), strict=True):
-                self.cache[t] = f[m][: self.max_len]
+        # One instruction at a time: its features then do not depend on which others shared
+        # its batch (padding changes the last bits), so a resumed run computes what an
+        # uninterrupted one did.
+        for t in dict.fromkeys(texts):
+            if t not in self.cache:
+                enc = self.tokenizer([t], return_tensors="pt", truncation=True)
+                out = self.encoder(**enc, output_hidden_states=True).hidden_states
+                self.cache[t] = torch.cat([out[0], out[-1]], -1)[0].float().cpu()[: self.max_len]
         return pad([self.cache[t] for t in texts], self.max_len)
 
 

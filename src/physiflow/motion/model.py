@@ -1,0 +1,178 @@
+"""PhysiFlow's System 2 and System 1 as one trainable model (text §4.2.2).
+
+- **System 2** (neocortical, 10 Hz): the SigLIP-trained ViT's patch tokens, the instruction's
+  token features, the state and the step being carried out, fused by a small transformer
+  into a condition c; from c the CVAE's prior gives the semantic-motion latent z (its mean at
+  run time), and three heads say whether the step is done, whether the instruction can be
+  carried out at all, and how many steps it has (as Psi_0's System 2 does).
+- **System 1** (basal-ganglionic, 50 Hz): ``LatentFlow``, a chunk of motion targets from z
+  and the state of now.
+
+Training is the CVAE's objective with System 1's flow loss as its reconstruction term:
+
+    L = L_flow(motion | z ~ q(z | motion, c), state) + beta(step) KL(q || p(z | c))
+        + aux (L_done + L_refuse + L_count)
+
+``latent="deterministic"`` is the ablation without the KL: z = the prior's mean, trained
+through the flow loss alone (a plain encoder).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import torch
+import tyro
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from physiflow.errors import UserError
+from physiflow.motion.cvae import SemanticCVAE
+from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
+from physiflow.motion.siglip import SigLIP, ViT
+from physiflow.vla.blocks import Block, sinusoidal
+
+
+@dataclass(frozen=True)
+class PhysiFlowConfig:
+    """The architecture. Fields fixed by the data are filled in by the trainer."""
+
+    state_dim: Annotated[int, tyro.conf.Suppress] = 0
+    motion_dim: Annotated[int, tyro.conf.Suppress] = 0
+    image_size: Annotated[int, tyro.conf.Suppress] = 64
+    lang_dim: Annotated[int, tyro.conf.Suppress] = 768
+    max_steps: Annotated[int, tyro.conf.Suppress] = 0
+    chunk: int = 50
+    """H: motion frames per chunk (50 Hz)."""
+    patch: int = 8
+    width: int = 96
+    heads: int = 4
+    vit_depth: int = 2
+    depth: int = 2
+    """System 2's fusion layers over image, words, state and step."""
+    embed: int = 64
+    """SigLIP's embedding width (image and text towers)."""
+    latent: int = 32
+    """z: the semantic-motion latent System 2 sends."""
+    posterior_depth: int = 1
+    flow_depth: int = 3
+    flow_steps: int = 10
+    latent_mode: Literal["cvae", "deterministic"] = "cvae"
+    """``cvae``: posterior in training, prior at run time, KL between them; ``deterministic``:
+    the ablation with z = the prior's mean and no KL."""
+    aux_coef: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("chunk", "patch", "width", "heads", "vit_depth", "depth", "latent"):
+            if getattr(self, name) < 1:
+                raise UserError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.width % self.heads:
+            raise UserError(f"--width {self.width} must be a multiple of --heads {self.heads}")
+        if self.latent_mode not in ("cvae", "deterministic"):
+            raise UserError(
+                f"--latent-mode must be cvae or deterministic, got {self.latent_mode!r}"
+            )
+
+    @property
+    def flow(self) -> LatentFlowConfig:
+        return LatentFlowConfig(
+            latent=self.latent,
+            state_dim=self.state_dim,
+            motion_dim=self.motion_dim,
+            chunk=self.chunk,
+            width=self.width,
+            heads=self.heads,
+            depth=self.flow_depth,
+            flow_steps=self.flow_steps,
+        )
+
+
+IMAGE, LANGUAGE, STATE, STEP = range(4)
+
+
+class PhysiFlowModel(nn.Module):
+    def __init__(self, cfg: PhysiFlowConfig):
+        super().__init__()
+        if cfg.state_dim < 1 or cfg.motion_dim < 1:
+            raise ValueError(f"PhysiFlowConfig needs state_dim and motion_dim >= 1, got {cfg}")
+        self.cfg = c = cfg
+        w = c.width
+        vit = ViT(c.image_size, c.patch, w, c.heads, c.vit_depth)
+        self.siglip = SigLIP(vit, c.lang_dim, c.embed)
+        self.lang_proj = nn.Linear(c.lang_dim, w)
+        self.state_mlp = nn.Sequential(nn.Linear(c.state_dim, w), nn.ReLU(), nn.Linear(w, w))
+        self.step_embed = nn.Embedding(max(c.max_steps, 1), w)
+        self.modality = nn.Embedding(4, w)
+        self.fusion = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
+        self.cvae = SemanticCVAE(w, c.latent, c.motion_dim, c.heads, c.posterior_depth)
+        self.done_head = nn.Sequential(nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, 1))
+        self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
+        self.count_head = nn.Linear(w, max(c.max_steps, 1))
+        self.system1 = LatentFlow(c.flow)
+
+    # -- System 2 -------------------------------------------------------------------------
+    def condition(
+        self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor, step: Tensor
+    ):
+        """c [B, W]: image [B, 3, S, S] in [0, 1], lang [B, L, lang_dim] with its mask, state
+        [B, state_dim], step [B] (the step being carried out)."""
+        b = image.shape[0]
+        parts = [
+            self.siglip.vit.tokens(image) + self.modality.weight[IMAGE],
+            self.lang_proj(lang) + self.modality.weight[LANGUAGE],
+            (self.state_mlp(state) + self.modality.weight[STATE])[:, None],
+            (self.step_embed(step) + self.modality.weight[STEP])[:, None],
+        ]
+        h = torch.cat(parts, 1)
+        h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), self.cfg.width)
+        n_img = parts[0].shape[1]
+        ones = torch.ones(b, n_img, dtype=torch.bool, device=h.device)
+        keep = torch.cat([ones, lang_mask.bool(), ones[:, :2]], 1)
+        mask = None if bool(keep.all()) else keep[:, None, None, :]
+        for blk in self.fusion:
+            h, _ = blk(h, mask)
+        m = keep.to(h.dtype)[..., None]
+        return (h * m).sum(1) / m.sum(1).clamp(min=1.0)
+
+    def heads(self, c: Tensor, state: Tensor, query: Tensor):
+        """Logits of "step ``query`` is done" [B], "cannot be carried out" [B], and the step
+        count [B, max_steps]."""
+        done = self.done_head(torch.cat([c, self.state_mlp(state), self.step_embed(query)], -1))
+        return done[:, 0], self.refuse_head(c)[:, 0], self.count_head(c)
+
+    def intent(self, c: Tensor) -> Tensor:
+        """z at run time: the prior's mean."""
+        return self.cvae.prior(c)[0]
+
+    # -- System 1 -------------------------------------------------------------------------
+    def sample(self, z: Tensor, state: Tensor, generator=None, noise=None) -> Tensor:
+        return self.system1.sample(z, state, generator, noise)
+
+    # -- training -------------------------------------------------------------------------
+    def loss(self, batch: dict[str, Tensor], beta: float, generator=None) -> dict[str, Tensor]:
+        """``batch``: image, lang, lang_mask, state, actions [B, H, D] (the motion, unit
+        range), and the step labels (step, query, done, refuse, count) of multi-step data."""
+        step = batch["step"]
+        c = self.condition(batch["image"], batch["lang"], batch["lang_mask"], batch["state"], step)
+        out: dict[str, Tensor] = {}
+        if self.cfg.latent_mode == "cvae":
+            eps = torch.randn(c.shape[0], self.cfg.latent, generator=generator).to(c)
+            z, kl = self.cvae.loss_terms(batch["actions"], c, eps)
+        else:
+            z, kl = self.intent(c), torch.zeros(c.shape[0], device=c.device)
+        # System 1 never acts on an instruction System 2 refuses: no motion loss for those.
+        weight = 1.0 - batch["refuse"]
+        per = self.system1.flow_loss(z, batch["state"], batch["actions"], generator)
+        norm = weight.sum().clamp(min=1.0)
+        out["flow"] = (per * weight).sum() / norm
+        out["kl"] = (kl * weight).sum() / norm
+        done, refuse, count = self.heads(c, batch["state"], batch["query"])
+        out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
+        out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
+        out["count"] = F.cross_entropy(count, batch["count"])
+        aux = out["done"] + out["refuse"] + out["count"]
+        out["loss"] = out["flow"] + beta * out["kl"] + self.cfg.aux_coef * aux
+        return out

@@ -1,0 +1,242 @@
+"""Training PhysiFlow's upper systems on recorded multi-step episodes (a
+``physiflow hierarchy record`` dataset: head-camera frames, instructions, arm states, the
+motion that followed, the step labels):
+
+    physiflow train siglip --dataset D --out runs/siglip          # the ViT, SigLIP's loss
+    physiflow train physiflow --dataset D --vit runs/siglip --out runs/physiflow
+
+Both run on ``utils/fit.py``'s loop (budget, schedule, checkpoints, resume, torchrun).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from physiflow.errors import UserError
+from physiflow.motion.cvae import CurriculumConfig
+from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
+from physiflow.utils import checkpoint as ckpt
+from physiflow.utils.config import from_plain, to_plain
+from physiflow.utils.distributed import wrap_ddp
+from physiflow.utils.fit import Fit, fit
+from physiflow.utils.loaders import resolve_checkpoint
+from physiflow.utils.run import Run, saved_config
+from physiflow.utils.seeding import seed_everything
+from physiflow.vla.language import MiniLM
+from physiflow.vla.train import VLAData
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """What every dataset trainer of this module takes (``utils/fit.py``'s loop)."""
+
+    dataset: Path | None = None
+    out: Path | None = None
+    resume: Path | None = None
+    """Continue the run in this directory (its saved config; new --steps / --minutes apply)."""
+    seed: int = 0
+    steps: int = 4000
+    minutes: float | None = None
+    """Also stop once this much training time has passed (summed over resumed sessions)."""
+    batch_size: int = 32
+    lr: float = 3e-4
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
+    weight_decay: float = 0.0
+    save_every: int = 500
+    log_every: int = 50
+    device: str = "cpu"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UserError(f"--lr must be > 0, got {self.lr}")
+        for name in ("steps", "batch_size", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise UserError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.minutes is not None and not self.minutes > 0:
+            raise UserError(f"--minutes must be > 0, got {self.minutes}")
+
+
+@dataclass(frozen=True)
+class SigLIPTrainConfig(FitConfig):
+    """Pre-train System 2's ViT with SigLIP's pairwise sigmoid loss on the recorded frames
+    and their instructions (frames of the same instruction are positives of each other)."""
+
+    batch_size: int = 64
+    model: PhysiFlowConfig = field(default_factory=PhysiFlowConfig)
+    """The architecture (the ViT's and the embedding's fields are what this run trains)."""
+
+
+@dataclass(frozen=True)
+class PhysiFlowTrainConfig(FitConfig):
+    """Train PhysiFlow's System 2 (CVAE over semantic-motion latents, step heads) and System 1
+    (latent flow) together."""
+
+    vit: Path | None = None
+    """A ``physiflow train siglip`` run whose towers start System 2's; None: the ViT trains
+    from scratch, end to end (the ablation)."""
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    model: PhysiFlowConfig = field(default_factory=PhysiFlowConfig)
+
+
+def _resolve(cfg, cls):
+    """``cfg`` with a resumed run's saved settings (new --steps / --minutes / progress)."""
+    if cfg.resume is None:
+        return cfg
+    saved = from_plain(cls, saved_config(cfg.resume))
+    return dataclasses.replace(
+        saved,
+        steps=cfg.steps,
+        minutes=cfg.minutes,
+        progress=cfg.progress,
+        resume=cfg.resume,
+        out=cfg.resume,
+    )
+
+
+def _data(cfg) -> VLAData:
+    if cfg.dataset is None:
+        raise UserError("this trainer needs --dataset and --out (or --resume RUN)")
+    data = VLAData(cfg.dataset, cfg.model.chunk)
+    if not data.multistep:
+        raise UserError(
+            f"dataset {cfg.dataset} has no step labels; PhysiFlow's System 2 learns steps, "
+            "done and refusal from a `physiflow hierarchy record` dataset"
+        )
+    return data
+
+
+def _model_config(cfg, data: VLAData) -> PhysiFlowConfig:
+    ds = data.ds
+    return dataclasses.replace(
+        cfg.model,
+        state_dim=ds.features["observation.state"]["shape"][0],
+        motion_dim=ds.features["action"]["shape"][0],
+        image_size=data.images.shape[1],
+        max_steps=int(data.count.max()),
+    )
+
+
+def _meta(kind: str, model: PhysiFlowModel, data: VLAData, **extra) -> dict:
+    return {
+        "kind": kind,
+        "env": "g1-reach-standing",
+        "physiflow_config": dataclasses.asdict(model.cfg),
+        "language": "minilm",
+        "state_mean": data.state_mean.tolist(),
+        "state_std": data.state_std.tolist(),
+        "q01": data.q01.tolist(),
+        "q99": data.q99.tolist(),
+        **extra,
+    }
+
+
+class _SigLIPObjective(nn.Module):
+    def __init__(self, model: PhysiFlowModel):
+        super().__init__()
+        self.siglip = model.siglip
+
+    def forward(self, image, feats, mask, labels) -> dict:
+        loss = self.siglip.loss(image, feats, mask, labels)
+        return {"loss": loss, "temperature": self.siglip.log_t.exp().detach()}
+
+
+def train_siglip(cfg: SigLIPTrainConfig) -> dict:
+    cfg = _resolve(cfg, SigLIPTrainConfig)
+    seed_everything(cfg.seed)
+    data = _data(cfg)  # before the run directory: bad data, no run
+    model = PhysiFlowModel(_model_config(cfg, data))
+    resume = cfg.resume is not None
+    run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
+              device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
+    language = MiniLM()
+    try:
+        objective = wrap_ddp(_SigLIPObjective(model), run.world)
+
+        def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
+            image = torch.from_numpy(data.images[idx]).permute(0, 3, 1, 2).float() / 255.0
+            texts = [data.tasks[i] for i in idx]
+            feats, mask = language(texts)
+            same = np.array([[a == b for b in texts] for a in texts], dtype=np.float32)
+            labels = torch.from_numpy(2.0 * same - 1.0)
+            return tuple(t.to(run.device) for t in (image, feats, mask, labels))
+
+        spec = Fit(
+            {"siglip": model.siglip},
+            objective,
+            inputs,
+            lambda: _meta("siglip", model, data),
+            len(data.ds),
+            "siglip",
+        )
+        return fit(cfg, run, spec)
+    finally:
+        run.close()
+
+
+class _PhysiFlowObjective(nn.Module):
+    def __init__(self, model: PhysiFlowModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict, beta: float, generator: torch.Generator) -> dict:
+        out = self.model.loss(batch, beta, generator)
+        out["beta"] = torch.tensor(beta)
+        return out
+
+
+def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
+    cfg = _resolve(cfg, PhysiFlowTrainConfig)
+    seed_everything(cfg.seed)
+    data = _data(cfg)
+    model = PhysiFlowModel(_model_config(cfg, data))
+    resume = cfg.resume is not None
+    if cfg.vit is not None and not resume:
+        c = ckpt.load_checkpoint(resolve_checkpoint(cfg.vit))
+        if c.meta.get("kind") != "siglip":
+            raise UserError(f"--vit {cfg.vit} is a {c.meta.get('kind')!r} run; expected siglip")
+        ckpt.load_into(
+            model.siglip, {k[7:]: v for k, v in c.model.items() if k[:7] == "siglip."}, c.path
+        )
+    run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
+              device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
+    language = MiniLM()
+    counts = data.count
+    try:
+        objective = wrap_ddp(_PhysiFlowObjective(model), run.world, find_unused=True)
+
+        def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
+            rng = np.random.default_rng([cfg.seed, run.rank, step])
+            # The task curriculum: samples of episodes with more steps than allowed yet are
+            # replaced by allowed ones.
+            allowed = counts <= cfg.curriculum.max_instruction_steps(step)
+            late = ~allowed[idx]
+            if late.any():
+                idx = idx.copy()
+                idx[late] = rng.choice(np.flatnonzero(allowed), size=int(late.sum()))
+            b = data.batch(idx, rng)
+            b["lang"], b["lang_mask"] = language(b["texts"])
+            b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}
+            return b, cfg.curriculum.kl_weight(step), generator
+
+        spec = Fit(
+            {"model": model},
+            objective,
+            inputs,
+            lambda: _meta("physiflow", model, data, vit=None if cfg.vit is None else str(cfg.vit)),
+            len(data.ds),
+            "physiflow",
+        )
+        return fit(cfg, run, spec)
+    finally:
+        run.close()

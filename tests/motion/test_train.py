@@ -1,0 +1,114 @@
+"""PhysiFlow's trainers on a tiny synthetic multi-step dataset: SigLIP pre-training, then
+System 2/1 from its ViT; killed and resumed, a run ends where an uninterrupted one does."""
+
+import numpy as np
+import pytest
+import torch
+
+from physiflow.cli import main
+from physiflow.utils import checkpoint as ckpt
+
+TINY = ["--chunk", "4", "--width", "16", "--heads", "2", "--vit-depth", "1", "--depth", "1"]
+TINY += ["--latent", "4", "--flow-depth", "1", "--embed", "8", "--no-progress"]
+TINY += ["--batch-size", "8", "--log-every", "2", "--save-every", "2", "--lr-schedule", "constant"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from physiflow.il.dataset import DatasetWriter, Feature
+
+    features = {
+        "observation.state": Feature("float32", (3,)),
+        "action": Feature("float32", (2,)),
+        "observation.images.head": Feature("image", (16, 16, 3)),
+        "observation.step": Feature("float32", (1,)),
+        "observation.at_goal": Feature("float32", (1,)),
+        "observation.possible": Feature("float32", (1,)),
+        "observation.num_steps": Feature("float32", (1,)),
+    }
+    out = tmp_path_factory.mktemp("motion") / "ds"
+    w = DatasetWriter(out, fps=50, features=features)
+    rng = np.random.default_rng(0)
+    tasks = [
+        "touch the red ball with your left hand",
+        "raise your right arm, then raise your left arm",
+    ]
+    for e in range(6):
+        n_steps = 1 + e % 2
+        t = 12
+        steps = np.minimum(np.arange(t) // (t // n_steps), n_steps - 1)
+        w.add_episode(
+            {
+                "observation.state": rng.normal(size=(t, 3)).astype(np.float32),
+                "action": rng.normal(size=(t, 2)).astype(np.float32),
+                "observation.images.head": rng.integers(0, 255, (t, 16, 16, 3), dtype=np.uint8),
+                "observation.step": steps.astype(np.float32)[:, None],
+                "observation.at_goal": (np.arange(t) % 6 > 3).astype(np.float32)[:, None],
+                "observation.possible": np.full((t, 1), float(e != 4), np.float32),
+                "observation.num_steps": np.full((t, 1), float(n_steps), np.float32),
+            },
+            task=tasks[n_steps - 1],
+        )
+    w.close()
+    return out
+
+
+def _run(*args) -> int:
+    return main(["train", *args])
+
+
+def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
+    assert _run("siglip", "--dataset", str(dataset), "--out", str(tmp_path / "sig"),
+                "--steps", "4", *TINY) == 0  # fmt: skip
+    sig = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "sig" / "checkpoints"))
+    assert sig.meta["kind"] == "siglip" and any(k.startswith("siglip.vit.") for k in sig.model)
+    common = ["--dataset", str(dataset), "--vit", str(tmp_path / "sig"), *TINY]
+    common += ["--kl-start", "1", "--kl-warmup", "2"]
+    common += ["--steps-schedule", "0", "3"]
+    assert _run("physiflow", *common, "--out", str(tmp_path / "full"), "--steps", "6") == 0
+    # the same run, killed after 4 steps and resumed to 6
+    assert _run("physiflow", *common, "--out", str(tmp_path / "part"), "--steps", "4") == 0
+    assert _run("physiflow", "--resume", str(tmp_path / "part"), "--steps", "6",
+                "--no-progress") == 0  # fmt: skip
+    a = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "full" / "checkpoints"))
+    b = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "part" / "checkpoints"))
+    assert a.meta["step"] == b.meta["step"] == 6 and a.meta["kind"] == "physiflow"
+    differ = [k for k in a.model if not torch.equal(a.model[k], b.model[k])]
+    assert not differ, differ
+    # the ViT starts from the SigLIP run (one step at a negligible lr moves nothing)
+    assert a.meta["vit"] == str(tmp_path / "sig")
+    assert _run("physiflow", *common, "--out", str(tmp_path / "one"), "--steps", "1",
+                "--lr", "1e-12") == 0  # fmt: skip
+    one = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "one" / "checkpoints"))
+    for key in ("vit.patch_embed.weight", "image_head.weight", "text_head.0.weight"):
+        torch.testing.assert_close(one.model[f"model.siglip.{key}"], sig.model[f"siglip.{key}"])
+    rows = [
+        __import__("json").loads(line)
+        for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
+    ]
+    betas = [r["loss/beta"] for r in rows if "loss/beta" in r]
+    assert betas[0] < betas[-1]  # the KL weight warms up
+
+
+def test_a_dataset_without_step_labels_is_a_one_line_error(tmp_path, capsys):
+    from physiflow.il.dataset import DatasetWriter, Feature
+
+    features = {
+        "observation.state": Feature("float32", (3,)),
+        "action": Feature("float32", (2,)),
+        "observation.images.head": Feature("image", (16, 16, 3)),
+    }
+    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
+    w.add_episode(
+        {
+            "observation.state": np.zeros((6, 3), np.float32),
+            "action": np.zeros((6, 2), np.float32),
+            "observation.images.head": np.zeros((6, 16, 16, 3), np.uint8),
+        },
+        task="raise your right arm",
+    )
+    w.close()
+    code = _run("physiflow", "--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "r"))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "has no step labels" in err[0]
+    assert not (tmp_path / "r").exists()

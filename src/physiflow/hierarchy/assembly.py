@@ -17,6 +17,7 @@ from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.hierarchy.clock import Timing
 from physiflow.hierarchy.execution import MODES, Executor
+from physiflow.hierarchy.physiflow import physiflow_systems
 from physiflow.hierarchy.psi0 import (
     ScriptedSystem1,
     ScriptedSystem2,
@@ -33,12 +34,16 @@ SCENE_OPTIONS = ("push.enabled=false",)
 
 @dataclass(frozen=True)
 class AssemblyConfig:
-    name: Literal["psi0"] = "psi0"
+    name: Literal["psi0", "physiflow"] = "psi0"
+    """Whose upper systems: ``psi0`` (the VLA's backbone as System 2, its flow expert as
+    System 1) or ``physiflow`` (the CVAE's latents as System 2, the latent flow as System 1)."""
     system0: Path = Path("checkpoints/system0-reach")
     """A PPO checkpoint for legs and waist (``g1-balance``'s observation layout)."""
     vla: Path | None = Path("checkpoints/psi0-vla")
-    """The VLA whose backbone is System 2 and whose flow expert is System 1; None: the
+    """Psi0: the VLA whose backbone is System 2 and whose flow expert is System 1; None: the
     scripted expert as System 1 and the env's own step as System 2 (an oracle)."""
+    physiflow: Path = Path("checkpoints/physiflow")
+    """PhysiFlow: a ``physiflow train physiflow`` checkpoint (System 2 and System 1)."""
     mode: str = "ensemble"
     """How System 0 executes chunks across delay: sync, latest, ensemble or rtc."""
     timings: Timings = field(
@@ -59,6 +64,18 @@ class AssemblyConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise UserError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.name not in ("psi0", "physiflow"):
+            raise UserError(f"--name must be psi0 or physiflow, got {self.name!r}")
+        if self.name == "physiflow" and self.mode == "rtc":
+            raise UserError(
+                "--mode rtc needs guided sampling of System 1's flow, which PhysiFlow's latent "
+                "flow does not have yet; use sync, latest or ensemble"
+            )
+
+    @property
+    def learned(self) -> bool:
+        """Whether System 2 is a learned model (it then reads the head camera)."""
+        return self.name == "physiflow" or self.vla is not None
 
 
 @dataclass
@@ -107,7 +124,9 @@ class Assembly:
         torch.set_num_threads(1)
         self.cfg, self.env = cfg, env
         dt = env.spec.control_dt
-        if cfg.vla is None:
+        if cfg.name == "physiflow":
+            s2, s1 = physiflow_systems(cfg.physiflow, dt, env=env)
+        elif cfg.vla is None:
             s2, s1 = ScriptedSystem2(env), ScriptedSystem1(env)
         else:
             s2, s1 = psi0_systems(cfg.vla, dt)
@@ -127,7 +146,7 @@ class Assembly:
             self.system0 = Timed(System0(load_policy(cfg.system0), env, self.executor))
 
     def observe(self, env, system: str, t: float) -> dict:
-        obs = observe(env, image=system == "system2" and self.cfg.vla is not None)
+        obs = observe(env, image=system == "system2" and self.cfg.learned)
         obs["t"] = t
         return obs
 

@@ -20,6 +20,7 @@ from physiflow.hierarchy.runtime import Timings
 
 SYSTEM0 = Path("checkpoints/system0-reach")
 VLA = Path("checkpoints/psi0-vla")
+PHYSIFLOW = Path("checkpoints/physiflow")
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,13 @@ class Faults:
 class EvalArgs:
     """Run an assembly on ``g1-reach-standing`` under the virtual clock; one JSON object."""
 
+    assembly: Literal["psi0", "physiflow"] = "psi0"
+    """Whose System 2 and System 1: Psi0's (``--vla``) or PhysiFlow's (``--physiflow``)."""
     vla: Path | None = VLA
-    """The VLA checkpoint (System 2 and System 1); None: the scripted expert and an oracle."""
+    """Psi0: the VLA checkpoint (System 2 and System 1); None: the scripted expert and an
+    oracle."""
+    physiflow: Path = PHYSIFLOW
+    """PhysiFlow: the CVAE / latent-flow checkpoint (``physiflow train physiflow``)."""
     system0: Path = SYSTEM0
     mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
     episodes: int = 100
@@ -85,6 +91,12 @@ class EvalArgs:
     progress: bool = True
 
 
+def _checkpoints(args) -> list[tuple[Path | None, str]]:
+    """The checkpoints the chosen assembly loads, with their flags."""
+    upper = (args.vla, "--vla") if args.assembly == "psi0" else (args.physiflow, "--physiflow")
+    return [(args.system0, "--system0"), upper]
+
+
 def scene_options(args) -> tuple[str, ...]:
     if not 1 <= args.steps <= 3:
         raise UserError(f"--steps must be 1, 2 or 3, got {args.steps}")
@@ -98,8 +110,10 @@ def scene_options(args) -> tuple[str, ...]:
 
 def assembly_config(args) -> AssemblyConfig:
     cfg = AssemblyConfig(
+        name=args.assembly,
         system0=args.system0,
         vla=args.vla,
+        physiflow=args.physiflow,
         mode=args.mode,
         coupled=args.ablation == "coupled",
         dual=args.ablation == "dual",
@@ -116,7 +130,7 @@ def _compositions(items):
 def run_eval(args: EvalArgs) -> dict:
     from physiflow.vla.policy import read_instructions
 
-    for path, what in ((args.system0, "--system0"), (args.vla, "--vla")):
+    for path, what in _checkpoints(args):
         if path is not None and not Path(path).exists():
             raise UserError(f"{what} {path} does not exist")
     templates, connectors = None, None
@@ -184,8 +198,10 @@ class DemoArgs:
     """System 2's injected stall: (start, duration) in seconds."""
     push: bool = True
     mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
+    assembly: Literal["psi0", "physiflow"] = "psi0"
     vla: Path | None = VLA
-    """None: the scripted expert as System 1 and an oracle System 2."""
+    """Psi0: None: the scripted expert as System 1 and an oracle System 2."""
+    physiflow: Path = PHYSIFLOW
     system0: Path = SYSTEM0
     video: bool = True
     progress: bool = True
@@ -200,7 +216,7 @@ def run_demo(args: DemoArgs) -> dict:
     text = args.instruction.strip()
     if not text:
         raise UserError("--instruction is empty; expected e.g. " + repr(DEMO_INSTRUCTION))
-    for path, what in ((args.system0, "--system0"), (args.vla, "--vla")):
+    for path, what in _checkpoints(args):
         if path is not None and not Path(path).exists():
             raise UserError(
                 f"{what} {path} does not exist (the shipped checkpoints are in checkpoints/)"
@@ -213,7 +229,13 @@ def run_demo(args: DemoArgs) -> dict:
     env = make_env(
         (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3"), args.seed
     )
-    cfg = AssemblyConfig(system0=args.system0, vla=args.vla, mode=args.mode)
+    cfg = AssemblyConfig(
+        name=args.assembly,
+        system0=args.system0,
+        vla=args.vla,
+        physiflow=args.physiflow,
+        mode=args.mode,
+    )
     cfg = dataclasses.replace(cfg, timings=Faults(stall2=args.stall2).apply(cfg.timings, 0.02))
     assembly = Assembly(cfg, env)
     frames: list[np.ndarray] = []

@@ -130,47 +130,30 @@ class _VLA:
         return (targets - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0
 
 
-class Psi0System2:
-    def __init__(
-        self,
-        vla: _VLA,
-        dt: float,
-        hold_s: float = 0.2,
-        threshold: float = 0.5,
-        refuse_calls: int = 3,
-    ):
-        self.vla, self.dt, self.hold_s, self.threshold = vla, dt, hold_s, threshold
-        self.refuse_calls = refuse_calls
+class StepDecider:
+    """What a learned System 2 decides from its heads' answers, the same for every assembly.
+    Whether the instruction can be carried out is a property of the scene and the words,
+    which do not change: decided on the running mean of the first ``refuse_calls`` answers
+    (a single frame's spike refused 22 % of feasible instructions), then kept. The step moves
+    on once "done" has held for ``hold_s`` (what the env's own success test asks of a step),
+    and the instruction is finished after the last of the steps the count head reads."""
+
+    def __init__(self, hold_s: float = 0.2, threshold: float = 0.5, refuse_calls: int = 3):
+        self.hold_s, self.threshold, self.refuse_calls = hold_s, threshold, refuse_calls
         self.reset()
 
     def reset(self) -> None:
         self.step, self.since, self.finished = 0, None, False
-        self.last: dict[str, float] = {}
         self.refuse_votes: list[float] = []
         self.refused: str | None = None
 
-    @torch.no_grad()
-    def __call__(self, obs: dict) -> tuple:
-        m = self.vla.model
-        image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
-        lang, mask = self.vla.lang(obs["instruction"])
-        kvs, keep, h = m.encode(image, lang, mask, None, torch.tensor([self.step]))
-        state = self.vla.state(obs)
-        done, refuse, count = m.heads(h, keep, state, torch.tensor([self.step]))
-        p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
-        steps = int(count.argmax()) + 1
-        self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
-        before = self.step
-        # Whether the instruction can be carried out is a property of the scene and the words,
-        # which do not change: decided on the running mean of the first calls' answers (a
-        # single frame's spike refused 22 % of feasible instructions), then kept.
+    def update(self, t: float, p_done: float, p_refuse: float, steps: int) -> None:
         if self.refused is None and len(self.refuse_votes) < self.refuse_calls:
             self.refuse_votes.append(p_refuse)
             if len(self.refuse_votes) >= 2 and np.mean(self.refuse_votes) > self.threshold:
                 self.refused = "the instruction cannot be carried out here"
         if self.refused is not None:
-            return self._conditioning(kvs, keep), self.step, False, self.refused
-        t = obs["t"]
+            return
         if p_done > self.threshold and not self.finished:
             self.since = t if self.since is None else self.since
             if t - self.since + 1e-9 >= self.hold_s:
@@ -180,9 +163,47 @@ class Psi0System2:
                     self.step, self.since = self.step + 1, None
         else:
             self.since = None
-        if self.step != before and m._step_in_prefix:  # System 1 needs the new step's prefix
-            kvs, keep, _ = m.encode(image, lang, mask, None, torch.tensor([self.step]))
-        return self._conditioning(kvs, keep), self.step, self.finished, None
+
+
+class Psi0System2:
+    def __init__(
+        self,
+        vla: _VLA,
+        dt: float,
+        hold_s: float = 0.2,
+        threshold: float = 0.5,
+        refuse_calls: int = 3,
+    ):
+        self.vla, self.dt = vla, dt
+        self.decider = StepDecider(hold_s, threshold, refuse_calls)
+        self.reset()
+
+    def reset(self) -> None:
+        self.decider.reset()
+        self.last: dict[str, float] = {}
+
+    @property
+    def step(self) -> int:
+        return self.decider.step
+
+    @torch.no_grad()
+    def __call__(self, obs: dict) -> tuple:
+        m, d = self.vla.model, self.decider
+        image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
+        lang, mask = self.vla.lang(obs["instruction"])
+        kvs, keep, h = m.encode(image, lang, mask, None, torch.tensor([d.step]))
+        state = self.vla.state(obs)
+        done, refuse, count = m.heads(h, keep, state, torch.tensor([d.step]))
+        p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
+        steps = int(count.argmax()) + 1
+        self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
+        before = d.step
+        d.update(obs["t"], p_done, p_refuse, steps)
+        if d.refused is not None:
+            return self._conditioning(kvs, keep), d.step, False, d.refused
+        if d.step != before and m._step_in_prefix:  # System 1 needs the new step's prefix
+            kvs, keep, _ = m.encode(image, lang, mask, None, torch.tensor([d.step]))
+        return self._conditioning(kvs, keep), d.step, d.finished, None
 
     @staticmethod
     def _conditioning(kvs, keep) -> dict:

@@ -63,6 +63,7 @@ _KINDS: dict[str, str] = {
     "bc": "physiflow.il.policy:BCLoaded",
     "student": "physiflow.il.policy:StudentLoaded",
     "vla": "physiflow.vla.policy:VLALoaded",
+    "physiflow": "physiflow.motion.policy:PhysiFlowLoaded",
 }
 
 

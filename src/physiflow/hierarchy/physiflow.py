@@ -1,0 +1,98 @@
+"""PhysiFlow's assembly (text §4.2.2) on the free-standing G1, beside Psi_0's
+(``hierarchy/psi0.py``) in the same runtime, clocks and faults.
+
+- **System 2**, ``PhysiFlowSystem2`` (neocortical): from the head camera, the instruction, the
+  arm state and the step it is on, the condition c and from it the CVAE prior's mean, the
+  semantic-motion latent z, sent to System 1; its heads decide refusal, steps and the end
+  (``StepDecider``, as Psi_0's System 2 decides them).
+- **System 1**, ``PhysiFlowSystem1`` (basal-ganglionic): the latent flow, a chunk of motion
+  targets from System 2's newest z and the arm state of now.
+- **System 0**: the System 0 checkpoint the assembly is given (``hierarchy/psi0.py``'s
+  ``System0``); its command space is the arm targets System 1 sends.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from physiflow.errors import UserError
+from physiflow.hierarchy.execution import Guide
+from physiflow.hierarchy.messages import Plan
+from physiflow.hierarchy.psi0 import StepDecider
+
+
+class PhysiFlowSystem2:
+    def __init__(self, loaded, dt: float, hold_s: float = 0.2, threshold: float = 0.5):
+        self.loaded, self.dt = loaded, dt
+        self.decider = StepDecider(hold_s, threshold)
+        self.reset()
+
+    def reset(self) -> None:
+        self.decider.reset()
+        self.last: dict[str, float] = {}
+
+    @torch.no_grad()
+    def __call__(self, obs: dict) -> tuple:
+        m, d = self.loaded.model, self.decider
+        image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
+        lang, mask = self.loaded.lang(obs["instruction"])
+        state = self.loaded.state(obs)
+
+        def condition():
+            return m.condition(image, lang, mask, state, torch.tensor([d.step]))
+
+        c = condition()
+        done, refuse, count = m.heads(c, state, torch.tensor([d.step]))
+        p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
+        steps = int(count.argmax()) + 1
+        self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
+        before = d.step
+        d.update(obs["t"], p_done, p_refuse, steps)
+        if d.step != before:  # the latent of the new step
+            c = condition()
+        z = m.intent(c)
+        return {"z": z}, d.step, d.finished, d.refused
+
+
+class PhysiFlowSystem1:
+    def __init__(self, loaded, seed: int = 0):
+        self.loaded = loaded
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.generator.manual_seed(seed)
+
+    @torch.no_grad()
+    def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
+        m = self.loaded.model
+        if plan.refused:  # hold still
+            return np.repeat(obs["command"][None], m.cfg.chunk, axis=0)
+        z = torch.as_tensor(plan.conditioning["z"])
+        chunk = m.sample(z, self.loaded.state(obs), self.generator)
+        return self.loaded.to_targets(chunk)
+
+
+def physiflow_systems(checkpoint, dt: float, seed: int = 0, env=None):
+    """System 2 and System 1 of one PhysiFlow checkpoint (kind ``physiflow``); with ``env``,
+    a one-line error unless its camera, arm state and arm targets are the model's."""
+    from physiflow.utils.loaders import load_policy
+
+    loaded = load_policy(checkpoint)
+    if getattr(loaded, "kind", None) != "physiflow":
+        raise UserError(
+            f"{checkpoint} is a {getattr(loaded, 'kind', '?')} checkpoint; PhysiFlow's System 2 "
+            "and System 1 need a physiflow checkpoint (physiflow train physiflow)"
+        )
+    if env is not None:
+        cfg = loaded.model.cfg
+        image = tuple(env.spec.extras.get("image_shape", ()))
+        state, targets = env.arm_state().shape[1], len(env.arm_now[0])
+        want = ((cfg.image_size, cfg.image_size, 3), cfg.state_dim, cfg.motion_dim)
+        if (image, state, targets) != want:
+            raise UserError(
+                f"{checkpoint} was trained on {want[0]} images, {want[1]} state values and "
+                f"{want[2]} motion targets; this scene gives {image}, {state} and {targets}"
+            )
+    return PhysiFlowSystem2(loaded, dt), PhysiFlowSystem1(loaded, seed)

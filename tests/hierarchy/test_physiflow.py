@@ -1,0 +1,76 @@
+"""PhysiFlow's assembly in the hierarchy: a tiny System 2/1 trained on synthetic frames of the
+scene's shapes drives the free-standing G1 under the shipped System 0 for a second; the wrong
+kind of checkpoint and a model of other shapes are one-line errors."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physiflow.cli import main
+from physiflow.errors import UserError
+from physiflow.hierarchy.assembly import Assembly, AssemblyConfig, make_env
+from physiflow.hierarchy.physiflow import physiflow_systems
+
+SYSTEM0 = Path("checkpoints/g1-balance")
+TINY = ["--chunk", "8", "--width", "16", "--heads", "2", "--vit-depth", "1", "--depth", "1"]
+TINY += ["--latent", "4", "--flow-depth", "1", "--embed", "8", "--no-progress", "--steps", "2"]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from physiflow.il.dataset import DatasetWriter, Feature
+
+    root = tmp_path_factory.mktemp("pf")
+    features = {
+        "observation.state": Feature("float32", (34,)),
+        "action": Feature("float32", (14,)),
+        "observation.images.head": Feature("image", (64, 64, 3)),
+        "observation.step": Feature("float32", (1,)),
+        "observation.at_goal": Feature("float32", (1,)),
+        "observation.possible": Feature("float32", (1,)),
+        "observation.num_steps": Feature("float32", (1,)),
+    }
+    w = DatasetWriter(root / "ds", fps=50, features=features)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        t = 10
+        w.add_episode(
+            {
+                "observation.state": rng.normal(size=(t, 34)).astype(np.float32),
+                "action": 0.05 * rng.normal(size=(t, 14)).astype(np.float32),
+                "observation.images.head": rng.integers(0, 255, (t, 64, 64, 3), dtype=np.uint8),
+                "observation.step": np.zeros((t, 1), np.float32),
+                "observation.at_goal": np.zeros((t, 1), np.float32),
+                "observation.possible": np.ones((t, 1), np.float32),
+                "observation.num_steps": np.ones((t, 1), np.float32),
+            },
+            task="raise your right arm",
+        )
+    w.close()
+    out = root / "run"
+    assert (
+        main(["train", "physiflow", "--dataset", str(root / "ds"), "--out", str(out), *TINY]) == 0
+    )
+    return out
+
+
+def test_the_physiflow_assembly_runs_an_episode_and_the_robot_stands(tiny):
+    env = make_env(("push.enabled=false", "episode_s=1"), seed=3)
+    cfg = AssemblyConfig(name="physiflow", physiflow=tiny, system0=SYSTEM0, mode="ensemble")
+    assembly = Assembly(cfg, env)
+    episode = assembly.run(3)
+    env.close()
+    assert not episode.fell and episode.steps == 50
+    kinds = {(e.system, e.kind) for e in episode.events}
+    assert ("system2", "release") in kinds and ("system1", "release") in kinds
+    assert len(assembly.system2.seconds) >= 4 and len(assembly.system1.seconds) >= 9
+
+
+def test_wrong_checkpoints_for_the_physiflow_roles_are_one_line_errors(tiny, tmp_path):
+    env = make_env(seed=0)
+    with pytest.raises(UserError, match="need a physiflow checkpoint"):
+        physiflow_systems(SYSTEM0, 0.02, env=env)
+    env.close()
+    with pytest.raises(UserError, match="rtc needs guided sampling"):
+        AssemblyConfig(name="physiflow", mode="rtc")

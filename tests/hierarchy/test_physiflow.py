@@ -55,9 +55,10 @@ def tiny(tmp_path_factory):
     return out
 
 
-def test_the_physiflow_assembly_runs_an_episode_and_the_robot_stands(tiny):
+@pytest.mark.parametrize("mode", ["ensemble", "rtc"])
+def test_the_physiflow_assembly_runs_an_episode_and_the_robot_stands(tiny, mode):
     env = make_env(("push.enabled=false", "episode_s=1"), seed=3)
-    cfg = AssemblyConfig(name="physiflow", physiflow=tiny, system0=SYSTEM0, mode="ensemble")
+    cfg = AssemblyConfig(name="physiflow", physiflow=tiny, system0=SYSTEM0, mode=mode)
     assembly = Assembly(cfg, env)
     episode = assembly.run(3)
     env.close()
@@ -72,5 +73,17 @@ def test_wrong_checkpoints_for_the_physiflow_roles_are_one_line_errors(tiny, tmp
     with pytest.raises(UserError, match="need a physiflow checkpoint"):
         physiflow_systems(SYSTEM0, 0.02, env=env)
     env.close()
-    with pytest.raises(UserError, match="rtc needs guided sampling"):
-        AssemblyConfig(name="physiflow", mode="rtc")
+    with pytest.raises(UserError, match="--name must be psi0 or physiflow"):
+        AssemblyConfig(name="helix")
+
+
+def test_rtc_inpainting_weights_by_hand():
+    """Guide.inpainting, shared by both assemblies' System 1: frozen rows at 1, the rest of
+    the replaced plan at c (e^c - 1) / (e - 1) with c = 1 - i / (n + 1), then nothing."""
+    from physiflow.hierarchy.execution import Guide
+
+    plan = np.arange(4.0)[:, None] * np.ones((1, 2))
+    target, weights = Guide(0.0, plan, frozen=1).inpainting(6)
+    np.testing.assert_allclose(weights, [1.0, 0.4876, 0.18877, 0.041325, 0.0, 0.0], atol=1e-4)
+    np.testing.assert_array_equal(target[:4], plan)
+    np.testing.assert_array_equal(target[4:], plan[[3, 3]])

@@ -66,11 +66,6 @@ class AssemblyConfig:
             raise UserError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.name not in ("psi0", "physiflow"):
             raise UserError(f"--name must be psi0 or physiflow, got {self.name!r}")
-        if self.name == "physiflow" and self.mode == "rtc":
-            raise UserError(
-                "--mode rtc needs guided sampling of System 1's flow, which PhysiFlow's latent "
-                "flow does not have yet; use sync, latest or ensemble"
-            )
 
     @property
     def learned(self) -> bool:

@@ -39,6 +39,22 @@ class Guide:
     targets: np.ndarray
     frozen: int
 
+    def inpainting(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """(target [horizon, dim], weights [horizon]) for guided sampling: the frozen rows at
+        weight 1, the rest of the plan being replaced at RTC's exponentially decaying soft
+        weights, nothing after it (the plan's last row repeated, weight 0)."""
+        target = np.repeat(self.targets[-1:], horizon, axis=0)
+        k = min(len(self.targets), horizon)
+        target[:k] = self.targets[:k]
+        weights = np.zeros(horizon)
+        frozen = min(self.frozen, horizon)
+        weights[:frozen] = 1.0
+        rest = np.arange(k - frozen, dtype=np.float64)
+        if len(rest):
+            c = 1.0 - (rest + 1) / (len(rest) + 1)
+            weights[frozen:k] = c * (np.exp(c) - 1) / (np.e - 1)
+        return target, weights
+
 
 class Executor:
     def __init__(

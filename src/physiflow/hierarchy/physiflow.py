@@ -69,8 +69,18 @@ class PhysiFlowSystem1:
         m = self.loaded.model
         if plan.refused:  # hold still
             return np.repeat(obs["command"][None], m.cfg.chunk, axis=0)
-        z = torch.as_tensor(plan.conditioning["z"])
-        chunk = m.sample(z, self.loaded.state(obs), self.generator)
+        z, state = torch.as_tensor(plan.conditioning["z"]), self.loaded.state(obs)
+        if guide is None:
+            chunk = m.sample(z, state, self.generator)
+        else:
+            target, weights = guide.inpainting(m.cfg.chunk)
+            chunk = m.system1.sample_guided(
+                z,
+                state,
+                torch.from_numpy(self.loaded.to_unit(target)[None]).float(),
+                torch.from_numpy(weights).float(),
+                self.generator,
+            )
         return self.loaded.to_targets(chunk)
 
 

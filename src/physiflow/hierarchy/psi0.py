@@ -239,24 +239,13 @@ class Psi0System1:
         if guide is None:
             chunk = self.sample(kvs, keep, state, self.generator, step)
         else:
-            h = m.cfg.chunk
-            target = np.repeat(guide.targets[-1:], h, axis=0)
-            k = min(len(guide.targets), h)
-            target[:k] = guide.targets[:k]
-            weights = torch.zeros(h)
-            frozen = min(guide.frozen, h)
-            weights[:frozen] = 1.0
-            # RTC's soft mask over the rest of the plan being replaced: exponential decay.
-            rest = torch.arange(k - frozen, dtype=torch.float32)
-            if len(rest):
-                c_i = 1.0 - (rest + 1) / (len(rest) + 1)
-                weights[frozen:k] = c_i * (torch.exp(c_i) - 1) / (np.e - 1)
+            target, weights = guide.inpainting(m.cfg.chunk)
             chunk = m.sample_guided(
                 kvs,
                 keep,
                 state,
                 torch.from_numpy(self.vla.to_unit(target)[None]).float(),
-                weights,
+                torch.from_numpy(weights).float(),
                 step,
                 self.generator,
                 self.beta,

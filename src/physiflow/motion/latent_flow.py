@@ -24,7 +24,7 @@ from torch.nn import functional as F
 
 from physiflow.motion.gemma import GemmaBlock, RMSNorm, rope_angles
 from physiflow.vla.blocks import sinusoidal
-from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
+from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
 
 @dataclass(frozen=True)
@@ -83,3 +83,15 @@ class LatentFlow(nn.Module):
         if noise is None:
             noise = torch.randn(z.shape[0], c.chunk, c.motion_dim, generator=generator).to(z)
         return euler(lambda x, t: self.velocity(z, state, x, t), noise, c.flow_steps)
+
+    def sample_guided(
+        self, z: Tensor, state: Tensor, target: Tensor, weights: Tensor, generator=None, beta=5.0
+    ) -> Tensor:
+        """Real-time chunking's inpainting (``flow.guided_euler``): rows ``weights`` > 0 of
+        the chunk pulled towards ``target`` [B, H, D]."""
+        c = self.cfg
+        noise = torch.randn(z.shape[0], c.chunk, c.motion_dim, generator=generator).to(z)
+        z, state = z.detach(), state.detach()
+        return guided_euler(
+            lambda x, t: self.velocity(z, state, x, t), noise, target, weights, c.flow_steps, beta
+        )

@@ -60,3 +60,6 @@ class PhysiFlowLoaded:
 
     def to_targets(self, chunk: torch.Tensor) -> np.ndarray:
         return (chunk[0].numpy() + 1.0) / 2.0 * (self.q99 - self.q01) + self.q01
+
+    def to_unit(self, targets: np.ndarray) -> np.ndarray:
+        return (targets - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0

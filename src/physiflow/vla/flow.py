@@ -54,3 +54,37 @@ def euler(velocity: Callable[[Tensor, Tensor], Tensor], noise: Tensor, steps: in
         tau = torch.full((x.shape[0],), k * dt, dtype=x.dtype, device=x.device)
         x = x + dt * velocity(x, tau)
     return x
+
+
+def guided_euler(
+    velocity: Callable[[Tensor, Tensor], Tensor],
+    noise: Tensor,
+    target: Tensor,
+    weights: Tensor,
+    steps: int = 10,
+    beta: float = 5.0,
+) -> Tensor:
+    """Real-time chunking's inpainting (Black et al. 2025, PiGDM guidance): Euler steps of the
+    flow whose velocity is pulled, through the velocity field's Jacobian, towards a chunk
+    whose rows ``weights`` [H] > 0 should equal ``target`` [B, H, D] (weight 1: rows that will
+    run before this chunk arrives; decaying: the rest of the plan it replaces). With tau the
+    flow time, A = x + (1 - tau) v the predicted chunk and r^2 = (1 - tau)^2 / (tau^2 +
+    (1 - tau)^2):
+
+        v_guided = v + min(beta, (1 - tau) / (tau r^2)) (dA/dx)^T diag(w) (target - A).
+
+    ``velocity(x, tau)`` must be differentiable in x (its conditioning detached)."""
+    w = weights.to(noise).view(1, -1, 1)
+    x, dt = noise, 1.0 / steps
+    for i in range(steps):
+        tau = i * dt
+        t = torch.full((x.shape[0],), tau, dtype=x.dtype, device=x.device)
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            v = velocity(xg, t)
+            a_hat = xg + (1.0 - tau) * v
+            (g,) = torch.autograd.grad(a_hat, xg, grad_outputs=w * (target - a_hat))
+        r2 = (1.0 - tau) ** 2 / (tau**2 + (1.0 - tau) ** 2)
+        c = beta if tau == 0 else min(beta, (1.0 - tau) / (tau * r2))
+        x = (x + dt * (v.detach() + c * g)).detach()
+    return x

@@ -24,7 +24,7 @@ from torch.nn import functional as F
 
 from physiflow.errors import UserError
 from physiflow.vla.blocks import Block, sinusoidal
-from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
+from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
 IMAGE, LANGUAGE, STATE, ACTION = range(4)
 
@@ -359,31 +359,19 @@ class VLA(nn.Module):
         generator=None,
         beta: float = 5.0,
     ) -> Tensor:
-        """Real-time chunking's inpainting (Black et al. 2025, ΠGDM guidance): Euler steps of
-        the flow whose velocity is pulled, through the expert's Jacobian, towards a chunk
-        whose rows ``weights`` [H] > 0 should equal ``target`` [B, H, D] (weight 1: rows that
-        will run before this chunk arrives; decaying: the rest of the plan it replaces).
-        With tau the flow time, Â = x + (1 - tau) v the predicted chunk and
-        r² = (1 - tau)² / (tau² + (1 - tau)²):
-            v_guided = v + min(beta, (1 - tau) / (tau r²)) · (∂Â/∂x)ᵀ diag(w) (target − Â)."""
+        """Real-time chunking's inpainting of a chunk (``flow.guided_euler``) on a computed
+        prefix: the rows ``weights`` > 0 pulled towards ``target``."""
         noise, cond, mask = self._expert_inputs(keep, state, step, generator)
         kvs = [(k.detach(), v.detach()) for k, v in kvs]
-        w = weights.to(state).view(1, -1, 1)
-        x, dt = noise, 1.0 / self.cfg.flow_steps
-        for i in range(self.cfg.flow_steps):
-            tau = i * dt
-            t = torch.full((x.shape[0],), tau, dtype=x.dtype)
-            with torch.enable_grad():
-                xg = x.detach().requires_grad_(True)
-                v = self.velocity(
-                    kvs, keep, xg, t, mask, None, None if cond is None else cond.detach()
-                )
-                a_hat = xg + (1.0 - tau) * v
-                (g,) = torch.autograd.grad(a_hat, xg, grad_outputs=w * (target - a_hat))
-            r2 = (1.0 - tau) ** 2 / (tau**2 + (1.0 - tau) ** 2)
-            c = beta if tau == 0 else min(beta, (1.0 - tau) / (tau * r2))
-            x = (x + dt * (v.detach() + c * g)).detach()
-        return x
+        cond = None if cond is None else cond.detach()
+        return guided_euler(
+            lambda x, t: self.velocity(kvs, keep, x, t, mask, None, cond),
+            noise,
+            target,
+            weights,
+            self.cfg.flow_steps,
+            beta,
+        )
 
     def _expert_inputs(self, keep, state, step, generator, noise=None):
         """What every sampler of the expert starts from: the noise chunk, the expert's own

@@ -73,6 +73,14 @@ class AssemblyConfig:
         return self.name == "physiflow" or self.vla is not None
 
 
+def upper_systems(name: str, checkpoint: Path, dt: float, seed: int = 0, env=None):
+    """System 2 and System 1 of assembly ``name`` from ``checkpoint`` (with ``env``, checked
+    against its scene where the assembly can)."""
+    if name == "physiflow":
+        return physiflow_systems(checkpoint, dt, seed, env=env)
+    return psi0_systems(checkpoint, dt, seed)
+
+
 @dataclass
 class Timed:
     """A role whose calls are timed (wall clock, this machine)."""
@@ -119,12 +127,11 @@ class Assembly:
         torch.set_num_threads(1)
         self.cfg, self.env = cfg, env
         dt = env.spec.control_dt
-        if cfg.name == "physiflow":
-            s2, s1 = physiflow_systems(cfg.physiflow, dt, env=env)
-        elif cfg.vla is None:
+        if cfg.name == "psi0" and cfg.vla is None:
             s2, s1 = ScriptedSystem2(env), ScriptedSystem1(env)
         else:
-            s2, s1 = psi0_systems(cfg.vla, dt)
+            upper = cfg.vla if cfg.name == "psi0" else cfg.physiflow
+            s2, s1 = upper_systems(cfg.name, upper, dt, env=env)
         self.system2, self.system1 = Timed(s2), Timed(s1)
         self.executor = Executor(cfg.mode, np.zeros(14), env.lookahead, cfg.staleness)
         if cfg.dual:

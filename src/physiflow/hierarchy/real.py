@@ -1,8 +1,8 @@
 """The real clock: System 2 and System 1 each in their own OS process, served over ZeroMQ
 (``transport.serve``); System 0 and the physics in this process, paced to the wall clock.
 
-``physiflow hierarchy serve --role system2 --vla CKPT --address tcp://*:5555`` runs a system
-anywhere (System 2 on a GPU server); ``run_real`` starts both upper systems as local
+``physiflow hierarchy serve --role system2 --checkpoint CKPT --address tcp://*:5555`` runs a
+system anywhere (System 2 on a GPU server); ``run_real`` starts both upper systems as local
 processes unless it is given their addresses, runs episodes back to back for a wall-clock
 budget, can kill System 2's process mid-run, and reports System 0's period jitter, its missed
 deadlines and the real-time factor.
@@ -56,10 +56,12 @@ def _local(obs: dict[str, np.ndarray], t: float) -> dict:
 
 @dataclass(frozen=True)
 class ServeArgs:
-    """Serve System 2 or System 1 of a VLA checkpoint (Psi0) at an address."""
+    """Serve System 2 or System 1 of an assembly's checkpoint at an address."""
 
     role: Literal["system2", "system1"]
-    vla: Path
+    checkpoint: Path
+    """Psi0: a VLA checkpoint; PhysiFlow: a physiflow checkpoint."""
+    assembly: Literal["psi0", "physiflow"] = "psi0"
     address: str = "tcp://127.0.0.1:5555"
     seed: int = 0
     dt: float = 0.02
@@ -68,12 +70,12 @@ class ServeArgs:
 def serve_role(args: ServeArgs) -> int:
     import torch
 
+    from physiflow.hierarchy.assembly import upper_systems
     from physiflow.hierarchy.execution import Guide
-    from physiflow.hierarchy.psi0 import psi0_systems
     from physiflow.hierarchy.transport import serve
 
     torch.set_num_threads(1)
-    system2, system1 = psi0_systems(args.vla, args.dt, args.seed)
+    system2, system1 = upper_systems(args.assembly, args.checkpoint, args.dt, args.seed)
     role = system2 if args.role == "system2" else system1
 
     def compute(t: float, obs: dict, plan: Plan | None):
@@ -110,10 +112,11 @@ class Served:
     def __init__(
         self,
         role: str,
-        vla: Path,
+        checkpoint: Path,
         address: str,
         timeout_s: float = 120.0,
         cpus: set[int] | None = None,
+        assembly: str = "psi0",
     ):
         self.role, self.address = role, address
         cmd = [
@@ -122,8 +125,10 @@ class Served:
             "physiflow.hierarchy.real",
             "--role",
             role,
-            "--vla",
-            str(vla),
+            "--checkpoint",
+            str(checkpoint),
+            "--assembly",
+            assembly,
             "--address",
             address,
         ]
@@ -161,7 +166,11 @@ class Served:
 class RealArgs:
     """The triple system under the real clock for ``minutes`` of wall time."""
 
+    assembly: Literal["psi0", "physiflow"] = "psi0"
     vla: Path = Path("checkpoints/psi0-vla")
+    """Psi0's System 2 and System 1."""
+    physiflow: Path = Path("checkpoints/physiflow")
+    """PhysiFlow's System 2 and System 1."""
     system0: Path = Path("checkpoints/system0-reach")
     mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
     minutes: float = 10.0
@@ -199,7 +208,14 @@ def run_real(args: RealArgs) -> dict:
     from physiflow.utils.loaders import load_policy
 
     torch.set_num_threads(1)
-    cfg = AssemblyConfig(system0=args.system0, vla=args.vla, mode=args.mode)
+    cfg = AssemblyConfig(
+        name=args.assembly,
+        system0=args.system0,
+        vla=args.vla,
+        physiflow=args.physiflow,
+        mode=args.mode,
+    )
+    upper_checkpoint = args.vla if args.assembly == "psi0" else args.physiflow
     options = (
         f"num_steps={args.steps},{args.steps}",
         f"push.enabled={str(args.push).lower()}",
@@ -215,7 +231,11 @@ def run_real(args: RealArgs) -> dict:
         addresses = {}
         for role, given in (("system2", args.system2_address), ("system1", args.system1_address)):
             if given is None:
-                servers.append(Served(role, args.vla, free_address(), cpus=upper))
+                servers.append(
+                    Served(
+                        role, upper_checkpoint, free_address(), cpus=upper, assembly=args.assembly
+                    )
+                )
                 given = servers[-1].address
             addresses[role] = given
         s2, s1 = RemoteChannel(addresses["system2"]), RemoteChannel(addresses["system1"])

@@ -1,6 +1,7 @@
-"""The triple-system hierarchy (Psi_0's assembly) on the free-standing G1: every number of
-``docs/results/hierarchy.md``, one section at a time, each into
-``benchmarks/results/triple_system/<section>.json``; ``plot`` draws the figures from them.
+"""The triple-system hierarchy on the free-standing G1 (Psi_0's assembly, or PhysiFlow's with
+``--assembly physiflow``): every number of ``docs/results/hierarchy.md``, one section at a
+time, each into ``benchmarks/results/triple_system/<section>[_physiflow].json``; ``plot``
+draws the figures from them; ``benchmarks/assemblies.py`` sets the two side by side.
 
 Sections (all under the virtual clock unless named ``real``):
 
@@ -142,7 +143,8 @@ def ablations(a) -> dict:
 def real(a) -> dict:
     from physiflow.hierarchy.real import RealArgs, run_real
 
-    result = run_real(RealArgs(vla=a.vla, minutes=a.minutes, seed=SEED, mode=a.mode))
+    upper = {"assembly": a.assembly, "vla": a.vla, "physiflow": a.physiflow}
+    result = run_real(RealArgs(**upper, minutes=a.minutes, seed=SEED, mode=a.mode))
     print(json.dumps(result), flush=True)
     virtual = _eval("virtual, same episodes", episodes=result["episodes"], mode=a.mode)
     # Simulated seconds per wall-clock second of the whole evaluation, worker start-up included.
@@ -153,7 +155,7 @@ def real(a) -> dict:
     half = 1.96 * np.sqrt(max(p * (1 - p), 1e-9) / max(n, 1))
     result["virtual_95ci"] = [round(max(0.0, p - half), 3), round(min(1.0, p + half), 3)]
     crash = run_real(
-        RealArgs(vla=a.vla, minutes=0.5, seed=SEED + 500, mode=a.mode, steps=2, crash2=1.0)
+        RealArgs(**upper, minutes=0.5, seed=SEED + 500, mode=a.mode, steps=2, crash2=1.0)
     )
     print(json.dumps(crash), flush=True)
     result["system2_process_killed"] = crash
@@ -205,17 +207,25 @@ def main() -> None:
     )
     p.add_argument("--vla", type=Path, default=Path("checkpoints/psi0-vla"))
     p.add_argument(
+        "--assembly",
+        choices=("psi0", "physiflow"),
+        default="psi0",
+        help="whose System 2 and System 1 (results of physiflow's: *_physiflow)",
+    )
+    p.add_argument("--physiflow", type=Path, default=Path("checkpoints/physiflow"))
+    p.add_argument(
         "--workers", type=int, default=0, help="evaluation processes (default: one per core)"
     )
     a = p.parse_args()
     global SCRIPTED
     SCRIPTED = a.scripted
-    COMMON.update(vla=a.vla, workers=a.workers)
+    COMMON.update(vla=a.vla, workers=a.workers, assembly=a.assembly, physiflow=a.physiflow)
     result = SECTIONS[a.section](a)
     if a.section != "plot":
         RESULTS.mkdir(parents=True, exist_ok=True)
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
         name = a.section + ("_scripted" if a.scripted else "")
+        name += "_physiflow" if a.assembly == "physiflow" else ""
         (RESULTS / f"{name}.json").write_text(
             json.dumps({**meta, **result}, indent=2, default=str) + "\n"
         )

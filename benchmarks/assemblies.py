@@ -1,0 +1,130 @@
+"""Psi_0's assembly and PhysiFlow's side by side, on the same seeds and suites.
+
+``run`` evaluates both with ``benchmarks/triple_system.py``'s sections (the same scenes, seeds,
+faults and System 0 for both; each section's JSON in ``results/triple_system/``, PhysiFlow's
+suffixed ``_physiflow``); ``table`` reads what exists into ``results/assemblies.json`` and
+prints the comparison: success, falls, completion time, each system's latency and its compute
+per second of robot time, chunk-boundary jump, and what each assembly's upper systems cost to
+train (from their runs' ``summary.json``).
+
+    python benchmarks/assemblies.py run single twostep stalls delays
+    python benchmarks/assemblies.py table
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+ROOT = HERE.parent
+RESULTS = HERE / "results" / "triple_system"
+ASSEMBLIES = ("psi0", "physiflow")
+TRAINING = {
+    "psi0": [ROOT / "training" / "psi0-vla"],
+    "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow"],
+}
+"""The runs that trained each assembly's System 2 and System 1."""
+ROWS = {
+    "single": ("pushes_off", "pushes_on"),
+    "twostep": ("train_compositions", "held_out_compositions", "unseen_phrasings"),
+    "refusal": ("1_step", "2_step"),
+    "stalls": (
+        "none",
+        "system2_stall_0.5s",
+        "system2_stall_2s",
+        "system2_stall_10s",
+        "system2_crash",
+        "system1_stall_2s",
+    ),
+}
+
+
+def _result(section: str, assembly: str) -> dict | None:
+    path = RESULTS / (section + ("_physiflow" if assembly == "physiflow" else "") + ".json")
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _row(r: dict) -> dict:
+    """The comparison's columns of one evaluation."""
+    lat = r.get("latency", {})
+    robot_s = max(r.get("sim_s", 0.0), 1e-9)
+    compute = {
+        f"{name}_compute_s_per_robot_s": round(v["p50_ms"] * v["calls"] / 1e3 / robot_s, 4)
+        for name, v in lat.items()
+        if v.get("calls")
+    }
+    return {
+        "episodes": r["episodes"],
+        "success": r["success_rate"],
+        "refused": r.get("impossible_refused"),
+        "falls": r["falls"],
+        "mean_length_s": r["mean_length_s"],
+        "chunk_jump_rad": r.get("chunk_jump_rad"),
+        **{f"{name}_p50_ms": v["p50_ms"] for name, v in lat.items()},
+        **compute,
+    }
+
+
+def _share(c: dict) -> str:
+    if c["success"] is None:  # impossible instructions: what counts is the refusal
+        return f"{c['refused']:.2f} refused"
+    return f"{c['success']:.2f} success"
+
+
+def _training_cost(assembly: str) -> dict:
+    out = {}
+    for run in TRAINING[assembly]:
+        summary = run / "summary.json"
+        if summary.exists():
+            s = json.loads(summary.read_text())
+            out[run.name] = {"steps": s.get("final_step"), "wall_s": s.get("wall_s")}
+    return out
+
+
+def table() -> dict:
+    result: dict = {"training": {a: _training_cost(a) for a in ASSEMBLIES}}
+    for section, rows in ROWS.items():
+        for row in rows:
+            cells = {}
+            for a in ASSEMBLIES:
+                r = _result(section, a)
+                if r is not None and row in r:
+                    cells[a] = _row(r[row])
+            if cells:
+                result[f"{section}/{row}"] = cells
+    delays = {}
+    for a in ASSEMBLIES:
+        r = _result("delays", a)
+        if r is not None:
+            delays[a] = {k: v["success_rate"] for k, v in r.items() if "success_rate" in v}
+    result["delays_success"] = delays
+    out = HERE / "results" / "assemblies.json"
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    for key, cells in result.items():
+        if "/" in key:
+            line = " | ".join(f"{a}: {_share(c)}, {c['falls']} falls" for a, c in cells.items())
+            print(f"{key}: {line}")
+    return result
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("action", choices=("run", "table"))
+    p.add_argument("sections", nargs="*", default=["single", "twostep", "stalls", "delays"])
+    p.add_argument("--episodes", type=int, default=100)
+    a = p.parse_args()
+    if a.action == "run":
+        for section in a.sections:
+            for assembly in ASSEMBLIES:
+                cmd = [sys.executable, str(HERE / "triple_system.py"), section]
+                cmd += ["--assembly", assembly, "--episodes", str(a.episodes)]
+                subprocess.run(cmd, check=True)
+    table()
+
+
+if __name__ == "__main__":
+    main()

@@ -10,7 +10,7 @@ rewards and commands through the hooks below.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -20,6 +20,7 @@ from physiflow.envs.g1.disturbances import Disturbances, PushConfig, Randomizati
 from physiflow.envs.g1.robot import G1Model
 from physiflow.envs.g1.sim import BatchedSim
 from physiflow.envs.options import check_timing
+from physiflow.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -28,12 +29,22 @@ class G1Config:
 
     sim_dt: float = 0.002
     """Physics (and PD) step: 500 Hz for training; 0.001 is the text's 1 kHz."""
+    physics: Literal["cpu", "warp"] = "cpu"
+    """``cpu``: MuJoCo's C engine, envs spread over the cores (``mujoco.rollout``); ``warp``:
+    MuJoCo Warp, every env a world on the GPU (``pip install mujoco-warp``)."""
+    solver_iterations: int | None = None
+    """The constraint solver's iterations; None: the scene's own 3 (every shipped policy's).
+    Two engines agree step for step only when it converges (tests use 50)."""
     ctrl_dt: float = 0.02
     """Policy step, 50 Hz."""
     episode_s: float = 20.0
 
     def __post_init__(self) -> None:
         check_timing(self.sim_dt, self.ctrl_dt, self.episode_s)
+        if self.physics not in ("cpu", "warp"):
+            raise UserError(f"physics must be cpu or warp, got {self.physics!r}")
+        if self.solver_iterations is not None and self.solver_iterations < 1:
+            raise UserError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
 
     @property
     def substeps(self) -> int:
@@ -70,14 +81,21 @@ class G1Env:
     ):
         self.cfg = cfg = config or self.config_type()
         self.num_envs = n = num_envs
-        self.robot = G1Model.build(cfg.sim_dt, edit=self._edit_scene)
+        self.robot = G1Model.build(
+            cfg.sim_dt, edit=self._edit_scene, solver_iterations=cfg.solver_iterations
+        )
         self.act_idx = self._actuated()
         na = len(self.act_idx)
         disturbances = self._disturbances()
         randomized = disturbances is not None and disturbances[1].enabled
-        self.sim = BatchedSim(
-            self.robot.model, n, cfg.substeps, nthread=nthread, per_env_models=randomized
-        )
+        if cfg.physics == "warp":
+            from physiflow.envs.g1.warp_sim import WarpSim
+
+            self.sim = WarpSim(self.robot.model, n, cfg.substeps, per_env_models=randomized)
+        else:
+            self.sim = BatchedSim(
+                self.robot.model, n, cfg.substeps, nthread=nthread, per_env_models=randomized
+            )
         self._seed(seed)
         self.disturb = (
             None

@@ -101,10 +101,11 @@ class Disturbances:
         self.friction[idx] = rng.uniform(*dr.friction, size=k)
         self.mass_scale[idx] = rng.uniform(*dr.mass_scale, size=k)
         self.strength[idx] = rng.uniform(*dr.motor_strength, size=k)
-        for i, f, ms in zip(idx, self.friction[idx], self.mass_scale[idx], strict=True):
-            model = self.sim.models[i]
-            model.geom_friction[:, 0] = self._base_friction * f
-            model.body_mass[:] = self._base_mass * ms
+        self.sim.set_physics(
+            idx,
+            self._base_friction[None] * self.friction[idx, None],
+            self._base_mass[None] * self.mass_scale[idx, None],
+        )
         lo, hi = dr.action_delay_steps
         self.delay[idx] = rng.integers(lo, hi + 1, size=k)
 

@@ -108,8 +108,11 @@ def asset_dir() -> str:
     return assets.asset_path()
 
 
-def g1_spec(sim_dt: float = 0.002, gains: PDGains | None = None) -> mujoco.MjSpec:
-    """The G1 scene as an editable MjSpec: timestep ``sim_dt`` and the given PD gains."""
+def g1_spec(
+    sim_dt: float = 0.002, gains: PDGains | None = None, solver_iterations: int | None = None
+) -> mujoco.MjSpec:
+    """The G1 scene as an editable MjSpec: timestep ``sim_dt``, the given PD gains, and the
+    constraint solver's iterations (None: the scene's own 3, tuned for speed)."""
     path = os.path.join(asset_dir(), SCENE)
     if not os.path.isfile(path):
         raise UserError(f"G1 scene not found at {path}; is the assets package complete?")
@@ -117,6 +120,8 @@ def g1_spec(sim_dt: float = 0.002, gains: PDGains | None = None) -> mujoco.MjSpe
     spec.option.timestep = sim_dt
     # Implicit integration of the actuator damping keeps stiff PD stable at 500-1000 Hz.
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    if solver_iterations is not None:  # and as many line-search steps
+        spec.option.iterations = spec.option.ls_iterations = solver_iterations
     for side in ("left", "right"):  # foot positions, for gait rewards
         spec.add_sensor(
             name=f"{side}_foot_pos",
@@ -155,9 +160,14 @@ class G1Model:
     sensor_adr: dict[str, slice]
 
     @staticmethod
-    def build(sim_dt: float = 0.002, gains: PDGains | None = None, edit=None) -> G1Model:
+    def build(
+        sim_dt: float = 0.002,
+        gains: PDGains | None = None,
+        edit=None,
+        solver_iterations: int | None = None,
+    ) -> G1Model:
         """``edit(spec)`` may add task objects (balls, cameras, constraints) before compiling."""
-        spec = g1_spec(sim_dt, gains)
+        spec = g1_spec(sim_dt, gains, solver_iterations)
         if edit is not None:
             edit(spec)
         try:

@@ -100,6 +100,13 @@ class BatchedSim:
         self.state[:] = self._out_state[:, -1]
         self.sensordata[:] = self._out_sensor[:, -1]
 
+    def set_physics(self, idx: np.ndarray, friction: np.ndarray, mass: np.ndarray) -> None:
+        """Envs ``idx`` get sliding friction ``friction`` [k, ngeom] and masses ``mass``
+        [k, nbody] (the domain randomisation's draws; needs ``per_env_models``)."""
+        for i, f, ms in zip(idx, friction, mass, strict=True):
+            self.models[i].geom_friction[:, 0] = f
+            self.models[i].body_mass[:] = ms
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.close()

@@ -18,6 +18,8 @@ class Args:
     env: str = "g1-stand"
     num_envs: int = 64
     seconds: float = 3.0
+    env_option: tuple[str, ...] = ()
+    """Task options PATH=VALUE for the g1-* envs, e.g. ``physics=warp`` or ``sim_dt=0.001``."""
 
     def __post_init__(self) -> None:
         if self.num_envs < 1 or not self.seconds > 0:
@@ -25,7 +27,7 @@ class Args:
 
 
 def run(args: Args) -> dict:
-    return bench_env(args.env, args.num_envs, args.seconds)
+    return bench_env(args.env, args.num_envs, args.seconds, options=args.env_option)
 
 
 def _zero_action(env) -> np.ndarray:
@@ -35,10 +37,12 @@ def _zero_action(env) -> np.ndarray:
     return np.zeros((env.num_envs, *space.shape), dtype=np.float32)
 
 
-def bench_env(name: str, num_envs: int, seconds: float = 3.0, seed: int = 0) -> dict:
+def bench_env(
+    name: str, num_envs: int, seconds: float = 3.0, seed: int = 0, options: tuple[str, ...] = ()
+) -> dict:
     """Steps with zero actions (auto-reset included) for ``seconds``; where the env has a MuJoCo
     model, also times a bare single-thread ``mj_step`` loop on the same model and substeps."""
-    env = make(name, num_envs=num_envs, seed=seed)
+    env = make(name, num_envs=num_envs, seed=seed, **({"options": options} if options else {}))
     env.reset()
     action = _zero_action(env)
     for _ in range(5):
@@ -62,7 +66,8 @@ def bench_env(name: str, num_envs: int, seconds: float = 3.0, seed: int = 0) -> 
             ratio=round(rate / raw, 3),
             substeps=sim.substeps,
             physics_steps_per_s=round(rate * sim.substeps, 1),
-            threads=sim.nthread,
+            threads=getattr(sim, "nthread", None),
+            physics=f"warp:{sim.device}" if hasattr(sim, "device") else "mujoco",
         )
     env.close()
     return result

@@ -50,6 +50,12 @@ class WarpSim:
         with wp.ScopedDevice(self.device):
             self.m = mjw.put_model(model, batch_sizes=batch)
             self.d = mjw.put_data(model, mujoco.MjData(model), nworld=n)
+        # The scene's solver stops after 3 iterations by design (the CPU engine's does too,
+        # silently): no warning each time it does. Contact-buffer overflows still warn.
+        for kind in ("ITERATIONS", "LS_ITERATIONS"):
+            flag = getattr(getattr(mjw, "OverflowType", None), kind, None)
+            if flag is not None and hasattr(self.m.opt, "warn_overflow"):
+                self.m.opt.warn_overflow &= ~flag
         self._host = mujoco.MjData(model)  # reset states are computed on the host
         self.qpos = np.tile(model.qpos0, (n, 1))
         self.qvel = np.zeros((n, model.nv))

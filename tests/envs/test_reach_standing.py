@@ -80,3 +80,25 @@ def test_impossible_instructions_are_marked_and_succeed_by_staying_put(text, why
             break
     assert term[0] and info["success"][0]  # the arms stayed where they were
     env.close()
+
+
+def test_palms_in_the_head_cameras_frame():
+    """palm_frame=head: arm_state's palms are R_cam^T (p_palm - p_cam), the camera's own frame,
+    so they move with the image when the body sways; the joint part is unchanged."""
+    import mujoco
+
+    e = make("g1-reach-standing", num_envs=1, seed=2, options=("palm_frame=head",))
+    world = make("g1-reach-standing", num_envs=1, seed=2)
+    e.reset(), world.reset()  # (sensors of a reset are computed at its state exactly)
+    m = e.robot.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = e.sim.qpos[0]
+    mujoco.mj_forward(m, d)
+    cam = m.camera("head").id
+    state = e.arm_state()[0]
+    for k, side in enumerate(("left", "right")):
+        p = d.site_xpos[m.site(f"{side}_palm").id]
+        want = d.cam_xmat[cam].reshape(3, 3).T @ (p - d.cam_xpos[cam])
+        np.testing.assert_allclose(state[28 + 3 * k : 31 + 3 * k], want, atol=1e-9)
+    np.testing.assert_allclose(state[:28], world.arm_state()[0, :28], atol=1e-9)
+    e.close(), world.close()

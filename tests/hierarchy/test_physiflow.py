@@ -31,7 +31,7 @@ def tiny(tmp_path_factory):
         "observation.possible": Feature("float32", (1,)),
         "observation.num_steps": Feature("float32", (1,)),
     }
-    w = DatasetWriter(root / "ds", fps=50, features=features)
+    w = DatasetWriter(root / "ds", fps=50, features=features, env_options=("palm_frame=head",))
     rng = np.random.default_rng(0)
     for _ in range(3):
         t = 10
@@ -87,3 +87,19 @@ def test_rtc_inpainting_weights_by_hand():
     np.testing.assert_allclose(weights, [1.0, 0.4876, 0.18877, 0.041325, 0.0, 0.0], atol=1e-4)
     np.testing.assert_array_equal(target[:4], plan)
     np.testing.assert_array_equal(target[4:], plan[[3, 3]])
+
+
+def test_the_scene_options_of_the_demonstrations_follow_the_model_into_the_hierarchy(tiny):
+    """Demonstrations recorded with palm_frame=head say so in info.json; the model trained on
+    them keeps it in its meta, and the hierarchy makes its scene with it."""
+    from physiflow.hierarchy.assembly import _WORKER, _assembly, upper_options
+    from physiflow.il.dataset import Dataset
+
+    assert Dataset(tiny.parent / "ds").env_options == ("palm_frame=head",)
+    cfg = AssemblyConfig(name="physiflow", physiflow=tiny, system0=SYSTEM0)
+    assert upper_options(cfg) == ("palm_frame=head",)
+    assembly = _assembly((cfg, ("episode_s=1",), 0, None, None, None))
+    assert assembly.env.cfg.palm_frame == "head"
+    _WORKER.pop("assembly").env.close()
+    _WORKER.pop("init")
+    assert upper_options(AssemblyConfig(vla=None)) == ()

@@ -237,6 +237,19 @@ class _Frozen:
         return self.held
 
 
+def upper_options(cfg: AssemblyConfig) -> tuple[str, ...]:
+    """The scene options the upper systems' checkpoint was trained under (``env_options`` in
+    its meta, e.g. ``palm_frame=head``): the hierarchy's scene must be made with them."""
+    from physiflow.utils import checkpoint as ckpt
+    from physiflow.utils.loaders import resolve_checkpoint
+
+    upper = cfg.vla if cfg.name == "psi0" else cfg.physiflow
+    if upper is None or not Path(upper).exists():
+        return ()
+    meta = ckpt.load_checkpoint(resolve_checkpoint(upper)).meta
+    return tuple(meta.get("env_options", ()))
+
+
 def make_env(options=(), seed: int = 0, compositions=None, templates=None, connectors=None):
     """A one-env ``g1-reach-standing`` for the hierarchy (external arm targets)."""
     return make(
@@ -272,6 +285,7 @@ def _assembly(init: tuple) -> Assembly:
         if "assembly" in _WORKER:
             _WORKER.pop("assembly").env.close()
         cfg, options, seed, compositions, templates, connectors = init
+        options = (*options, *upper_options(cfg))
         _WORKER["assembly"] = Assembly(
             cfg, make_env(options, seed, compositions, templates, connectors)
         )

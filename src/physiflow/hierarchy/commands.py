@@ -163,10 +163,14 @@ class RecordArgs:
     seed: int = 1
     num_envs: int = 16
     compositions: tuple[str, ...] = ("train",)
+    option: tuple[str, ...] = ()
+    """Scene options PATH=VALUE on top of the recording's own, e.g. ``palm_frame=head``
+    (the palms in the head camera's frame; kept with the dataset, and with what trains on it,
+    so the hierarchy makes its scene the same way)."""
 
 
 def run_record(args: RecordArgs) -> dict:
-    from physiflow.hierarchy.demos import record_demos
+    from physiflow.hierarchy.demos import DEMO_OPTIONS, record_demos
 
     return record_demos(
         args.out,
@@ -174,6 +178,7 @@ def run_record(args: RecordArgs) -> dict:
         args.system0,
         seed=args.seed,
         num_envs=args.num_envs,
+        options=(*DEMO_OPTIONS, *args.option),
         compositions=_compositions(args.compositions),
     )
 
@@ -210,7 +215,7 @@ class DemoArgs:
 def run_demo(args: DemoArgs) -> dict:
     from tqdm import tqdm
 
-    from physiflow.hierarchy.assembly import Assembly, make_env, summarize
+    from physiflow.hierarchy.assembly import Assembly, make_env, summarize, upper_options
     from physiflow.hierarchy.timeline import save
 
     text = args.instruction.strip()
@@ -226,9 +231,6 @@ def run_demo(args: DemoArgs) -> dict:
         n += 1
         out = args.out.with_name(f"{args.out.name}-{n}")
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(
-        (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3"), args.seed
-    )
     cfg = AssemblyConfig(
         name=args.assembly,
         system0=args.system0,
@@ -236,6 +238,8 @@ def run_demo(args: DemoArgs) -> dict:
         physiflow=args.physiflow,
         mode=args.mode,
     )
+    scene = (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3")
+    env = make_env((*scene, *upper_options(cfg)), args.seed)
     cfg = dataclasses.replace(cfg, timings=Faults(stall2=args.stall2).apply(cfg.timings, 0.02))
     assembly = Assembly(cfg, env)
     frames: list[np.ndarray] = []

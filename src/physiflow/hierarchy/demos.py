@@ -48,6 +48,10 @@ def _frame(env, obs, action) -> dict[str, np.ndarray]:
     }
 
 
+OBSERVATION_OPTIONS = ("palm_frame",)
+"""Scene options that change what System 2/1 read: kept with the dataset and its models."""
+
+
 def record_demos(
     out: Path,
     episodes: int,
@@ -60,6 +64,7 @@ def record_demos(
 ) -> dict:
     """Record ``episodes`` episodes of the scripted System 1 over ``system0``."""
     policy = load_policy(system0)
+    observed = tuple(o for o in options if o.split("=", 1)[0].strip() in OBSERVATION_OPTIONS)
     return record(
         lambda env: policy.actor(env),
         "g1-reach-standing",
@@ -74,4 +79,5 @@ def record_demos(
         frame=_frame,
         frame_features=FEATURES,
         keep=lambda info, i: not info["fell"][i],
+        observation_options=observed,
     )

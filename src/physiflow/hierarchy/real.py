@@ -200,7 +200,7 @@ def split_cores(pin: bool) -> tuple[set[int] | None, set[int] | None]:
 def run_real(args: RealArgs) -> dict:
     import torch
 
-    from physiflow.hierarchy.assembly import AssemblyConfig, make_env
+    from physiflow.hierarchy.assembly import AssemblyConfig, make_env, upper_options
     from physiflow.hierarchy.execution import Executor
     from physiflow.hierarchy.psi0 import System0, observe
     from physiflow.hierarchy.runtime import run_episode_realtime
@@ -221,7 +221,7 @@ def run_real(args: RealArgs) -> dict:
         f"push.enabled={str(args.push).lower()}",
         f"episode_s={args.episode_s}",
     )
-    env = make_env(options, args.seed)
+    env = make_env((*options, *upper_options(cfg)), args.seed)
     executor = Executor(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
     system0 = System0(load_policy(args.system0), env, executor)
     servers: list[Served] = []

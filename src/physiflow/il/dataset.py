@@ -151,7 +151,12 @@ class DatasetWriter:
     """Create a dataset and append whole episodes to it."""
 
     def __init__(
-        self, root: Path, fps: float, features: dict[str, Feature], robot_type: str | None = None
+        self,
+        root: Path,
+        fps: float,
+        features: dict[str, Feature],
+        robot_type: str | None = None,
+        env_options: tuple[str, ...] = (),
     ):
         self.root = Path(root)
         if self.root.exists() and not self.root.is_dir():
@@ -162,6 +167,7 @@ class DatasetWriter:
             if name not in features:
                 raise UserError(f"a dataset needs a {name!r} feature")
         self.fps, self.features, self.robot_type = fps, dict(features), robot_type
+        self.env_options = tuple(env_options)
         self.tasks: dict[str, int] = {}
         self.episodes: list[dict[str, Any]] = []
         self._vectors: dict[str, list[np.ndarray]] = {
@@ -284,6 +290,8 @@ class DatasetWriter:
             "video_path": None,
             "features": features,
         }
+        if self.env_options:  # what the observations depend on (a policy trained on them too)
+            info["env_options"] = list(self.env_options)
         stats = self._vector_stats(exact)
         for k, h in self._histograms.items():
             stats[k] = _histogram_stats(h, self.total_frames)
@@ -369,6 +377,9 @@ class Dataset:
             if name not in self.features:
                 raise UserError(f"dataset {root}: meta/info.json has no feature {name!r}")
         self.fps = float(self.info["fps"])
+        self.env_options = tuple(self.info.get("env_options", ()))
+        """The scene options the recorded observations depend on (e.g. ``palm_frame=head``):
+        a policy trained on them needs its env made with them."""
         tasks = pq.read_table(root / "meta" / "tasks.parquet").to_pydict()
         self.tasks = dict(zip(tasks["task_index"], tasks["task"], strict=True))
         self.episodes = pq.read_table(root / EPISODES_PATH).to_pylist()

@@ -47,6 +47,7 @@ def record(
     frame: Callable | None = None,
     frame_features: dict[str, Feature] | None = None,
     keep: Callable[[dict, int], bool] | None = None,
+    observation_options: tuple[str, ...] = (),
 ) -> dict:
     """Record ``episodes`` complete episodes of ``act`` (obs dict -> actions) into ``out``.
     With ``bind_to_env``, ``act`` is a factory called with the env (scripted experts). Envs
@@ -83,6 +84,7 @@ def record(
             ),
         },
         robot_type="unitree_g1" if env_name.startswith("g1-") else None,
+        env_options=observation_options,
     )
     task = task or TASKS.get(env_name, env_name)
     columns: dict[str, list[list[np.ndarray]]] = {k: [[] for _ in range(n)] for k in own}

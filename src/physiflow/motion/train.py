@@ -137,6 +137,7 @@ def _meta(kind: str, model: PhysiFlowModel, data: VLAData, **extra) -> dict:
         "state_std": data.state_std.tolist(),
         "q01": data.q01.tolist(),
         "q99": data.q99.tolist(),
+        "env_options": list(data.ds.env_options),
         **extra,
     }
 

@@ -281,6 +281,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             "state_std": data.state_std.tolist(),
             "q01": data.q01.tolist(),
             "q99": data.q99.tolist(),
+            "env_options": list(ds.env_options),
         }
 
     return fit(cfg, run, Fit(modules, objective, inputs, meta, len(ds), f"vla {cfg.model.head}"))

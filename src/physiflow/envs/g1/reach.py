@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -136,6 +136,13 @@ class ReachScene:
     image_size: int = 64
     camera_pitch_deg: float = 65.0
     camera_fovy_deg: float = 60.0
+    palm_frame: Literal["pelvis_home", "head"] = "pelvis_home"
+    """Where ``arm_state`` gives the palms: relative to the pelvis's home position in the
+    world (``pelvis_home``), or in the head camera's frame (``head``), the frame the image is
+    in. On the free-standing robot the camera moves with the body (the pelvis by 3-5 cm and up
+    to 18 cm, the torso tilting up to 2.5 degrees while the arms reach), so world-frame palms
+    and a camera image disagree by about the reach's tolerance; in the camera's frame they
+    agree whatever the posture."""
 
     def check_scene(self) -> None:
         lo, hi = self.num_balls
@@ -235,6 +242,14 @@ class ReachTask:
                 objtype=mujoco.mjtObj.mjOBJ_SITE,
                 objname=f"{side}_palm",
             )
+            spec.add_sensor(  # the same point in the head camera's frame
+                name=f"{side}_palm_in_head",
+                type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
+                objtype=mujoco.mjtObj.mjOBJ_SITE,
+                objname=f"{side}_palm",
+                reftype=mujoco.mjtObj.mjOBJ_CAMERA,
+                refname="head",
+            )
             spec.add_sensor(
                 name=f"{side}_shoulder_pos",
                 type=mujoco.mjtSensor.mjSENS_FRAMEPOS,
@@ -264,6 +279,7 @@ class ReachTask:
         self.arm_act = arms
         self.arm_idx = {"left": arms[: len(LEFT_ARM)], "right": arms[len(LEFT_ARM) :]}
         self.palm_adr = {h: r.sensor_adr[f"{h}_palm_pos"] for h in HANDS}
+        self.palm_head_adr = {h: r.sensor_adr[f"{h}_palm_in_head"] for h in HANDS}
         self.shoulder_adr = {h: r.sensor_adr[f"{h}_shoulder_pos"] for h in HANDS}
         self.ball_mocap = np.array([m.body_mocapid[m.body(f"ball_{c}").id] for c in COLORS])
         self.reached = np.full(n, -1, dtype=np.int64)
@@ -511,14 +527,20 @@ class ReachTask:
 
     def arm_state(self) -> np.ndarray:
         """[N, 34] what a VLA reads of the robot: arm joint offsets from the default pose,
-        their velocities (x0.1) and both palms relative to the home pelvis position."""
+        their velocities (x0.1) and both palms, relative to the home pelvis position or in
+        the head camera's frame (``palm_frame``)."""
         r = self.robot
         adr = self.arm_act
         q = self.sim.qpos[:, r.qpos_adr[adr]] - r.default_joints[adr]
         qd = self.sim.qvel[:, r.qvel_adr[adr]] * 0.1
-        palms = self.palms()
-        pelvis = np.array([0.0, 0.0, r.default_qpos[2]])
-        return np.concatenate([q, qd, palms["left"] - pelvis, palms["right"] - pelvis], 1)
+        if self.cfg.palm_frame == "head":
+            sd = self.sim.sensordata
+            left, right = (sd[:, self.palm_head_adr[h]] for h in HANDS)
+        else:
+            palms = self.palms()
+            pelvis = np.array([0.0, 0.0, r.default_qpos[2]])
+            left, right = palms["left"] - pelvis, palms["right"] - pelvis
+        return np.concatenate([q, qd, left, right], 1)
 
     def task_labels(self) -> np.ndarray:
         """[N, 3] the active step's (kind, colour, hand) as indices: privileged information."""

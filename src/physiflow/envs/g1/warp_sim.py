@@ -4,7 +4,7 @@ check can run without one). ``WarpSim`` has ``BatchedSim``'s interface, so every
 on it unchanged (``--env-option physics=warp``); its arrays cross to the host once a control
 step, and the task computes observations and rewards with NumPy as on the CPU backend.
 
-    pip install mujoco-warp         # brings warp-lang; a CUDA GPU for speed
+    pip install 'physiflow[gpu]'    # mujoco-warp and warp-lang; a CUDA GPU for speed
 
 Numerics: Warp computes in float32 where MuJoCo's C code uses float64, so trajectories agree
 to float32 rounding over short rollouts and drift apart over long chaotic ones, as two CPU

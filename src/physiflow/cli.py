@@ -39,7 +39,7 @@ commands:
   hierarchy eval    an assembly (System 2 / 1 / 0) on the free-standing G1, faults injected
   hierarchy record  demonstrations for System 2/1 over a System 0
   hierarchy real    the triple system paced to the wall clock, one process per system
-  hierarchy serve   System 2 or System 1 of a VLA at a ZeroMQ address (e.g. a GPU server)
+  hierarchy serve   System 2 or System 1 of an assembly at a ZeroMQ address (a GPU server)
   demo        the triple system from shipped checkpoints: a two-step instruction, pushes,
               a System 2 stall; one JSON object and an MP4
   demo cartpole  train PPO on CartPole-v1, evaluate it and plot its learning curve

@@ -82,7 +82,7 @@ def test_a_failed_set_up_leaves_the_directory_usable(tmp_path):
 
 
 def test_every_kind_is_registered_and_loads(tmp_path):
-    assert loaders.kinds() == ["bc", "ppo", "student", "vla"]
+    assert loaders.kinds() == ["bc", "physiflow", "ppo", "student", "vla"]
     policy = loaders.load_policy("checkpoints/g1-stand")
     assert policy.kind == "ppo" and policy.env == "g1-stand"
     with pytest.raises(UserError, match="holds a 'ppo' policy; expected vla"):

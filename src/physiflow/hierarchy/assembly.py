@@ -240,14 +240,15 @@ class _Frozen:
 def upper_options(cfg: AssemblyConfig) -> tuple[str, ...]:
     """The scene options the upper systems' checkpoint was trained under (``env_options`` in
     its meta, e.g. ``palm_frame=head``): the hierarchy's scene must be made with them."""
-    from physiflow.utils import checkpoint as ckpt
     from physiflow.utils.loaders import resolve_checkpoint
 
     upper = cfg.vla if cfg.name == "psi0" else cfg.physiflow
     if upper is None or not Path(upper).exists():
+        return ()  # (the role's own loading says what is missing)
+    meta = resolve_checkpoint(upper) / "meta.json"  # the meta alone, not the weights
+    if not meta.is_file():
         return ()
-    meta = ckpt.load_checkpoint(resolve_checkpoint(upper)).meta
-    return tuple(meta.get("env_options", ()))
+    return tuple(json.loads(meta.read_text()).get("env_options", ()))
 
 
 def make_env(options=(), seed: int = 0, compositions=None, templates=None, connectors=None):

@@ -19,12 +19,12 @@ import torch
 from physiflow.errors import UserError
 from physiflow.hierarchy.execution import Guide
 from physiflow.hierarchy.messages import Plan
-from physiflow.hierarchy.psi0 import StepDecider
+from physiflow.hierarchy.psi0 import StepDecider, UpperModel
 
 
 class PhysiFlowSystem2:
-    def __init__(self, loaded, dt: float, hold_s: float = 0.2, threshold: float = 0.5):
-        self.loaded, self.dt = loaded, dt
+    def __init__(self, upper: UpperModel, hold_s: float = 0.2, threshold: float = 0.5):
+        self.upper = upper
         self.decider = StepDecider(hold_s, threshold)
         self.reset()
 
@@ -34,10 +34,10 @@ class PhysiFlowSystem2:
 
     @torch.no_grad()
     def __call__(self, obs: dict) -> tuple:
-        m, d = self.loaded.model, self.decider
+        m, d = self.upper.model, self.decider
         image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
-        lang, mask = self.loaded.lang(obs["instruction"])
-        state = self.loaded.state(obs)
+        lang, mask = self.upper.lang(obs["instruction"])
+        state = self.upper.state(obs)
 
         def condition():
             return m.condition(image, lang, mask, state, torch.tensor([d.step]))
@@ -52,12 +52,14 @@ class PhysiFlowSystem2:
         if d.step != before:  # the latent of the new step
             c = condition()
         z = m.intent(c)
-        return {"z": z}, d.step, d.finished, d.refused
+        if d.refused is not None:
+            return {"z": z}, d.step, False, d.refused
+        return {"z": z}, d.step, d.finished, None
 
 
 class PhysiFlowSystem1:
-    def __init__(self, loaded, seed: int = 0):
-        self.loaded = loaded
+    def __init__(self, upper: UpperModel, seed: int = 0):
+        self.upper = upper
         self.generator = torch.Generator().manual_seed(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -66,10 +68,10 @@ class PhysiFlowSystem1:
 
     @torch.no_grad()
     def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
-        m = self.loaded.model
+        m = self.upper.model
         if plan.refused:  # hold still
             return np.repeat(obs["command"][None], m.cfg.chunk, axis=0)
-        z, state = torch.as_tensor(plan.conditioning["z"]), self.loaded.state(obs)
+        z, state = torch.as_tensor(plan.conditioning["z"]), self.upper.state(obs)
         if guide is None:
             chunk = m.sample(z, state, self.generator)
         else:
@@ -77,11 +79,11 @@ class PhysiFlowSystem1:
             chunk = m.system1.sample_guided(
                 z,
                 state,
-                torch.from_numpy(self.loaded.to_unit(target)[None]).float(),
+                torch.from_numpy(self.upper.to_unit(target)[None]).float(),
                 torch.from_numpy(weights).float(),
                 self.generator,
             )
-        return self.loaded.to_targets(chunk)
+        return self.upper.to_targets(chunk)
 
 
 def physiflow_systems(checkpoint, dt: float, seed: int = 0, env=None):
@@ -105,4 +107,5 @@ def physiflow_systems(checkpoint, dt: float, seed: int = 0, env=None):
                 f"{checkpoint} was trained on {want[0]} images, {want[1]} state values and "
                 f"{want[2]} motion targets; this scene gives {image}, {state} and {targets}"
             )
-    return PhysiFlowSystem2(loaded, dt), PhysiFlowSystem1(loaded, seed)
+    upper = UpperModel(loaded)
+    return PhysiFlowSystem2(upper), PhysiFlowSystem1(upper, seed)

@@ -96,23 +96,17 @@ class ScriptedSystem1:
 # -- Psi_0's learned roles -------------------------------------------------------------------
 
 
-class _VLA:
-    """The parts of a VLA checkpoint both upper systems use."""
+class UpperModel:
+    """What a learned upper system needs of its checkpoint, the same for both assemblies: the
+    model, the state normalisation and the action range of its meta, and the instruction
+    encoder with the current instruction's features kept."""
 
     def __init__(self, loaded):
         self.model = loaded.model
         meta = loaded.checkpoint.meta
         self.q01, self.q99 = np.asarray(meta["q01"]), np.asarray(meta["q99"])
         self.mean, self.std = np.asarray(meta["state_mean"]), np.asarray(meta["state_std"])
-        cfg = self.model.cfg
-        if cfg.state_in != "expert" or not cfg.max_steps:
-            raise UserError(
-                f"{loaded.checkpoint.path}: Psi0's System 2/1 need a VLA trained with the state "
-                "in the expert and multi-step heads (physiflow train vla --state-in expert on "
-                "a g1-reach-standing dataset); this one has state_in="
-                f"{cfg.state_in!r}, max_steps={cfg.max_steps}"
-            )
-        self.language = loaded.language  # MiniLM: a few seconds to load, so after the checks
+        self.language = loaded.language  # MiniLM: a few seconds to load, after the caller's checks
         self._lang: dict[str, tuple] = {}
 
     def state(self, obs: dict) -> torch.Tensor:
@@ -127,14 +121,28 @@ class _VLA:
         return (chunk[0].numpy() + 1.0) / 2.0 * (self.q99 - self.q01) + self.q01
 
     def to_unit(self, targets: np.ndarray) -> np.ndarray:
-        return (targets - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0
+        """Targets in the model's unit range, clipped to +-1.5 as the training data are."""
+        return np.clip((targets - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0, -1.5, 1.5)
+
+
+def _psi0_model(loaded) -> UpperModel:
+    cfg = loaded.model.cfg
+    if cfg.state_in != "expert" or not cfg.max_steps:
+        raise UserError(
+            f"{loaded.checkpoint.path}: Psi0's System 2/1 need a VLA trained with the state "
+            "in the expert and multi-step heads (physiflow train vla --state-in expert on "
+            "a g1-reach-standing dataset); this one has state_in="
+            f"{cfg.state_in!r}, max_steps={cfg.max_steps}"
+        )
+    return UpperModel(loaded)
 
 
 class StepDecider:
     """What a learned System 2 decides from its heads' answers, the same for every assembly.
     Whether the instruction can be carried out is a property of the scene and the words,
-    which do not change: decided on the running mean of the first ``refuse_calls`` answers
-    (a single frame's spike refused 22 % of feasible instructions), then kept. The step moves
+    which do not change: decided on the running mean of its answers, from the second (or the
+    first, with ``refuse_calls`` = 1) to the ``refuse_calls``-th (a single frame's spike
+    refused 22 % of feasible instructions), then kept. The step moves
     on once "done" has held for ``hold_s`` (what the env's own success test asks of a step),
     and the instruction is finished after the last of the steps the count head reads."""
 
@@ -150,7 +158,8 @@ class StepDecider:
     def update(self, t: float, p_done: float, p_refuse: float, steps: int) -> None:
         if self.refused is None and len(self.refuse_votes) < self.refuse_calls:
             self.refuse_votes.append(p_refuse)
-            if len(self.refuse_votes) >= 2 and np.mean(self.refuse_votes) > self.threshold:
+            enough = len(self.refuse_votes) >= min(2, self.refuse_calls)
+            if enough and np.mean(self.refuse_votes) > self.threshold:
                 self.refused = "the instruction cannot be carried out here"
         if self.refused is not None:
             return
@@ -168,7 +177,7 @@ class StepDecider:
 class Psi0System2:
     def __init__(
         self,
-        vla: _VLA,
+        vla: UpperModel,
         dt: float,
         hold_s: float = 0.2,
         threshold: float = 0.5,
@@ -214,7 +223,7 @@ class Psi0System2:
 
 
 class Psi0System1:
-    def __init__(self, vla: _VLA, seed: int = 0, beta: float = 5.0):
+    def __init__(self, vla: UpperModel, seed: int = 0, beta: float = 5.0):
         from physiflow.vla.export import onnx_expert
 
         self.vla, self.beta = vla, beta
@@ -263,7 +272,7 @@ def psi0_systems(checkpoint, dt: float, seed: int = 0):
             f"{checkpoint} is a {getattr(loaded, 'kind', '?')} checkpoint; System 2 and System 1 "
             "of Psi0 need a vla checkpoint"
         )
-    vla = _VLA(loaded)
+    vla = _psi0_model(loaded)
     return Psi0System2(vla, dt), Psi0System1(vla, seed)
 
 

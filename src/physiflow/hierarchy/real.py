@@ -216,6 +216,12 @@ def run_real(args: RealArgs) -> dict:
         mode=args.mode,
     )
     upper_checkpoint = args.vla if args.assembly == "psi0" else args.physiflow
+    for path, what in (
+        (args.system0, "--system0"),
+        (upper_checkpoint, f"--{'vla' if args.assembly == 'psi0' else 'physiflow'}"),
+    ):
+        if not Path(path).exists():
+            raise UserError(f"{what} {path} does not exist")
     options = (
         f"num_steps={args.steps},{args.steps}",
         f"push.enabled={str(args.push).lower()}",
@@ -330,7 +336,11 @@ def main(argv: list[str] | None = None) -> int:
     import tyro
 
     args = tyro.cli(ServeArgs, args=argv)
-    return 0 if serve_role(args) >= 0 else 1
+    try:
+        return 0 if serve_role(args) >= 0 else 1
+    except UserError as e:  # one line on stderr; the parent reports the process as gone
+        print(f"physiflow hierarchy serve: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

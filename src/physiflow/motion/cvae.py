@@ -5,7 +5,7 @@ The condition c is what System 2 sees: the head-camera image (through the SigLIP
 ViT), the instruction's token features and the robot's state. The latent z says what motion
 comes next. In training a posterior q(z | upcoming motion, c) reads the motion segment that
 was demonstrated; at run time a learned prior p(z | c) stands in for it, and System 2 emits
-its mean at 10 Hz. The objective is the evidence lower bound with a weighted KL:
+its mean at its rate (5-10 Hz). The objective is the evidence lower bound with a weighted KL:
 
     L = E_q[ -log p(motion | z, state) ] + beta(step) * KL(q(z | motion, c) || p(z | c))
 

@@ -54,10 +54,10 @@ class MultiQueryAttention(nn.Module):
     times smaller. RoPE on queries and keys; ``mask`` [.., T, T] True where a query may
     look (None: everywhere)."""
 
-    def __init__(self, dim: int, heads: int, head_dim: int | None = None):
+    def __init__(self, dim: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.head_dim = head_dim or dim // heads
+        self.head_dim = dim // heads
         self.q = nn.Linear(dim, heads * self.head_dim, bias=False)
         self.kv = nn.Linear(dim, 2 * self.head_dim, bias=False)
         self.out = nn.Linear(heads * self.head_dim, dim, bias=False)
@@ -104,7 +104,9 @@ class GemmaBlock(nn.Module):
 
 class GemmaStack(nn.Module):
     """``depth`` Gemma blocks over a token sequence [B, T, dim] with RoPE positions 0..T-1
-    and a final RMSNorm; ``causal`` makes it decoder-only (each token sees those before it)."""
+    and a final RMSNorm. The attention mask [T, T] (True: may attend) is ``mask`` if given,
+    else causal (decoder-only: each token sees those before it) or, with ``causal=False``,
+    none."""
 
     def __init__(self, dim: int, heads: int, depth: int, causal: bool = True):
         super().__init__()
@@ -114,11 +116,10 @@ class GemmaStack(nn.Module):
         self.norm = RMSNorm(dim)
         self.causal, self.head_dim = causal, dim // heads
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         t = x.shape[1]
         cos, sin = rope_angles(torch.arange(t, device=x.device), self.head_dim)
-        mask = None
-        if self.causal:
+        if mask is None and self.causal:
             mask = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
         for blk in self.blocks:
             x = blk(x, cos, sin, mask)

@@ -1,8 +1,9 @@
 """PhysiFlow's System 1: latent flow matching. A small Gemma transformer turns System 2's
-semantic-motion latent z and the robot's state of now into a chunk of H whole-body motion
-targets at 50 Hz (arm joints, torso orientation and height, base velocity: the command space
-of the whole-body System 0), by flow matching in the convention of ``vla/flow.py`` (tau = 0
-is noise; the sampler and the loss's pieces are that module's).
+semantic-motion latent z and the robot's state of now into a chunk of H motion targets at
+50 Hz, by flow matching in the convention of ``vla/flow.py`` (tau = 0 is noise; the sampler
+and the loss's pieces are that module's). The targets are whatever the demonstrations
+recorded: the reach demonstrations' 14 arm joints today; with the whole-body System 0, also
+torso orientation and height and base velocity (its command space).
 
 "Latent": the flow is conditioned on z, System 2's latent, rather than run in the latent
 space of a separate motion autoencoder: the CVAE's posterior already compresses the upcoming
@@ -22,7 +23,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from physiflow.motion.gemma import GemmaBlock, RMSNorm, rope_angles
+from physiflow.motion.gemma import GemmaStack
 from physiflow.vla.blocks import sinusoidal
 from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
@@ -31,7 +32,7 @@ from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, vel
 class LatentFlowConfig:
     latent: int = 32
     state_dim: int = 34
-    motion_dim: int = 21
+    motion_dim: int = 14
     chunk: int = 50
     width: int = 96
     heads: int = 4
@@ -48,16 +49,12 @@ class LatentFlow(nn.Module):
         self.state_in = nn.Linear(c.state_dim, w)
         self.action_in = nn.Linear(c.motion_dim, w)
         self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
-        self.blocks = nn.ModuleList(GemmaBlock(w, c.heads) for _ in range(c.depth))
-        self.norm = RMSNorm(w)
+        self.stack = GemmaStack(w, c.heads, c.depth, causal=False)
         self.action_out = nn.Linear(w, c.motion_dim)
         n = c.chunk + 2
         mask = torch.ones(n, n, dtype=torch.bool)
         mask[:2, 2:] = False  # the conditioning tokens do not read the noisy actions
         self.register_buffer("mask", mask, persistent=False)
-        cos, sin = rope_angles(torch.arange(n), w // c.heads)
-        self.register_buffer("cos", cos, persistent=False)
-        self.register_buffer("sin", sin, persistent=False)
 
     def velocity(self, z: Tensor, state: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
         """v(a^tau, tau | z, state): [B, H, D] -> [B, H, D]."""
@@ -65,9 +62,7 @@ class LatentFlow(nn.Module):
         t = sinusoidal(tau * 1000.0, w)[:, None].expand(-1, x_tau.shape[1], -1)
         actions = self.time_mlp(torch.cat([self.action_in(x_tau), t], -1))
         h = torch.cat([self.z_in(z)[:, None], self.state_in(state)[:, None], actions], 1)
-        for blk in self.blocks:
-            h = blk(h, self.cos, self.sin, self.mask)
-        return self.action_out(self.norm(h)[:, 2:])
+        return self.action_out(self.stack(h, self.mask)[:, 2:])
 
     def flow_loss(self, z: Tensor, state: Tensor, motion: Tensor, generator=None) -> Tensor:
         """|| v(a^tau, tau) - (a - w) ||^2 averaged, tau from ``sample_tau``; [B] per sample."""

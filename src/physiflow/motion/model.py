@@ -1,6 +1,6 @@
 """PhysiFlow's System 2 and System 1 as one trainable model (text §4.2.2).
 
-- **System 2** (neocortical, 10 Hz): the SigLIP-trained ViT's patch tokens, the instruction's
+- **System 2** (neocortical, 5-10 Hz): the SigLIP-trained ViT's patch tokens, the instruction's
   token features, the state and the step being carried out, fused by a small transformer
   into a condition c; from c the CVAE's prior gives the semantic-motion latent z (its mean at
   run time), and three heads say whether the step is done, whether the instruction can be
@@ -31,7 +31,7 @@ from physiflow.errors import UserError
 from physiflow.motion.cvae import SemanticCVAE
 from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
 from physiflow.motion.siglip import SigLIP, ViT
-from physiflow.vla.blocks import Block, sinusoidal
+from physiflow.vla.blocks import Block, masked_mean, sinusoidal
 
 
 @dataclass(frozen=True)
@@ -64,13 +64,21 @@ class PhysiFlowConfig:
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("chunk", "patch", "width", "heads", "vit_depth", "depth", "latent"):
+        positive = ("chunk", "patch", "width", "heads", "vit_depth", "depth", "latent", "embed")
+        for name in (*positive, "flow_depth", "flow_steps", "posterior_depth"):
             if getattr(self, name) < 1:
                 raise UserError(
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
                 )
-        if self.width % self.heads:
-            raise UserError(f"--width {self.width} must be a multiple of --heads {self.heads}")
+        if self.width % self.heads or (self.width // self.heads) % 2:
+            raise UserError(
+                f"--width {self.width} must be --heads {self.heads} times an even head width "
+                "(rotary positions rotate pairs)"
+            )
+        if self.image_size % self.patch:
+            raise UserError(
+                f"image size {self.image_size} must be a multiple of --patch {self.patch}"
+            )
         if self.latent_mode not in ("cvae", "deterministic"):
             raise UserError(
                 f"--latent-mode must be cvae or deterministic, got {self.latent_mode!r}"
@@ -134,8 +142,7 @@ class PhysiFlowModel(nn.Module):
         mask = None if bool(keep.all()) else keep[:, None, None, :]
         for blk in self.fusion:
             h, _ = blk(h, mask)
-        m = keep.to(h.dtype)[..., None]
-        return (h * m).sum(1) / m.sum(1).clamp(min=1.0)
+        return masked_mean(h, keep)
 
     def heads(self, c: Tensor, state: Tensor, query: Tensor):
         """Logits of "step ``query`` is done" [B], "cannot be carried out" [B], and the step

@@ -3,9 +3,6 @@ loaded for the hierarchy (``hierarchy/physiflow.py``)."""
 
 from __future__ import annotations
 
-import numpy as np
-import torch
-
 from physiflow.errors import UserError
 from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 from physiflow.utils import checkpoint as ckpt
@@ -25,10 +22,7 @@ class PhysiFlowLoaded:
         prefix = "model."
         state = {k[len(prefix) :]: v for k, v in c.model.items() if k.startswith(prefix)}
         ckpt.load_into(self.model, state, c.path)
-        self.q01, self.q99 = np.asarray(meta["q01"]), np.asarray(meta["q99"])
-        self.mean, self.std = np.asarray(meta["state_mean"]), np.asarray(meta["state_std"])
         self._language = None
-        self._lang: dict[str, tuple] = {}
 
     @property
     def language(self) -> MiniLM:
@@ -48,18 +42,3 @@ class PhysiFlowLoaded:
 
     def actor(self, env, options: ActOptions = DEFAULT_OPTIONS):
         self.check_env(env.spec, "this env")
-
-    # -- what the hierarchy's roles share ------------------------------------------------
-    def state(self, obs: dict) -> torch.Tensor:
-        return torch.from_numpy(((obs["state"] - self.mean) / self.std)[None]).float()
-
-    def lang(self, text: str):
-        if text not in self._lang:
-            self._lang = {text: self.language([text])}
-        return self._lang[text]
-
-    def to_targets(self, chunk: torch.Tensor) -> np.ndarray:
-        return (chunk[0].numpy() + 1.0) / 2.0 * (self.q99 - self.q01) + self.q01
-
-    def to_unit(self, targets: np.ndarray) -> np.ndarray:
-        return (targets - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from physiflow.vla.blocks import Block, sinusoidal
+from physiflow.vla.blocks import Block, masked_mean, sinusoidal
 
 
 def siglip_loss(image_emb: Tensor, text_emb: Tensor, log_t: Tensor, bias: Tensor) -> Tensor:
@@ -86,8 +86,7 @@ class SigLIP(nn.Module):
         return self.image_head(self.vit(image))
 
     def embed_text(self, feats: Tensor, mask: Tensor) -> Tensor:
-        m = mask.to(feats.dtype)[..., None]
-        return self.text_head((feats * m).sum(1) / m.sum(1).clamp(min=1.0))
+        return self.text_head(masked_mean(feats, mask))
 
     def loss(self, image: Tensor, feats: Tensor, mask: Tensor, labels: Tensor | None = None):
         x, y = self.embed_image(image), self.embed_text(feats, mask)

@@ -11,10 +11,8 @@ Both run on ``utils/fit.py``'s loop (budget, schedule, checkpoints, resume, torc
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -25,46 +23,12 @@ from physiflow.motion.cvae import CurriculumConfig
 from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import from_plain, to_plain
-from physiflow.utils.distributed import wrap_ddp
-from physiflow.utils.fit import Fit, fit
+from physiflow.utils.fit import Fit, FitConfig, fit, resumed
 from physiflow.utils.loaders import resolve_checkpoint
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MiniLM
 from physiflow.vla.train import VLAData
-
-
-@dataclass(frozen=True)
-class FitConfig:
-    """What every dataset trainer of this module takes (``utils/fit.py``'s loop)."""
-
-    dataset: Path | None = None
-    out: Path | None = None
-    resume: Path | None = None
-    """Continue the run in this directory (its saved config; new --steps / --minutes apply)."""
-    seed: int = 0
-    steps: int = 4000
-    minutes: float | None = None
-    """Also stop once this much training time has passed (summed over resumed sessions)."""
-    batch_size: int = 32
-    lr: float = 3e-4
-    lr_schedule: Literal["constant", "cosine"] = "cosine"
-    weight_decay: float = 0.0
-    save_every: int = 500
-    log_every: int = 50
-    device: str = "cpu"
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise UserError(f"--lr must be > 0, got {self.lr}")
-        for name in ("steps", "batch_size", "save_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise UserError(
-                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
-                )
-        if self.minutes is not None and not self.minutes > 0:
-            raise UserError(f"--minutes must be > 0, got {self.minutes}")
 
 
 @dataclass(frozen=True)
@@ -90,18 +54,10 @@ class PhysiFlowTrainConfig(FitConfig):
 
 
 def _resolve(cfg, cls):
-    """``cfg`` with a resumed run's saved settings (new --steps / --minutes / progress)."""
+    """``cfg``, or for ``--resume`` the run's saved one with the new --steps / --minutes."""
     if cfg.resume is None:
         return cfg
-    saved = from_plain(cls, saved_config(cfg.resume))
-    return dataclasses.replace(
-        saved,
-        steps=cfg.steps,
-        minutes=cfg.minutes,
-        progress=cfg.progress,
-        resume=cfg.resume,
-        out=cfg.resume,
-    )
+    return resumed(cfg, from_plain(cls, saved_config(cfg.resume)))
 
 
 def _data(cfg) -> VLAData:
@@ -160,9 +116,9 @@ def train_siglip(cfg: SigLIPTrainConfig) -> dict:
     resume = cfg.resume is not None
     run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
               device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
-    language = MiniLM()
     try:
-        objective = wrap_ddp(_SigLIPObjective(model), run.world)
+        language = MiniLM()
+        objective = _SigLIPObjective(model)
 
         def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
             image = torch.from_numpy(data.images[idx]).permute(0, 3, 1, 2).float() / 255.0
@@ -196,10 +152,30 @@ class _PhysiFlowObjective(nn.Module):
         return out
 
 
+def _check_curriculum(cfg: PhysiFlowTrainConfig, counts: np.ndarray) -> None:
+    """A one-line error if the task curriculum admits no frame at the start; a warning for
+    episodes it never admits."""
+    import logging
+
+    first = cfg.curriculum.max_instruction_steps(0)
+    if not (counts <= first).any():
+        raise UserError(
+            f"the task curriculum starts with {first}-step episodes and {cfg.dataset} has none "
+            f"(its episodes have {sorted(set(counts.tolist()))} steps); set --steps-schedule"
+        )
+    most = len(cfg.curriculum.steps_schedule)
+    if (counts > most).any():
+        logging.getLogger("physiflow").warning(
+            f"{int((counts > most).sum())} frames belong to episodes of more than {most} steps, "
+            "which --steps-schedule never admits; they are not trained on"
+        )
+
+
 def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
     cfg = _resolve(cfg, PhysiFlowTrainConfig)
     seed_everything(cfg.seed)
     data = _data(cfg)
+    _check_curriculum(cfg, data.count)
     model = PhysiFlowModel(_model_config(cfg, data))
     resume = cfg.resume is not None
     if cfg.vit is not None and not resume:
@@ -211,10 +187,10 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
         )
     run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
               device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
-    language = MiniLM()
     counts = data.count
     try:
-        objective = wrap_ddp(_PhysiFlowObjective(model), run.world, find_unused=True)
+        language = MiniLM()
+        objective = _PhysiFlowObjective(model)
 
         def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
             rng = np.random.default_rng([cfg.seed, run.rank, step])
@@ -237,6 +213,7 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
             lambda: _meta("physiflow", model, data, vit=None if cfg.vit is None else str(cfg.vit)),
             len(data.ds),
             "physiflow",
+            find_unused=True,  # the posterior sits out the deterministic ablation
         )
         return fit(cfg, run, spec)
     finally:

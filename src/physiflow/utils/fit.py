@@ -8,21 +8,77 @@ made (``Fit``); the rest is here, once.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from torch import nn
 
+from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.distributed import broadcast_float, parameter_checksum
+from physiflow.utils.distributed import broadcast_float, parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
 from physiflow.utils.run import Run
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """What every dataset trainer takes (the VLA's, SigLIP's, PhysiFlow's)."""
+
+    dataset: Path | None = None
+    out: Path | None = None
+    resume: Path | None = None
+    """Continue the run in this directory (its saved config; new --steps / --minutes apply)."""
+    seed: int = 0
+    steps: int = 4000
+    minutes: float | None = None
+    """Also stop once this much training time has passed (summed over resumed sessions)."""
+    batch_size: int = 32
+    """Samples per gradient step, summed over ranks under torchrun."""
+    lr: float = 3e-4
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
+    """Cosine decay to 10 % of ``lr`` over the run (its steps, or its --minutes when that
+    ends it first), after a 200-step linear warm-up."""
+    weight_decay: float = 0.0
+    """AdamW's decoupled weight decay on weight matrices (biases, norms and embeddings never
+    decay)."""
+    save_every: int = 500
+    log_every: int = 50
+    device: str = "cpu"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UserError(f"--lr must be > 0, got {self.lr}")
+        if self.weight_decay < 0:
+            raise UserError(f"--weight-decay must be >= 0, got {self.weight_decay}")
+        for name in ("steps", "batch_size", "save_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise UserError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.minutes is not None and not self.minutes > 0:
+            raise UserError(f"--minutes must be > 0, got {self.minutes}")
+
+
+def resumed(cfg, saved):
+    """A run's ``saved`` config continued under ``cfg``: its --steps, --minutes and progress
+    bar, in its own directory."""
+    return dataclasses.replace(
+        saved,
+        steps=cfg.steps,
+        minutes=cfg.minutes,
+        progress=cfg.progress,
+        resume=cfg.resume,
+        out=cfg.resume,
+    )
 
 
 @dataclass
@@ -33,12 +89,15 @@ class Fit:
     """What is trained and saved: parameter ``p`` of module ``name`` as ``name.p``."""
     objective: nn.Module
     """Called as ``objective(*inputs(step, idx, generator))``; returns a dict of scalar
-    losses with the one to minimise under ``"loss"`` (under torchrun: DDP-wrapped)."""
+    losses with the one to minimise under ``"loss"``. ``fit`` moves it to the run's device
+    and, under torchrun, wraps it in DDP (after the move, as DDP requires)."""
     inputs: Callable[[int, np.ndarray, torch.Generator], tuple]
     meta: Callable[[], dict[str, Any]]
     """The checkpoint's meta (kind, env, normalisation, ...), at each save."""
     num_samples: int
     desc: str
+    find_unused: bool = False
+    """DDP: some parameters may get no gradient in a step."""
 
 
 def learning_rate(cfg, step: int, time_fraction: float) -> float:
@@ -88,6 +147,7 @@ def fit(cfg, run: Run, spec: Fit) -> dict:
     modules = spec.modules
     for m in modules.values():
         m.to(run.device)
+    objective = wrap_ddp(spec.objective.to(run.device), run.world, find_unused=spec.find_unused)
     opt = adamw(list(modules.values()), cfg.lr, cfg.weight_decay)
     params = [p for m in modules.values() for p in m.parameters()]
     step, wall_before = 0, 0.0
@@ -149,7 +209,7 @@ def fit(cfg, run: Run, spec: Fit) -> dict:
     # the budget is spent and the step size.
     while step < cfg.steps and (used := time_used()) < 1.0:
         gen = step_generator(cfg.seed, run.rank, step)
-        out = spec.objective(*spec.inputs(step, batches.at(step), gen))
+        out = objective(*spec.inputs(step, batches.at(step), gen))
         opt.zero_grad()
         out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)

@@ -19,6 +19,12 @@ def sinusoidal(positions: Tensor, dim: int, max_period: float = 10_000.0) -> Ten
     return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
 
 
+def masked_mean(x: Tensor, keep: Tensor) -> Tensor:
+    """The mean of x [B, T, D] over the tokens where ``keep`` [B, T] is True -> [B, D]."""
+    m = keep.to(x.dtype)[..., None]
+    return (x * m).sum(1) / m.sum(1).clamp(min=1.0)
+
+
 class Attention(nn.Module):
     """softmax(Q K^T / sqrt(d_k) + mask) V over ``heads`` heads. ``kv`` lets queries attend to
     extra keys/values (a cached prefix) placed before their own."""

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from physiflow.errors import UserError
-from physiflow.vla.blocks import Block, sinusoidal
+from physiflow.vla.blocks import Block, masked_mean, sinusoidal
 from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
 IMAGE, LANGUAGE, STATE, ACTION = range(4)
@@ -180,8 +180,7 @@ class VLA(nn.Module):
         x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)  # [B, N, W]
         x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
         if self.cfg.film:
-            m = lang_mask.to(lang.dtype)[..., None]
-            pooled = (lang * m).sum(1) / m.sum(1).clamp(min=1.0)
+            pooled = masked_mean(lang, lang_mask)
             gamma, beta = self.film(pooled)[:, None].chunk(2, dim=-1)
             x = x * (1.0 + gamma) + beta
         for blk in self.vit:
@@ -216,8 +215,7 @@ class VLA(nn.Module):
     # -- System 2's heads (multi-step instructions) ----------------------------------------
     @staticmethod
     def _pool(h: Tensor, keep: Tensor) -> Tensor:
-        m = keep.to(h.dtype)[..., None]
-        return (h * m).sum(1) / m.sum(1).clamp(min=1.0)
+        return masked_mean(h, keep)
 
     def heads(self, h: Tensor, keep: Tensor, state: Tensor, step: Tensor):
         """Logits [B] of "step ``step`` [B] is done" (from the prefix, the state and the step),
@@ -343,7 +341,10 @@ class VLA(nn.Module):
         noise, cond, mask = self._expert_inputs(keep, state, step, generator, noise)
         cache = self.expert_cache(kvs, self.cfg.chunk)
         return euler(
-            lambda x, t: self.velocity(kvs, keep, x, t, mask, cache, cond),
+            # keep None with mask None: every prefix key is real, no mask at all (fast path)
+            lambda x, t: self.velocity(
+                kvs, None if mask is None else keep, x, t, mask, cache, cond
+            ),
             noise,
             self.cfg.flow_steps,
         )
@@ -365,7 +366,7 @@ class VLA(nn.Module):
         kvs = [(k.detach(), v.detach()) for k, v in kvs]
         cond = None if cond is None else cond.detach()
         return guided_euler(
-            lambda x, t: self.velocity(kvs, keep, x, t, mask, None, cond),
+            lambda x, t: self.velocity(kvs, None if mask is None else keep, x, t, mask, None, cond),
             noise,
             target,
             weights,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -15,8 +14,7 @@ from torch import nn
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
 from physiflow.utils.config import to_plain
-from physiflow.utils.distributed import wrap_ddp
-from physiflow.utils.fit import Fit, fit
+from physiflow.utils.fit import Fit, FitConfig, fit, resumed
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding, words
@@ -31,49 +29,15 @@ DONE_WINDOW = 15
 
 
 @dataclass(frozen=True)
-class VLATrainConfig:
+class VLATrainConfig(FitConfig):
     """Train a VLA: ``flow`` (pi0.5 action expert), ``tokens`` (OpenVLA) or ``both``; one
     process or several under ``torchrun`` (DDP)."""
 
-    dataset: Path | None = None
-    out: Path | None = None
-    resume: Path | None = None
-    """Continue the run in this directory (its saved config; new --steps / --minutes apply)."""
-    seed: int = 0
-    steps: int = 4000
-    minutes: float | None = None
-    """Also stop once this much training time has passed (summed over resumed sessions)."""
-    batch_size: int = 32
-    """Samples per gradient step, summed over ranks under torchrun."""
-    lr: float = 3e-4
-    lr_schedule: Literal["constant", "cosine"] = "cosine"
-    """Cosine decay to 10 % of ``lr`` over the run (its steps, or its --minutes when that
-    ends it first), after a 200-step linear warm-up."""
-    weight_decay: float = 0.0
-    """AdamW's decoupled weight decay on weight matrices (biases, norms and embeddings never
-    decay)."""
     language: Literal["minilm", "learned"] = "minilm"
     token_pretrain_steps: int = 0
     """The text's hybrid schedule (head ``both``): token loss alone for these steps first."""
-    save_every: int = 500
-    log_every: int = 50
-    device: str = "cpu"
-    progress: bool = True
     model: VLAConfig = field(default_factory=VLAConfig)
     """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
-
-    def __post_init__(self) -> None:
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise UserError(f"--lr must be > 0, got {self.lr}")
-        if self.weight_decay < 0:
-            raise UserError(f"--weight-decay must be >= 0, got {self.weight_decay}")
-        for name in ("steps", "batch_size", "save_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise UserError(
-                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
-                )
-        if self.minutes is not None and not self.minutes > 0:
-            raise UserError(f"--minutes must be > 0, got {self.minutes}")
 
     @staticmethod
     def from_dict(d: dict) -> VLATrainConfig:
@@ -210,15 +174,7 @@ def build(
 def train_vla(cfg: VLATrainConfig) -> dict:
     resume = cfg.resume is not None
     if resume:
-        saved = VLATrainConfig.from_dict(saved_config(cfg.resume))
-        cfg = dataclasses.replace(
-            saved,
-            steps=cfg.steps,
-            minutes=cfg.minutes,
-            progress=cfg.progress,
-            resume=cfg.resume,
-            out=cfg.resume,
-        )
+        cfg = resumed(cfg, VLATrainConfig.from_dict(saved_config(cfg.resume)))
     if cfg.dataset is None:
         raise UserError("train vla needs --dataset and --out (or --resume RUN)")
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -254,7 +210,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     # layer's output half gets no gradient; with head "both" the expert also sits out the
     # token pre-training steps.
     unused = cfg.model.head != "tokens"
-    objective = wrap_ddp(_Objective(model, word_emb), run.world, find_unused=unused)
+    objective = _Objective(model, word_emb)
     language = word_emb if word_emb is not None else MiniLM(max_len=model.cfg.max_tokens)
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
 
@@ -284,4 +240,5 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             "env_options": list(ds.env_options),
         }
 
-    return fit(cfg, run, Fit(modules, objective, inputs, meta, len(ds), f"vla {cfg.model.head}"))
+    spec = Fit(modules, objective, inputs, meta, len(ds), f"vla {cfg.model.head}", unused)
+    return fit(cfg, run, spec)

@@ -66,28 +66,26 @@ class WarpSim:
 
     # -- the interface of BatchedSim ----------------------------------------------------------
     def set_state(self, idx: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        """Reset envs ``idx`` to (qpos, qvel) at time 0 with their sensors recomputed; the
-        other envs' state and sensor readings are untouched."""
+        """Reset envs ``idx`` to (qpos, qvel) at time 0 from a clean slate (no controls, no
+        push, no solver warm start, as ``BatchedSim`` does with ``mj_resetData``) with their
+        sensors recomputed; the other envs' state, warm start and sensor readings are
+        untouched."""
         wp, mjw = self._wp, self._mjw
         idx = np.atleast_1d(np.arange(self.num_envs)[idx])
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[idx] = True
         self.qpos[idx] = qpos
         self.qvel[idx] = qvel
         d = self.d
         with wp.ScopedDevice(self.device):
+            warm = d.qacc_warmstart.numpy().copy()  # forward must not move the others' start
+            mjw.reset_data(self.m, d, reset=wp.array(mask, dtype=bool))
+            warm[idx] = 0.0
             d.qpos.assign(self.qpos.astype(np.float32))
             d.qvel.assign(self.qvel.astype(np.float32))
-            warm = d.qacc_warmstart.numpy()
-            warm[idx] = 0.0
-            d.qacc_warmstart.assign(warm)
-            time = d.time.numpy()
-            time[idx] = 0.0
-            d.time.assign(time)
-            keep = d.sensordata.numpy().copy()
             mjw.forward(self.m, d)
-            fresh = d.sensordata.numpy()
-            keep[idx] = fresh[idx]
-            d.sensordata.assign(keep)
-        self.sensordata[:] = keep
+            d.qacc_warmstart.assign(warm)
+            self.sensordata[idx] = d.sensordata.numpy()[idx]
 
     def step(self, ctrl: np.ndarray, xfrc: np.ndarray | None = None) -> None:
         """Hold ``ctrl`` (PD targets) for ``substeps`` physics steps in every world."""

@@ -187,12 +187,11 @@ class G1WholeBody(G1Walk, G1Balance):
     def _reset_task(self, idx: np.ndarray) -> None:
         G1Balance._reset_task(self, idx)  # the arms' motions
         cfg, k = self.cfg, len(idx)
-        if hasattr(self, "reach_library"):  # (g1-balance's setup resets tasks before ours)
-            self.reaching[idx] = self.rng.random(k) < cfg.reach_prob
-            self.reach_hand[idx] = self.rng.integers(2, size=(k, REACH_CYCLES))
-            self.reach_pose[idx] = self.rng.integers(REACH_POSES, size=(k, REACH_CYCLES))
-            self.reach_out[idx] = self.rng.uniform(*cfg.reach_s, size=k)
-            self.reach_hold[idx] = self.rng.uniform(*cfg.reach_hold_s, size=k)
+        self.reaching[idx] = self.rng.random(k) < cfg.reach_prob
+        self.reach_hand[idx] = self.rng.integers(2, size=(k, REACH_CYCLES))
+        self.reach_pose[idx] = self.rng.integers(REACH_POSES, size=(k, REACH_CYCLES))
+        self.reach_out[idx] = self.rng.uniform(*cfg.reach_s, size=k)
+        self.reach_hold[idx] = self.rng.uniform(*cfg.reach_hold_s, size=k)
         self._draw_commands(idx)  # velocity, torso and height
         self._score[idx] = 0.0
 
@@ -333,7 +332,7 @@ class G1WholeBody(G1Walk, G1Balance):
 REACH_POSES = 64
 """Poses per hand in the reaching library."""
 REACH_CYCLES = 8
-"""Reaches per episode (the last is held on if an episode outlasts them)."""
+"""Reaches per episode (after the last the arm stays home, should an episode outlast them)."""
 _LIBRARY: dict[int, np.ndarray] = {}
 
 

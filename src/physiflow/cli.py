@@ -258,40 +258,32 @@ def _train_distill(argv: list[str]) -> int:
     return 0
 
 
-def _train_vla(argv: list[str]) -> int:
-    from physiflow.vla.train import VLATrainConfig, train_vla
+def _dataset_trainer(name: str, target: str):
+    """``physiflow train NAME``: a dataset trainer of ``utils/fit.py`` given as
+    ``"module:ConfigClass:train_function"``, its flags without prefixes."""
 
-    cfg = tyro.cli(
-        VLATrainConfig, args=argv, prog="physiflow train vla", config=(tyro.conf.OmitArgPrefixes,)
-    )
-    print(json.dumps(train_vla(cfg)))
-    return 0
+    def run(argv: list[str]) -> int:
+        import importlib
 
+        module, config, train = target.split(":")
+        mod = importlib.import_module(module)
+        cfg = tyro.cli(
+            getattr(mod, config),
+            args=argv,
+            prog=f"physiflow train {name}",
+            config=(tyro.conf.OmitArgPrefixes,),
+        )
+        print(json.dumps(getattr(mod, train)(cfg)))
+        return 0
 
-def _train_siglip(argv: list[str]) -> int:
-    from physiflow.motion.train import SigLIPTrainConfig, train_siglip
-
-    cfg = tyro.cli(
-        SigLIPTrainConfig,
-        args=argv,
-        prog="physiflow train siglip",
-        config=(tyro.conf.OmitArgPrefixes,),
-    )
-    print(json.dumps(train_siglip(cfg)))
-    return 0
+    return run
 
 
-def _train_physiflow(argv: list[str]) -> int:
-    from physiflow.motion.train import PhysiFlowTrainConfig, train_physiflow
-
-    cfg = tyro.cli(
-        PhysiFlowTrainConfig,
-        args=argv,
-        prog="physiflow train physiflow",
-        config=(tyro.conf.OmitArgPrefixes,),
-    )
-    print(json.dumps(train_physiflow(cfg)))
-    return 0
+_train_vla = _dataset_trainer("vla", "physiflow.vla.train:VLATrainConfig:train_vla")
+_train_siglip = _dataset_trainer("siglip", "physiflow.motion.train:SigLIPTrainConfig:train_siglip")
+_train_physiflow = _dataset_trainer(
+    "physiflow", "physiflow.motion.train:PhysiFlowTrainConfig:train_physiflow"
+)
 
 
 def _eval(argv: list[str]) -> int:

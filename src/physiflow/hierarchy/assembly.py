@@ -67,6 +67,31 @@ class AssemblyConfig:
         if self.name not in ("psi0", "physiflow"):
             raise UserError(f"--name must be psi0 or physiflow, got {self.name!r}")
 
+    @classmethod
+    def from_args(cls, args, **kw) -> AssemblyConfig:
+        """The assembly the CLI's flags name (``--assembly``, ``--system0``, ``--vla``,
+        ``--physiflow``, ``--mode``), with any other field given here."""
+        return cls(
+            name=args.assembly,
+            system0=args.system0,
+            vla=args.vla,
+            physiflow=args.physiflow,
+            mode=args.mode,
+            **kw,
+        )
+
+    @property
+    def upper(self) -> Path | None:
+        """The upper systems' checkpoint (None: Psi0's scripted stand-ins)."""
+        return self.vla if self.name == "psi0" else self.physiflow
+
+    def check_paths(self, hint: str = "") -> None:
+        """A one-line error for a checkpoint that does not exist, named by its flag."""
+        upper_flag = "--vla" if self.name == "psi0" else "--physiflow"
+        for path, flag in ((self.system0, "--system0"), (self.upper, upper_flag)):
+            if path is not None and not Path(path).exists():
+                raise UserError(f"{flag} {path} does not exist{hint}")
+
     @property
     def learned(self) -> bool:
         """Whether System 2 is a learned model (it then reads the head camera)."""
@@ -130,8 +155,7 @@ class Assembly:
         if cfg.name == "psi0" and cfg.vla is None:
             s2, s1 = ScriptedSystem2(env), ScriptedSystem1(env)
         else:
-            upper = cfg.vla if cfg.name == "psi0" else cfg.physiflow
-            s2, s1 = upper_systems(cfg.name, upper, dt, env=env)
+            s2, s1 = upper_systems(cfg.name, cfg.upper, dt, env=env)
         self.system2, self.system1 = Timed(s2), Timed(s1)
         self.executor = Executor(cfg.mode, np.zeros(14), env.lookahead, cfg.staleness)
         if cfg.dual:
@@ -242,7 +266,7 @@ def upper_options(cfg: AssemblyConfig) -> tuple[str, ...]:
     its meta, e.g. ``palm_frame=head``): the hierarchy's scene must be made with them."""
     from physiflow.utils.loaders import resolve_checkpoint
 
-    upper = cfg.vla if cfg.name == "psi0" else cfg.physiflow
+    upper = cfg.upper
     if upper is None or not Path(upper).exists():
         return ()  # (the role's own loading says what is missing)
     meta = resolve_checkpoint(upper) / "meta.json"  # the meta alone, not the weights

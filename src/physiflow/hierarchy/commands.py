@@ -91,12 +91,6 @@ class EvalArgs:
     progress: bool = True
 
 
-def _checkpoints(args) -> list[tuple[Path | None, str]]:
-    """The checkpoints the chosen assembly loads, with their flags."""
-    upper = (args.vla, "--vla") if args.assembly == "psi0" else (args.physiflow, "--physiflow")
-    return [(args.system0, "--system0"), upper]
-
-
 def scene_options(args) -> tuple[str, ...]:
     if not 1 <= args.steps <= 3:
         raise UserError(f"--steps must be 1, 2 or 3, got {args.steps}")
@@ -109,14 +103,8 @@ def scene_options(args) -> tuple[str, ...]:
 
 
 def assembly_config(args) -> AssemblyConfig:
-    cfg = AssemblyConfig(
-        name=args.assembly,
-        system0=args.system0,
-        vla=args.vla,
-        physiflow=args.physiflow,
-        mode=args.mode,
-        coupled=args.ablation == "coupled",
-        dual=args.ablation == "dual",
+    cfg = AssemblyConfig.from_args(
+        args, coupled=args.ablation == "coupled", dual=args.ablation == "dual"
     )
     return dataclasses.replace(cfg, timings=args.faults.apply(cfg.timings, 0.02))
 
@@ -130,9 +118,7 @@ def _compositions(items):
 def run_eval(args: EvalArgs) -> dict:
     from physiflow.vla.policy import read_instructions
 
-    for path, what in _checkpoints(args):
-        if path is not None and not Path(path).exists():
-            raise UserError(f"{what} {path} does not exist")
+    AssemblyConfig.from_args(args).check_paths()
     templates, connectors = None, None
     if args.instructions is not None:
         templates, connectors = read_instructions(args.instructions)
@@ -221,23 +207,13 @@ def run_demo(args: DemoArgs) -> dict:
     text = args.instruction.strip()
     if not text:
         raise UserError("--instruction is empty; expected e.g. " + repr(DEMO_INSTRUCTION))
-    for path, what in _checkpoints(args):
-        if path is not None and not Path(path).exists():
-            raise UserError(
-                f"{what} {path} does not exist (the shipped checkpoints are in checkpoints/)"
-            )
+    cfg = AssemblyConfig.from_args(args)
+    cfg.check_paths(" (the shipped checkpoints are in checkpoints/)")
     out, n = args.out, 1
     while (out / "result.json").exists():  # never overwrite an earlier demo
         n += 1
         out = args.out.with_name(f"{args.out.name}-{n}")
     out.mkdir(parents=True, exist_ok=True)
-    cfg = AssemblyConfig(
-        name=args.assembly,
-        system0=args.system0,
-        vla=args.vla,
-        physiflow=args.physiflow,
-        mode=args.mode,
-    )
     scene = (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3")
     env = make_env((*scene, *upper_options(cfg)), args.seed)
     cfg = dataclasses.replace(cfg, timings=Faults(stall2=args.stall2).apply(cfg.timings, 0.02))

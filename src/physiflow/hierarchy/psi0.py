@@ -224,12 +224,12 @@ class Psi0System2:
 
 class Psi0System1:
     def __init__(self, vla: UpperModel, seed: int = 0, beta: float = 5.0):
-        from physiflow.vla.export import onnx_expert
+        from physiflow.vla.export import OnnxExpert
 
         self.vla, self.beta = vla, beta
         self.generator = torch.Generator().manual_seed(seed)
         # The expert's Euler steps as one onnxruntime graph (half the eager time per chunk).
-        self.sample = onnx_expert(vla.model)
+        self.sample = OnnxExpert(vla.model)
 
     def reset(self, seed: int | None = None) -> None:
         """A new episode; ``seed``: reseed the flow noise with it."""

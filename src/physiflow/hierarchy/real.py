@@ -208,20 +208,8 @@ def run_real(args: RealArgs) -> dict:
     from physiflow.utils.loaders import load_policy
 
     torch.set_num_threads(1)
-    cfg = AssemblyConfig(
-        name=args.assembly,
-        system0=args.system0,
-        vla=args.vla,
-        physiflow=args.physiflow,
-        mode=args.mode,
-    )
-    upper_checkpoint = args.vla if args.assembly == "psi0" else args.physiflow
-    for path, what in (
-        (args.system0, "--system0"),
-        (upper_checkpoint, f"--{'vla' if args.assembly == 'psi0' else 'physiflow'}"),
-    ):
-        if not Path(path).exists():
-            raise UserError(f"{what} {path} does not exist")
+    cfg = AssemblyConfig.from_args(args)
+    cfg.check_paths()
     options = (
         f"num_steps={args.steps},{args.steps}",
         f"push.enabled={str(args.push).lower()}",
@@ -238,9 +226,7 @@ def run_real(args: RealArgs) -> dict:
         for role, given in (("system2", args.system2_address), ("system1", args.system1_address)):
             if given is None:
                 servers.append(
-                    Served(
-                        role, upper_checkpoint, free_address(), cpus=upper, assembly=args.assembly
-                    )
+                    Served(role, cfg.upper, free_address(), cpus=upper, assembly=args.assembly)
                 )
                 given = servers[-1].address
             addresses[role] = given

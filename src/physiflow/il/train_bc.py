@@ -6,7 +6,6 @@ fits a shard of every epoch and gradients are averaged, so the effective batch i
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +21,7 @@ from physiflow.il.dataset import Dataset
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.distributed import parameter_checksum, wrap_ddp
-from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
+from physiflow.utils.optim import adamw, check_step_size, load_optimizer_state, optimizer_state
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 
@@ -56,10 +55,7 @@ class BCConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise UserError(f"--lr must be > 0, got {self.lr}")
-        if self.weight_decay < 0:
-            raise UserError(f"--weight-decay must be >= 0, got {self.weight_decay}")
+        check_step_size(self.lr, self.weight_decay)
         if self.epochs < 1 or self.batch_size < 1 or self.chunk < 1:
             raise UserError("--epochs, --batch-size and --chunk must be >= 1")
 

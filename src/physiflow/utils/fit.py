@@ -24,7 +24,13 @@ from torch import nn
 from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.distributed import broadcast_float, parameter_checksum, wrap_ddp
-from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state, set_lr
+from physiflow.utils.optim import (
+    adamw,
+    check_step_size,
+    load_optimizer_state,
+    optimizer_state,
+    set_lr,
+)
 from physiflow.utils.run import Run
 
 
@@ -55,10 +61,7 @@ class FitConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise UserError(f"--lr must be > 0, got {self.lr}")
-        if self.weight_decay < 0:
-            raise UserError(f"--weight-decay must be >= 0, got {self.weight_decay}")
+        check_step_size(self.lr, self.weight_decay)
         for name in ("steps", "batch_size", "save_every", "log_every"):
             if getattr(self, name) < 1:
                 raise UserError(

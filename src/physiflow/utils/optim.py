@@ -71,3 +71,15 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, tensors: dict[str, to
             state.setdefault(int(index), {})[name] = value
     sd["state"] = state
     optimizer.load_state_dict(sd)
+
+
+def check_step_size(lr: float, weight_decay: float) -> None:
+    """One-line errors for an unusable ``--lr`` or ``--weight-decay`` (every trainer's)."""
+    import math
+
+    from physiflow.errors import UserError
+
+    if not (lr > 0 and math.isfinite(lr)):
+        raise UserError(f"--lr must be > 0, got {lr}")
+    if weight_decay < 0:
+        raise UserError(f"--weight-decay must be >= 0, got {weight_decay}")

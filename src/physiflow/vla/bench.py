@@ -9,7 +9,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from physiflow.vla.export import onnx_expert
+from physiflow.vla.export import OnnxExpert
 from physiflow.vla.model import VLA, VLAConfig
 
 
@@ -37,7 +37,7 @@ def chunk_latency(model: VLA, batch: dict, head: str, repeats: int = 30) -> dict
     Euler steps as one onnxruntime graph (``onnx_chunk_latency_ms_*``, what System 1 runs)."""
     samplers = {"chunk_latency": model.sample_flow if head != "tokens" else model.sample_tokens}
     if head != "tokens":
-        expert = onnx_expert(model)
+        expert = OnnxExpert(model)
 
         @torch.no_grad()
         def onnx_chunk(image, lang, lang_mask, state):
@@ -87,7 +87,7 @@ def split_latency(repeats: int = 30) -> dict:
             _, k, h = model.encode(image, lang, mask, None, step)
             model.heads(h, k, state, step)
 
-    expert = onnx_expert(model)
+    expert = OnnxExpert(model)
 
     def system1():
         model.sample_expert(kvs, keep, state, None, step)

@@ -96,12 +96,3 @@ class OnnxExpert:
             feed[f"k{i}"] = np.ascontiguousarray(k.numpy())
             feed[f"v{i}"] = np.ascontiguousarray(v.numpy())
         return torch.from_numpy(self.session.run(None, feed)[0])
-
-
-def onnx_expert(model: VLA, threads: int | None = None):
-    """The expert's sampler (``sample_expert``'s arguments): the exported graph when
-    onnxruntime is installed, else ``model.sample_expert``."""
-    try:
-        return OnnxExpert(model, threads)
-    except ImportError:
-        return model.sample_expert

@@ -358,12 +358,28 @@ def _run_file(task: str, learner: str, seed: int) -> Path:
     return RUNS / f"{task}.{learner}.seed{seed}.json"
 
 
+def _key(task: str, learner: str, steps: int, presets: dict) -> dict:
+    """What a run must have been made with to count: the step count, and for physiflow its
+    preset for that task (a change to one task's preset reruns physiflow on that task only;
+    SB3's runs stand)."""
+    key: dict = {"steps": steps}
+    if learner == "physiflow":
+        key["physiflow_preset"] = presets[task]
+    return json.loads(json.dumps(key))
+
+
+def _matches(d: dict, key: dict) -> bool:
+    if "physiflow_preset" in key and "physiflow_preset" not in d:  # older files: every task's
+        d = {**d, "physiflow_preset": d.get("physiflow_presets", {}).get(d.get("task"))}
+    return all(d.get(k) == v for k, v in key.items())
+
+
 def _finished(task: str, learner: str, seed: int, key: dict) -> bool:
     try:
         d = json.loads(_run_file(task, learner, seed).read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return {k: d.get(k) for k in key} == key
+    return _matches(d, key)
 
 
 def _claim_file(task: str, seed: int) -> Path:
@@ -398,9 +414,9 @@ def _release(task: str, seed: int) -> None:
     _claim_file(task, seed).unlink(missing_ok=True)
 
 
-def _load_runs(key: dict) -> tuple[dict, dict]:
-    """The finished runs made with this step count and these physiflow presets, and the
-    random-policy scores."""
+def _load_runs(steps: int, presets: dict) -> tuple[dict, dict]:
+    """The finished runs made with this step count (and physiflow's with its present preset),
+    and the random-policy scores."""
     runs: dict = {}
     randoms: dict = {}
     skipped = 0
@@ -410,7 +426,9 @@ def _load_runs(key: dict) -> tuple[dict, dict]:
         except (OSError, json.JSONDecodeError) as e:
             print(f"ignoring {path} ({e})", flush=True)
             continue
-        if {k: d.get(k) for k in key} != key:
+        if d.get("task") not in presets or not _matches(
+            d, _key(d["task"], d.get("learner"), steps, presets)
+        ):
             skipped += 1
             continue
         runs.setdefault(d["task"], {}).setdefault(d["learner"], []).append(d["run"])
@@ -437,8 +455,7 @@ def main() -> None:
     torch.set_num_threads(1)
     learners = ["physiflow", "sb3"] + (["sb3-zoo"] if args.zoo else [])
     presets = {t: to_dict(preset(choose_preset("auto", t)[0], t)) for t in TASKS}
-    key = json.loads(json.dumps({"steps": args.steps, "physiflow_presets": presets}))
-    runs, randoms = _load_runs(key)
+    runs, randoms = _load_runs(args.steps, presets)
     for task in args.tasks:
         runs.setdefault(task, {})
         if task not in randoms:
@@ -452,13 +469,14 @@ def main() -> None:
                     n
                     for n in learners
                     if not (n == "sb3-zoo" and task not in ZOO)
-                    and not _finished(task, n, seed, key)
+                    and not _finished(task, n, seed, _key(task, n, args.steps, presets))
                 ]
                 if not todo or not _claim(task, seed):
                     continue
                 try:
                     for learner in todo:
                         r = LEARNERS[learner](task, seed, args.steps)
+                        key = _key(task, learner, args.steps, presets)
                         record = {**key, "task": task, "learner": learner}
                         record["random"] = randoms[task]
                         _write_atomic(
@@ -470,7 +488,7 @@ def main() -> None:
                     _release(task, seed)
     summary = summarize(runs, randoms)
     if not args.report:  # what other processes finished meanwhile
-        runs, randoms = _load_runs(key)
+        runs, randoms = _load_runs(args.steps, presets)
     runs = {t: runs[t] for t in TASKS if t in runs}
     complete = all(
         len(runs.get(t, {}).get(n, [])) >= args.seeds

@@ -230,3 +230,48 @@ def test_a_chunk_label_ends_with_its_step(tmp_path):
         [5, 5, 5],  # episode 1
     ]
     assert w["action_is_pad"][1].tolist() == [False, False, True]
+
+
+def test_failed_demonstrations_are_dropped(tmp_path):
+    """A multi-step episode counts when its last frame is on its last step with the goal
+    holding, or when its instruction was impossible; the others' frames are not sampled."""
+    from physiflow.il.dataset import DatasetWriter, Feature
+    from physiflow.vla.train import VLAData
+
+    features = {
+        "observation.state": Feature("float32", (2,)),
+        "action": Feature("float32", (1,)),
+        "observation.images.head": Feature("image", (8, 8, 3)),
+        "observation.step": Feature("float32", (1,)),
+        "observation.at_goal": Feature("float32", (1,)),
+        "observation.possible": Feature("float32", (1,)),
+        "observation.num_steps": Feature("float32", (1,)),
+    }
+    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
+    # (steps, at_goal at the end, possible): done; stopped on step 0 of 2; on the last step
+    # but the hand left; impossible (refused).
+    episodes = [([0, 0, 1, 1], 1, 1), ([0, 0, 0], 0, 1), ([0, 1, 1], 0, 1), ([0, 0], 0, 0)]
+    for steps, goal, possible in episodes:
+        t = len(steps)
+        at_goal = np.zeros((t, 1), np.float32)
+        at_goal[-1] = goal
+        w.add_episode(
+            {
+                "observation.state": np.zeros((t, 2), np.float32),
+                "action": np.full((t, 1), len(steps), np.float32),
+                "observation.images.head": np.zeros((t, 8, 8, 3), np.uint8),
+                "observation.step": np.array(steps, np.float32)[:, None],
+                "observation.at_goal": at_goal,
+                "observation.possible": np.full((t, 1), possible, np.float32),
+                "observation.num_steps": np.full((t, 1), 2.0, np.float32),
+            },
+            task="first a, then b",
+        )
+    w.close()
+    data = VLAData(tmp_path / "ds", chunk=2, failed_demos="drop")
+    assert data.episode_succeeded().tolist() == [True, False, False, True]
+    assert data.failed_episodes == 2
+    assert data.frames.tolist() == [0, 1, 2, 3, 10, 11]
+    # Samples are positions in ``frames``: sample 4 is the refused episode's first frame.
+    assert data.batch(np.array([4]))["refuse"].tolist() == [1.0]
+    assert len(VLAData(tmp_path / "ds", chunk=2).frames) == 12  # the default keeps them all

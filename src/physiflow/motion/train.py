@@ -63,7 +63,7 @@ def _resolve(cfg, cls):
 def _data(cfg) -> VLAData:
     if cfg.dataset is None:
         raise UserError("this trainer needs --dataset and --out (or --resume RUN)")
-    data = VLAData(cfg.dataset, cfg.model.chunk)
+    data = VLAData(cfg.dataset, cfg.model.chunk, cfg.failed_demos)
     if not data.multistep:
         raise UserError(
             f"dataset {cfg.dataset} has no step labels; PhysiFlow's System 2 learns steps, "
@@ -121,8 +121,9 @@ def train_siglip(cfg: SigLIPTrainConfig) -> dict:
         objective = _SigLIPObjective(model)
 
         def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
-            image = torch.from_numpy(data.images[idx]).permute(0, 3, 1, 2).float() / 255.0
-            texts = [data.tasks[i] for i in idx]
+            rows = data.frames[idx]
+            image = torch.from_numpy(data.images[rows]).permute(0, 3, 1, 2).float() / 255.0
+            texts = [data.tasks[i] for i in rows]
             feats, mask = language(texts)
             same = np.array([[a == b for b in texts] for a in texts], dtype=np.float32)
             labels = torch.from_numpy(2.0 * same - 1.0)
@@ -133,7 +134,7 @@ def train_siglip(cfg: SigLIPTrainConfig) -> dict:
             objective,
             inputs,
             lambda: _meta("siglip", model, data),
-            len(data.ds),
+            len(data.frames),
             "siglip",
         )
         return fit(cfg, run, spec)
@@ -187,7 +188,7 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
         )
     run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
               device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
-    counts = data.count
+    counts = data.count[data.frames]  # per sample
     try:
         language = MiniLM()
         objective = _PhysiFlowObjective(model)
@@ -211,7 +212,7 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
             objective,
             inputs,
             lambda: _meta("physiflow", model, data, vit=None if cfg.vit is None else str(cfg.vit)),
-            len(data.ds),
+            len(data.frames),
             "physiflow",
             find_unused=True,  # the posterior sits out the deterministic ablation
         )

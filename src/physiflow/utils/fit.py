@@ -55,6 +55,11 @@ class FitConfig:
     weight_decay: float = 0.0
     """AdamW's decoupled weight decay on weight matrices (biases, norms and embeddings never
     decay)."""
+    failed_demos: Literal["drop", "keep"] = "drop"
+    """Episodes of a ``physiflow hierarchy record`` dataset whose instruction was not carried
+    out (the hand left the goal before the hold was up, or time ran out: 6 % of single-step
+    demonstrations, 19 % of two-step and 35 % of three-step ones under ``system0-reach``).
+    ``drop`` trains on the others only; impossible instructions, refused, are kept."""
     save_every: int = 500
     log_every: int = 50
     device: str = "cpu"

@@ -51,6 +51,7 @@ class VLATrainConfig(FitConfig):
         if "insulate" in d and "model" not in d:
             model["insulate"] = d["insulate"]
         kw = {k: v for k, v in d.items() if k in own}
+        kw.setdefault("failed_demos", "keep")  # runs from before failures were dropped
         for key in ("dataset", "out", "resume"):
             kw[key] = None if kw.get(key) is None else Path(kw[key])
         return VLATrainConfig(**kw, model=VLAConfig(**model))
@@ -71,9 +72,13 @@ class _Objective(nn.Module):
 
 
 class VLAData:
-    """Images decoded once, states normalised, actions mapped to [-1, 1] by q01/q99."""
+    """Images decoded once, states normalised, actions mapped to [-1, 1] by q01/q99.
 
-    def __init__(self, path: Path, chunk: int):
+    Samples are numbered 0 .. ``len(frames)`` - 1 over the frames used (``frames``: dataset
+    rows); with ``failed_demos="drop"``, the frames of multi-step episodes whose instruction
+    was not carried out are left out (the statistics stay the dataset's)."""
+
+    def __init__(self, path: Path, chunk: int, failed_demos: str = "keep"):
         self.ds = ds = Dataset(path)
         if IMAGE_KEY not in ds.features:
             raise UserError(f"dataset {path} has no {IMAGE_KEY!r}; record g1-reach with images")
@@ -110,8 +115,26 @@ class VLAData:
                 if i + 1 < len(ds) and self.since[i + 1] == 0:
                     end = i + 1
                 self.until[i] = end
+        self.frames = np.arange(len(ds))
+        self.failed_episodes = 0
+        if self.multistep and failed_demos == "drop":
+            ok = self.episode_succeeded()
+            self.failed_episodes = int((~ok).sum())
+            self.frames = np.flatnonzero(ok[ds.episode_index])
+
+    def episode_succeeded(self) -> np.ndarray:
+        """[episodes] bool: the instruction was carried out -- the last frame is on the last
+        step with its goal holding -- or it was impossible (the expert refuses them all)."""
+        ds = self.ds
+        last = np.r_[np.flatnonzero(np.diff(ds.episode_index)), len(ds) - 1]
+        done = (self.step[last] == self.count[last] - 1) & (self.at_goal[last] > 0.5)
+        ok = np.zeros(int(ds.episode_index.max()) + 1, dtype=bool)
+        ok[ds.episode_index[last]] = done | (self.possible[last] < 0.5)
+        return ok
 
     def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict:
+        """The samples ``idx`` (positions in ``frames``)."""
+        idx = self.frames[np.asarray(idx)]
         until = self.until if self.multistep else None
         w = self.ds.windows(idx, horizon=self.chunk, until=until)
         out = {
@@ -179,7 +202,15 @@ def train_vla(cfg: VLATrainConfig) -> dict:
         raise UserError("train vla needs --dataset and --out (or --resume RUN)")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     seed_everything(cfg.seed)
-    data = VLAData(cfg.dataset, cfg.model.chunk)  # before the run directory: bad data, no run
+    # Before the run directory: bad data, no run.
+    data = VLAData(cfg.dataset, cfg.model.chunk, cfg.failed_demos)
+    if data.failed_episodes:
+        print(
+            f"training on {len(data.frames)} of {len(data.ds)} frames: {data.failed_episodes} "
+            f"of {data.ds.num_episodes} demonstrations did not carry out their instruction "
+            "(--failed-demos keep to use them)",
+            flush=True,
+        )
     run = Run(
         cfg.out,
         to_plain(dataclasses.replace(cfg, resume=None)),
@@ -240,5 +271,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             "env_options": list(ds.env_options),
         }
 
-    spec = Fit(modules, objective, inputs, meta, len(ds), f"vla {cfg.model.head}", unused)
+    spec = Fit(
+        modules, objective, inputs, meta, len(data.frames), f"vla {cfg.model.head}", unused
+    )
     return fit(cfg, run, spec)

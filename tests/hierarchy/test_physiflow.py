@@ -41,7 +41,7 @@ def tiny(tmp_path_factory):
                 "action": 0.05 * rng.normal(size=(t, 14)).astype(np.float32),
                 "observation.images.head": rng.integers(0, 255, (t, 64, 64, 3), dtype=np.uint8),
                 "observation.step": np.zeros((t, 1), np.float32),
-                "observation.at_goal": np.zeros((t, 1), np.float32),
+                "observation.at_goal": (np.arange(t) >= t - 3).astype(np.float32)[:, None],
                 "observation.possible": np.ones((t, 1), np.float32),
                 "observation.num_steps": np.ones((t, 1), np.float32),
             },

@@ -275,3 +275,32 @@ def test_failed_demonstrations_are_dropped(tmp_path):
     # Samples are positions in ``frames``: sample 4 is the refused episode's first frame.
     assert data.batch(np.array([4]))["refuse"].tolist() == [1.0]
     assert len(VLAData(tmp_path / "ds", chunk=2).frames) == 12  # the default keeps them all
+
+
+def test_a_dataset_of_failed_demonstrations_only_is_a_one_line_error(tmp_path):
+    from physiflow.il.dataset import DatasetWriter, Feature
+    from physiflow.vla.train import VLAData
+
+    keys = ("step", "at_goal", "possible", "num_steps")
+    features = {
+        "observation.state": Feature("float32", (2,)),
+        "action": Feature("float32", (1,)),
+        "observation.images.head": Feature("image", (8, 8, 3)),
+        **{f"observation.{k}": Feature("float32", (1,)) for k in keys},
+    }
+    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
+    w.add_episode(
+        {
+            "observation.state": np.zeros((3, 2), np.float32),
+            "action": np.zeros((3, 1), np.float32),
+            "observation.images.head": np.zeros((3, 8, 8, 3), np.uint8),
+            "observation.step": np.zeros((3, 1), np.float32),
+            "observation.at_goal": np.zeros((3, 1), np.float32),
+            "observation.possible": np.ones((3, 1), np.float32),
+            "observation.num_steps": np.ones((3, 1), np.float32),
+        },
+        task="raise your left arm",
+    )
+    w.close()
+    with pytest.raises(UserError, match="none of the 1 demonstrations .* --failed-demos keep"):
+        VLAData(tmp_path / "ds", chunk=2, failed_demos="drop")

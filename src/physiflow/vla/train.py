@@ -121,6 +121,11 @@ class VLAData:
             ok = self.episode_succeeded()
             self.failed_episodes = int((~ok).sum())
             self.frames = np.flatnonzero(ok[ds.episode_index])
+            if not len(self.frames):
+                raise UserError(
+                    f"none of the {ds.num_episodes} demonstrations in {path} carried out its "
+                    "instruction; --failed-demos keep trains on them anyway"
+                )
 
     def episode_succeeded(self) -> np.ndarray:
         """[episodes] bool: the instruction was carried out -- the last frame is on the last

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from physiflow.envs.g1.reach import COLORS, G1Reach, ReachExpert
+from physiflow.envs.g1.robot import ik_step
 
 
 def test_instructions_name_a_present_ball_and_a_hand():
@@ -98,6 +99,25 @@ def test_balls_lie_on_the_table_in_the_workspace_and_the_first_state_is_fresh():
     np.testing.assert_allclose(env._obs()["policy"][3, 28:], first[3], atol=1e-9)
 
 
+def test_a_hand_that_leaves_the_goal_starts_the_hold_again():
+    """Reached for 4 steps, away for 2, back: the step is done once the goal has held for
+    ``hold_steps`` without a break, counted from the return, and nothing fails meanwhile."""
+    env = G1Reach(num_envs=1, seed=4)
+    env.reset()
+    assert env.possible[0] and env.cfg.hold_steps == 10
+    seq = [True] * 4 + [False] * 2 + [True] * 12
+    done = []
+    for t, at_goal in enumerate(seq, start=1):
+        env.elapsed[:] = t
+        env.success = lambda at_goal=at_goal: np.array([at_goal])
+        p = env._progress()
+        assert set(p) == {"at_goal", "step_done", "finished", "refuse_over", "refused_ok"}
+        if p["step_done"][0]:
+            done.append(t)
+            break
+    assert done == [7 + 10]  # back at step 7
+
+
 def test_episode_ends_hold_s_after_the_goal_is_first_reached():
     env = G1Reach(num_envs=1, seed=4)
     obs = env.reset()
@@ -112,3 +132,29 @@ def test_episode_ends_hold_s_after_the_goal_is_first_reached():
     assert first is not None and t - first == env.cfg.hold_steps == 10
     assert term[0] and info["success"][0]
     assert env.reached[0] == -1 and env.elapsed[0] == 0  # auto-reset
+
+
+def test_the_rest_posture_step_does_not_move_the_palm():
+    """``ik_step``'s pull towards a rest posture lies in the palm Jacobian's null space (up to
+    the damping): it changes the arm's configuration, not where the palm is."""
+    import mujoco
+
+    env = G1Reach(num_envs=1, seed=0)
+    env.reset()
+    m = env.robot.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = env.sim.qpos[0]
+    dofs = env.robot.qvel_adr[env.arm_idx["left"]]
+    d.qpos[env.robot.qpos_adr[env.arm_idx["left"]]] += np.array([-0.6, 0.3, 0.2, 0.5, 0, 0, 0])
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    site, jac = m.site("left_palm").id, np.zeros((3, m.nv))
+    rest = np.full(7, 0.05)
+    dq = ik_step(m, d, jac, site, dofs, np.zeros(3), 0.05, rest)
+    j = jac[:, dofs]
+    assert np.linalg.norm(dq) > 0.5 * np.linalg.norm(rest)  # the arm does move
+    assert np.linalg.norm(j @ dq) < 0.02 * np.linalg.norm(j @ rest)  # the palm does not
+    # With a task error too, the palm moves by it (to the damping's precision).
+    err = np.array([0.01, -0.005, 0.0])
+    dq = ik_step(m, d, jac, site, dofs, err, 0.05, rest)
+    np.testing.assert_allclose(j @ dq, err, atol=2e-3)

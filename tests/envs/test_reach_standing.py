@@ -42,9 +42,12 @@ def test_arm_commands_reach_the_pd_targets_and_system0s_observation():
     env.close()
 
 
-def test_two_steps_in_order_on_the_free_standing_robot():
+@pytest.mark.parametrize("targets", ["closed_loop", "plan"])
+def test_two_steps_in_order_on_the_free_standing_robot(targets):
     """The scripted expert's chunks for the arms, the shipped g1-balance policy under them."""
-    env = env_with("arm_source=expert", "push.enabled=false", "episode_s=8")
+    env = env_with(
+        "arm_source=expert", f"expert_targets={targets}", "push.enabled=false", "episode_s=8"
+    )
     obs = env.reset(seed=3)
     env.set_instruction(0, "touch the red ball with your left hand, then raise your right arm")
     assert env.steps[0] == [("touch", "red", "left"), ("raise", "red", "right")]
@@ -52,6 +55,9 @@ def test_two_steps_in_order_on_the_free_standing_robot():
     done_steps = []
     for _ in range(400):
         active = int(env.active[0])
+        if targets == "plan":  # what is sent down is the chunk's target of this step
+            k = env.elapsed[0] - env.plan_start[0]
+            assert np.array_equal(env.arm_now[0], env.plan[0, k])
         obs, _, term, trunc, info = env.step(act(obs))
         if info["step_done"][0]:
             done_steps.append(active)
@@ -102,3 +108,10 @@ def test_palms_in_the_head_cameras_frame():
         np.testing.assert_allclose(state[28 + 3 * k : 31 + 3 * k], want, atol=1e-9)
     np.testing.assert_allclose(state[:28], world.arm_state()[0, :28], atol=1e-9)
     e.close(), world.close()
+
+
+def test_an_unknown_expert_targets_is_a_one_line_error():
+    from physiflow.errors import UserError
+
+    with pytest.raises(UserError, match="'expert_targets=pd': expected one of closed_loop, plan"):
+        env_with("expert_targets=pd")

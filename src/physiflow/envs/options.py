@@ -111,6 +111,9 @@ def _bad_value(option: str, value: str, kind: Any) -> str:
             names = ", ".join(_type_name(a) for a in args)
             expected = f"{len(args)} comma-separated values ({names})"
         return f"--env-option {option!r}: expected {expected}, got {value!r}"
+    if typing.get_origin(kind) is typing.Literal:
+        choices = ", ".join(str(a) for a in typing.get_args(kind))
+        return f"--env-option {option!r}: expected one of {choices}, got {value!r}"
     return f"--env-option {option!r}: {value!r} is not a {_type_name(kind)}"
 
 

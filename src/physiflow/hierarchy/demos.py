@@ -26,12 +26,14 @@ FEATURES = {
 
 DEMO_OPTIONS = (
     "arm_source=expert",
+    "expert_targets=plan",
     "num_steps=1,3",
     "impossible_prob=0.1",
     "episode_s=12",
 )
-"""Recording settings: up to three steps, one instruction in ten impossible, the hierarchy's
-own 1 kHz physics. Record under the System 0 the hierarchy runs: System 1 reads the arm state
+"""Recording settings: the scripted System 1's own chunks (what the hierarchy runs with
+``--vla None``), up to three steps, one instruction in ten impossible, the hierarchy's own
+1 kHz physics. Record under the System 0 the hierarchy runs: System 1 reads the arm state
 and System 2 the head camera, and both move with the posture System 0 holds (demonstrations
 recorded at 500 Hz under ``g1-balance`` scored 0.40 single-step under ``system0-reach`` at
 1 kHz and 0.55 under the recording's own System 0 and rate, same model and scenes)."""

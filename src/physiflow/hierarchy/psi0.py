@@ -70,7 +70,11 @@ class ScriptedSystem1:
 
     def __init__(self, env, horizon: int = 50, max_step_m: float = 0.012):
         self.env, self.horizon = env, horizon
-        self.expert = ReachExpert(env, max_step_m=max_step_m)
+        self.expert = ReachExpert(
+            env,
+            max_step_m=max_step_m,
+            rest_gain=getattr(env.cfg, "expert_rest_gain", 0.0),
+        )
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:

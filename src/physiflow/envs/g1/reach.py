@@ -5,8 +5,8 @@ instruction from templates names a hand and a ball ("touch the red ball with you
 "point at the blue ball with your right hand", "raise your right arm"). Success: the named palm
 within ``success_radius`` of the named ball (touch), within 15 degrees of the ball's direction
 from the shoulder and at least 0.2 m out (point), or 0.25 m above the shoulder (raise);
-an episode ends ``hold_s`` after that first holds (a success if it still holds) or after
-``episode_s``.
+a step is done once that has held for ``hold_s`` without a break (a hand that leaves starts
+the count again), and an episode ends when its last step is done or after ``episode_s``.
 
 The policy moves the 14 arm joints (targets around the default pose); the legs and waist hold
 the home pose. The PD loop alone cannot keep the G1 upright (``g1-stand``'s baseline falls in
@@ -117,10 +117,13 @@ class ReachScene:
     min_separation: float = 0.1
     success_radius: float = 0.05
     hold_s: float = 0.2
-    """A step is done this long after its success test first holds, if it still holds then
-    (it fails if the hand has left): the hand must arrive and stay, and the expert's
-    demonstrations go on to the ball's centre instead of stopping at the edge of the 5 cm ball
-    (which taught a policy to stop right at the threshold)."""
+    """A step is done once its success test has held this long without a break: the hand must
+    arrive and stay, and a hand that leaves starts the count again when it is back. (A first
+    rule failed the episode as soon as a hand that had arrived left: on the free-standing G1,
+    24 of the scripted expert's 27 failures in 100 two-step episodes were palms that grazed
+    the 5 cm sphere on their way to the centre.) The expert's demonstrations go on to the
+    ball's centre instead of stopping at the sphere's edge (which taught a policy to stop
+    right at the threshold)."""
     task_weights: tuple[float, float, float] = (0.7, 0.15, 0.15)
     """Probabilities of touch, point and raise instructions (per step)."""
     num_steps: tuple[int, int] = (1, 1)
@@ -430,15 +433,15 @@ class ReachTask:
 
     def _progress(self) -> dict[str, np.ndarray]:
         """After a control step: test the active step, advance the envs whose step is done.
-        Returns per env ``step_done`` (a step was completed now), ``finished`` (the last one),
-        ``failed`` (the hand left before the hold time was up) and, for impossible
-        instructions, ``refused_ok`` (time is up and the arms stayed put) -- all bool."""
+        Returns per env ``at_goal``, ``step_done`` (a step was completed now), ``finished``
+        (the last one) and, for impossible instructions, ``refuse_over`` (time is up) and
+        ``refused_ok`` (and the arms stayed put) -- all bool."""
         cfg = self.cfg
         at_goal = self.success() & self.possible
         first = at_goal & (self.reached < 0)
         self.reached[first] = self.elapsed[first]
-        held = (self.reached >= 0) & (self.elapsed - self.reached >= cfg.hold_steps)
-        step_done = held & at_goal
+        self.reached[~at_goal] = -1  # left: the hold starts again on the way back
+        step_done = at_goal & (self.elapsed - self.reached >= cfg.hold_steps)
         n_steps = np.array([len(s) for s in self.steps])
         finished = step_done & (self.active + 1 >= n_steps)
         for i in np.flatnonzero(step_done & ~finished):
@@ -462,7 +465,6 @@ class ReachTask:
             "at_goal": at_goal,
             "step_done": step_done,
             "finished": finished,
-            "failed": held & ~at_goal,
             "refuse_over": over,
             "refused_ok": over & still,
         }
@@ -689,7 +691,7 @@ class G1Reach(ReachTask, G1Env):
         # Done once the last step has held for its hold time (a success), once a hand left
         # before it had (a failure), or when an impossible instruction's time is up; out of
         # time otherwise.
-        terminated = p["finished"] | p["failed"] | p["refuse_over"]
+        terminated = p["finished"] | p["refuse_over"]
         dist = self._target_distance()
         info: dict[str, Any] = {
             "success": p["finished"] | p["refused_ok"],
@@ -722,8 +724,16 @@ class ReachExpert:
     trajectories are smooth. The other arm returns to its default pose. Its output is the 14
     arm targets (offsets from the default pose)."""
 
-    def __init__(self, env: ReachTask, max_step_m: float = 0.02, damping: float = 0.05):
-        self.env, self.max_step, self.damping = env, max_step_m, damping
+    def __init__(
+        self,
+        env: ReachTask,
+        max_step_m: float = 0.02,
+        damping: float = 0.05,
+        rest_gain: float = 0.0,
+    ):
+        """``rest_gain``: the share of the way back to the default arm pose taken each step in
+        the null space of the palm's Jacobian (``ik_step``'s ``rest``)."""
+        self.env, self.max_step, self.damping, self.rest_gain = env, max_step_m, damping, rest_gain
         m = env.robot.model
         self.data = mujoco.MjData(m)
         self.cmd = np.zeros((env.num_envs, 14))
@@ -738,6 +748,10 @@ class ReachExpert:
         self.kp = m.actuator_gainprm[env.arm_act, 0]
         self.bias = np.zeros((env.num_envs, 3))
         self.key: list = [None] * env.num_envs
+
+    def _rest(self, arm: np.ndarray) -> np.ndarray | None:
+        """The null-space step towards the default pose for an arm at offsets ``arm`` [7]."""
+        return None if self.rest_gain == 0.0 else -self.rest_gain * arm
 
     def _error(self, target: np.ndarray, hand: str) -> np.ndarray:
         err = target - self.data.site_xpos[self.site[hand]]
@@ -778,6 +792,7 @@ class ReachExpert:
                 self.dofs[hand],
                 self._error(targets[i], hand),
                 self.damping,
+                self._rest(self.cmd[i, self.cols[hand]]),
             )
             self.cmd[i, self.cols[hand]] += dq
             self.cmd[i, self.cols[other]] *= 0.9
@@ -826,7 +841,16 @@ class ReachExpert:
                 norm = np.linalg.norm(err)
                 if norm > self.max_step:
                     err *= self.max_step / norm
-                dq = ik_step(m, d, jac, self.site[hand], self.dofs[hand], err, self.damping)
+                dq = ik_step(
+                    m,
+                    d,
+                    jac,
+                    self.site[hand],
+                    self.dofs[hand],
+                    err,
+                    self.damping,
+                    self._rest(pose[self.cols[hand]]),
+                )
                 pose[self.cols[hand]] += dq
                 pose[self.cols[other]] *= 0.9
                 poses[k] = pose = np.clip(pose, self.low, self.high)

@@ -41,6 +41,15 @@ class ReachStandingConfig(BalanceConfig, ReachScene):
     chunk: int = 50
     """Targets per planned chunk (``arm_source="expert"``)."""
     replan_steps: int = 10
+    expert_targets: Literal["closed_loop", "plan"] = "closed_loop"
+    """What the scripted expert sends down now (``arm_source="expert"``): ``closed_loop``, its
+    step with the real palm's error integrated every control step (the welded robot's expert);
+    ``plan``, the targets of its chunk (``ReachExpert.plan``, replanned every
+    ``replan_steps`` from where the last chunk said the arms should be), exactly what the
+    hierarchy's scripted System 1 sends and so what a learned System 1 should imitate."""
+    expert_rest_gain: float = 0.05
+    """The scripted expert's pull towards the default arm pose in the IK's null space: without
+    it a touch right after raising the same arm folded the arm and never arrived."""
 
     def __post_init__(self) -> None:
         BalanceConfig.__post_init__(self)
@@ -49,6 +58,10 @@ class ReachStandingConfig(BalanceConfig, ReachScene):
             raise UserError(f"arm_source must be external or expert, got {self.arm_source!r}")
         if self.on_done not in ("end", "next"):
             raise UserError(f"on_done must be end or next, got {self.on_done!r}")
+        if self.expert_targets not in ("closed_loop", "plan"):
+            raise UserError(
+                f"expert_targets must be closed_loop or plan, got {self.expert_targets!r}"
+            )
         if not 1 <= self.replan_steps <= self.chunk:
             raise UserError(
                 f"replan_steps must be in [1, chunk={self.chunk}], got {self.replan_steps}"
@@ -89,7 +102,15 @@ class G1ReachStanding(ReachTask, G1Balance):
         self.arm_ahead = np.zeros((n, 14))
         # A slower hand than on the welded robot (1.2 cm a step, not 2): arriving fast makes
         # the body sway and the palm leave the ball before the hold time is up.
-        self.expert = ReachExpert(self, max_step_m=0.012) if cfg.arm_source == "expert" else None
+        self.expert = (
+            ReachExpert(
+                self,
+                max_step_m=0.012,
+                rest_gain=cfg.expert_rest_gain,
+            )
+            if cfg.arm_source == "expert"
+            else None
+        )
         self.plan = np.zeros((n, cfg.chunk, 14))
         self.poses = np.zeros((n, cfg.chunk, 14))
         self.plan_start = np.zeros(n, dtype=np.int64)
@@ -121,10 +142,21 @@ class G1ReachStanding(ReachTask, G1Balance):
             obs["policy"][:, -28:] = np.concatenate([now, ahead], 1)
 
     def _follow_expert(self, idx: np.ndarray) -> None:
-        """The next step's targets of envs ``idx`` from the scripted expert: now, its
-        closed-loop step (the real palm's error integrated, as on the welded robot); ahead,
-        its chunk planned from there every ``replan_steps`` (``ReachExpert.plan``)."""
+        """The next step's targets of envs ``idx`` from the scripted expert (``expert_targets``):
+        now, its closed-loop step (the real palm's error integrated, as on the welded robot) or
+        its chunk's target; ahead, its chunk ``lookahead_s`` on, planned every
+        ``replan_steps`` (``ReachExpert.plan``)."""
         cfg = self.cfg
+        if cfg.expert_targets == "plan":
+            for i in idx:
+                k = self.elapsed[i] - self.plan_start[i]
+                if self.elapsed[i] == 0 or k >= cfg.replan_steps:
+                    start = np.zeros(14) if self.elapsed[i] == 0 else self.poses[i, k]
+                    self.poses[i], self.plan[i] = self.expert.plan(i, start, cfg.chunk)
+                    self.plan_start[i], k = self.elapsed[i], 0
+                self.arm_now[i] = self.plan[i, k]
+                self.arm_ahead[i] = self.plan[i, min(k + self.lookahead, cfg.chunk - 1)]
+            return
         self.expert.step(idx)
         now = self.expert.cmd
         for i in idx:
@@ -165,7 +197,7 @@ class G1ReachStanding(ReachTask, G1Balance):
     def _outcome(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         reward, fell, info = super()._outcome()  # g1-balance's rewards; fell = fallen
         p = self._progress()
-        done = p["finished"] | p["failed"] | p["refuse_over"]
+        done = p["finished"] | p["refuse_over"]
         self.goals_done += p["finished"]
         info.update(
             fell=fell.copy(),

@@ -202,9 +202,25 @@ class G1Model:
         return np.array([self.joint_names.index(n) for n in JOINT_GROUPS[group]])
 
 
-def ik_step(m, d, jac: np.ndarray, site: int, dofs: np.ndarray, err: np.ndarray, damping: float):
+def ik_step(
+    m,
+    d,
+    jac: np.ndarray,
+    site: int,
+    dofs: np.ndarray,
+    err: np.ndarray,
+    damping: float,
+    rest: np.ndarray | None = None,
+):
     """Damped least squares: the joint step [len(dofs)] that moves ``site`` by ``err``, with
-    ``d``'s kinematics and ``comPos`` computed."""
+    ``d``'s kinematics and ``comPos`` computed. ``rest`` [len(dofs)]: a joint step towards a
+    rest posture, taken in the Jacobian's null space (it does not move the site to first
+    order), which keeps the arm out of folded configurations a long reach would get stuck
+    in."""
     mujoco.mj_jacSite(m, d, jac, None, site)
     j = jac[:, dofs]
-    return j.T @ np.linalg.solve(j @ j.T + damping**2 * np.eye(3), err)
+    dq = j.T @ np.linalg.solve(j @ j.T + damping**2 * np.eye(3), err)
+    if rest is not None:
+        pinv = j.T @ np.linalg.inv(j @ j.T + damping**2 * np.eye(3))
+        dq += rest - pinv @ (j @ rest)
+    return dq

@@ -161,3 +161,44 @@ def test_the_walk_and_balance_views_are_their_tasks_observations():
     np.testing.assert_allclose(arms[:, common:], G1Balance._task_obs(e), atol=1e-6)
     with pytest.raises(UserError, match="no view for 'g1-stand'"):
         e.policy_view("g1-stand")
+
+
+def test_commands_from_above_are_kept_clipped_to_the_trained_range_with_a_warning(caplog):
+    e = G1WholeBody(num_envs=2, seed=1)
+    obs = e.reset()
+    with caplog.at_level("WARNING", logger="physiflow"):
+        e.set_commands(velocity=[2.0, 0.0, -3.0], torso=[0.0, 0.1, 0.0, 0.7])
+    assert "command_vx to [-0.5, 1]" in caplog.text and "command_yaw to [-0.8, 0.8]" in caplog.text
+    assert "torso" not in caplog.text  # in range: no warning
+    np.testing.assert_allclose(e.command, [[1.0, 0.0, -0.8]] * 2)
+    np.testing.assert_allclose(e.torso_command, [[0.0, 0.1, 0.0, 0.7]] * 2)
+    # Kept at the time the drawn commands are redrawn; dropped when the env resets.
+    e.elapsed[:] = int(round(e.cfg.resample_s / e.cfg.ctrl_dt))
+    e.external[1] = False  # env 1 as if its commands had been drawn
+    e.step(np.zeros((2, *e.spec.action_space.shape)))
+    np.testing.assert_allclose(e.command[0], [1.0, 0.0, -0.8])
+    assert not np.allclose(e.command[1], [1.0, 0.0, -0.8])  # redrawn
+    e._reset(np.array([0]))
+    assert not e.external.any()
+    e.close()
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"velocity": [np.nan, 0.0, 0.0]}, "velocity command has NaN or infinite values"),
+        ({"torso": [0.0, 0.0, np.inf, 0.7]}, "torso command has NaN or infinite values"),
+        ({"velocity": [0.1, 0.2]}, r"expected shape \(2, 3\) or \(3,\), got \(2,\)"),
+    ],
+)
+def test_nan_or_misshapen_commands_are_refused_before_anything_changes(kw, match):
+    e = G1WholeBody(num_envs=2, seed=1)
+    e.reset()
+    before = (e.command.copy(), e.torso_command.copy(), e.sim.qpos.copy(), e.elapsed.copy())
+    with pytest.raises(UserError, match=match):
+        e.set_commands(**kw, **({"torso": [0.0, 0.0, 0.0, 0.7]} if "velocity" in kw else {}))
+    after = (e.command, e.torso_command, e.sim.qpos, e.elapsed)
+    for b, a in zip(before, after, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not e.external.any()
+    e.close()

@@ -21,6 +21,7 @@ tracked well, and drops after one that mostly fell. Pushes and domain randomisat
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -138,6 +139,8 @@ class G1WholeBody(G1Walk, G1Balance):
         # (before the parents' setup: g1-balance draws each env's task state in its own)
         self.command = np.zeros((n, 3))
         self.torso_command = np.zeros((n, 4))  # roll, pitch, yaw, height
+        self.external = np.zeros(n, dtype=bool)
+        """Envs whose commands come from ``set_commands`` (not redrawn until they reset)."""
         self.level = self.cfg.curriculum.start if self.cfg.curriculum.enabled else 1.0
         self._score = np.zeros(n)  # summed tracking reward of the running episode
         self._block: list[tuple[bool, bool]] = []  # (lasted, tracked well) per finished episode
@@ -184,7 +187,59 @@ class G1WholeBody(G1Walk, G1Balance):
         neutral = idx[self.rng.random(k) < cfg.neutral_torso_prob]
         self.torso_command[neutral] = (0.0, 0.0, 0.0, top)
 
+    def set_commands(
+        self, velocity: np.ndarray | None = None, torso: np.ndarray | None = None
+    ) -> None:
+        """Commands from above (the hierarchy) for every env, kept until the env resets:
+        ``velocity`` [N, 3] or [3] (forward and lateral m/s, yaw rate rad/s) and ``torso``
+        [N, 4] or [4] (roll, pitch, torso yaw in radians, pelvis height in metres).
+
+        NaN or infinite values are refused with a one-line error, before anything is set or
+        simulated: they have no nearest safe value. Values outside the configured ranges (the
+        ranges the controller was trained on) are clipped to them with a logged warning: an
+        upper system that overshoots should get the nearest command the controller knows,
+        not a robot left without one."""
+        cfg, n = self.cfg, self.num_envs
+        names = {
+            "velocity": ("command_vx", "command_vy", "command_yaw"),
+            "torso": ("command_roll", "command_pitch", "command_torso_yaw", "command_height"),
+        }
+        checked = {}
+        for kind, value in (("velocity", velocity), ("torso", torso)):
+            if value is None:
+                continue
+            fields = names[kind]
+            a = np.asarray(value, dtype=np.float64)
+            if a.shape == (len(fields),):
+                a = np.tile(a, (n, 1))
+            if a.shape != (n, len(fields)):
+                raise UserError(
+                    f"{kind} command: expected shape ({n}, {len(fields)}) or "
+                    f"({len(fields)},), got {a.shape}"
+                )
+            if not np.isfinite(a).all():
+                raise UserError(f"{kind} command has NaN or infinite values: refused")
+            low = np.array([getattr(cfg, f)[0] for f in fields])
+            high = np.array([getattr(cfg, f)[1] for f in fields])
+            clipped = np.clip(a, low, high)
+            out = np.flatnonzero((clipped != a).any(0))
+            if len(out):
+                logging.getLogger("physiflow").warning(
+                    "%s command outside the trained range, clipped: %s",
+                    kind,
+                    ", ".join(
+                        f"{fields[j]} to [{low[j]:g}, {high[j]:g}]" for j in out
+                    ),
+                )
+            checked[kind] = clipped
+        if "velocity" in checked:
+            self.command[:] = checked["velocity"]
+        if "torso" in checked:
+            self.torso_command[:] = checked["torso"]
+        self.external[:] = True
+
     def _reset_task(self, idx: np.ndarray) -> None:
+        self.external[idx] = False
         G1Balance._reset_task(self, idx)  # the arms' motions
         cfg, k = self.cfg, len(idx)
         self.reaching[idx] = self.rng.random(k) < cfg.reach_prob
@@ -292,7 +347,7 @@ class G1WholeBody(G1Walk, G1Balance):
     # -- episodes and the curriculum ----------------------------------------------------------
     def step(self, action):
         every = int(round(self.cfg.resample_s / self.cfg.ctrl_dt))
-        resample = (self.elapsed > 0) & (self.elapsed % every == 0)
+        resample = (self.elapsed > 0) & (self.elapsed % every == 0) & ~self.external
         if resample.any():
             self._draw_commands(np.flatnonzero(resample))
         # (past g1-walk's step, which would resample its own commands)

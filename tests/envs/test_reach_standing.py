@@ -115,3 +115,22 @@ def test_an_unknown_expert_targets_is_a_one_line_error():
 
     with pytest.raises(UserError, match="'expert_targets=pd': expected one of closed_loop, plan"):
         env_with("expert_targets=pd")
+
+
+def test_the_next_instruction_in_place_replans_from_where_the_arms_are():
+    """``on_done="next"`` with the expert's chunk targets: a new instruction is planned at the
+    next step from the row of the chunk the arms were on, and the episode goes on."""
+    env = env_with(
+        "arm_source=expert", "expert_targets=plan", "on_done=next", "push.enabled=false"
+    )
+    obs = env.reset(seed=3)
+    env.set_instruction(0, "raise your right arm")
+    act = load_policy(SYSTEM0).actor(env)
+    for _ in range(300):
+        obs, _, term, trunc, info = env.step(act(obs))
+        if info["metrics"]["instructions_done"][0] >= 1:
+            break
+    assert info["metrics"]["instructions_done"][0] == 1 and not term[0]
+    # Replanned at once: the new chunk starts at this step.
+    assert env.plan_start[0] == env.elapsed[0] and not env.replan[0]
+    env.close()

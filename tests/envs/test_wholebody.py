@@ -172,14 +172,20 @@ def test_commands_from_above_are_kept_clipped_to_the_trained_range_with_a_warnin
     assert "torso" not in caplog.text  # in range: no warning
     np.testing.assert_allclose(e.command, [[1.0, 0.0, -0.8]] * 2)
     np.testing.assert_allclose(e.torso_command, [[0.0, 0.1, 0.0, 0.7]] * 2)
-    # Kept at the time the drawn commands are redrawn; dropped when the env resets.
+    with caplog.at_level("WARNING", logger="physiflow"):
+        caplog.clear()
+        e.set_commands(velocity=[2.0, 0.0, 0.0])
+    assert "command_vx" not in caplog.text  # logged once a field
+    # Kept at the time the drawn commands are redrawn; dropped when the env resets. Env 1
+    # as if only its torso command had been given: its velocity is redrawn.
     e.elapsed[:] = int(round(e.cfg.resample_s / e.cfg.ctrl_dt))
-    e.external[1] = False  # env 1 as if its commands had been drawn
+    e.external[1, 0] = False
     e.step(np.zeros((2, *e.spec.action_space.shape)))
-    np.testing.assert_allclose(e.command[0], [1.0, 0.0, -0.8])
-    assert not np.allclose(e.command[1], [1.0, 0.0, -0.8])  # redrawn
+    np.testing.assert_allclose(e.command[0], [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(e.torso_command, [[0.0, 0.1, 0.0, 0.7]] * 2)
+    assert not np.allclose(e.command[1], [1.0, 0.0, 0.0])  # redrawn
     e._reset(np.array([0]))
-    assert not e.external.any()
+    assert not e.external[0].any() and e.external[1, 1]
     e.close()
 
 
@@ -189,6 +195,8 @@ def test_commands_from_above_are_kept_clipped_to_the_trained_range_with_a_warnin
         ({"velocity": [np.nan, 0.0, 0.0]}, "velocity command has NaN or infinite values"),
         ({"torso": [0.0, 0.0, np.inf, 0.7]}, "torso command has NaN or infinite values"),
         ({"velocity": [0.1, 0.2]}, r"expected shape \(2, 3\) or \(3,\), got \(2,\)"),
+        ({"velocity": ["fast", 0.0, 0.0]}, "velocity command: expected numbers, got"),
+        ({}, "needs a velocity or a torso command"),
     ],
 )
 def test_nan_or_misshapen_commands_are_refused_before_anything_changes(kw, match):
@@ -197,6 +205,7 @@ def test_nan_or_misshapen_commands_are_refused_before_anything_changes(kw, match
     before = (e.command.copy(), e.torso_command.copy(), e.sim.qpos.copy(), e.elapsed.copy())
     with pytest.raises(UserError, match=match):
         e.set_commands(**kw, **({"torso": [0.0, 0.0, 0.0, 0.7]} if "velocity" in kw else {}))
+    # (a valid torso command beside a bad velocity: neither is taken)
     after = (e.command, e.torso_command, e.sim.qpos, e.elapsed)
     for b, a in zip(before, after, strict=True):
         np.testing.assert_array_equal(a, b)

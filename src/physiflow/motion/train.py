@@ -57,7 +57,9 @@ def _resolve(cfg, cls):
     """``cfg``, or for ``--resume`` the run's saved one with the new --steps / --minutes."""
     if cfg.resume is None:
         return cfg
-    return resumed(cfg, from_plain(cls, saved_config(cfg.resume)))
+    saved = saved_config(cfg.resume)
+    saved.setdefault("failed_demos", "keep")  # runs from before failures were dropped
+    return resumed(cfg, from_plain(cls, saved))
 
 
 def _data(cfg) -> VLAData:
@@ -176,7 +178,7 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
     cfg = _resolve(cfg, PhysiFlowTrainConfig)
     seed_everything(cfg.seed)
     data = _data(cfg)
-    _check_curriculum(cfg, data.count)
+    _check_curriculum(cfg, data.count[data.frames])
     model = PhysiFlowModel(_model_config(cfg, data))
     resume = cfg.resume is not None
     if cfg.vit is not None and not resume:

@@ -57,9 +57,9 @@ class FitConfig:
     decay)."""
     failed_demos: Literal["drop", "keep"] = "drop"
     """Episodes of a ``physiflow hierarchy record`` dataset whose instruction was not carried
-    out (the hand left the goal before the hold was up, or time ran out: 6 % of single-step
-    demonstrations, 19 % of two-step and 35 % of three-step ones under ``system0-reach``).
-    ``drop`` trains on the others only; impossible instructions, refused, are kept."""
+    out, told by their last frame (not on the last step with its goal holding): time ran out,
+    or in datasets recorded under the first hold rule the hand left the goal. ``drop`` trains
+    on the others only; impossible instructions, refused, are kept."""
     save_every: int = 500
     log_every: int = 50
     device: str = "cpu"
@@ -72,6 +72,8 @@ class FitConfig:
                 raise UserError(
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
                 )
+        if self.failed_demos not in ("drop", "keep"):
+            raise UserError(f"--failed-demos must be drop or keep, got {self.failed_demos!r}")
         if self.minutes is not None and not self.minutes > 0:
             raise UserError(f"--minutes must be > 0, got {self.minutes}")
 

@@ -119,7 +119,7 @@ class VLAData:
         self.failed_episodes = 0
         if self.multistep and failed_demos == "drop":
             ok = self.episode_succeeded()
-            self.failed_episodes = int((~ok).sum())
+            self.failed_episodes = int((~ok[np.unique(ds.episode_index)]).sum())
             self.frames = np.flatnonzero(ok[ds.episode_index])
             if not len(self.frames):
                 raise UserError(

@@ -688,9 +688,8 @@ class G1Reach(ReachTask, G1Env):
 
     def _outcome(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
         p = self._progress()
-        # Done once the last step has held for its hold time (a success), once a hand left
-        # before it had (a failure), or when an impossible instruction's time is up; out of
-        # time otherwise.
+        # Done once the last step has held for its hold time (a success) or when an impossible
+        # instruction's time is up; out of time otherwise.
         terminated = p["finished"] | p["refuse_over"]
         dist = self._target_distance()
         info: dict[str, Any] = {

@@ -62,6 +62,8 @@ class ReachStandingConfig(BalanceConfig, ReachScene):
             raise UserError(
                 f"expert_targets must be closed_loop or plan, got {self.expert_targets!r}"
             )
+        if not self.expert_rest_gain >= 0.0:
+            raise UserError(f"expert_rest_gain must be >= 0, got {self.expert_rest_gain}")
         if not 1 <= self.replan_steps <= self.chunk:
             raise UserError(
                 f"replan_steps must be in [1, chunk={self.chunk}], got {self.replan_steps}"
@@ -114,6 +116,7 @@ class G1ReachStanding(ReachTask, G1Balance):
         self.plan = np.zeros((n, cfg.chunk, 14))
         self.poses = np.zeros((n, cfg.chunk, 14))
         self.plan_start = np.zeros(n, dtype=np.int64)
+        self.replan = np.zeros(n, dtype=bool)  # at the next step, whatever the chunk's age
         self.goals_done = np.zeros(n, dtype=np.int64)
         self._reset_task(np.arange(n))
 
@@ -149,11 +152,11 @@ class G1ReachStanding(ReachTask, G1Balance):
         cfg = self.cfg
         if cfg.expert_targets == "plan":
             for i in idx:
-                k = self.elapsed[i] - self.plan_start[i]
-                if self.elapsed[i] == 0 or k >= cfg.replan_steps:
+                k = min(self.elapsed[i] - self.plan_start[i], cfg.chunk - 1)
+                if self.elapsed[i] == 0 or k >= cfg.replan_steps or self.replan[i]:
                     start = np.zeros(14) if self.elapsed[i] == 0 else self.poses[i, k]
                     self.poses[i], self.plan[i] = self.expert.plan(i, start, cfg.chunk)
-                    self.plan_start[i], k = self.elapsed[i], 0
+                    self.plan_start[i], k, self.replan[i] = self.elapsed[i], 0, False
                 self.arm_now[i] = self.plan[i, k]
                 self.arm_ahead[i] = self.plan[i, min(k + self.lookahead, cfg.chunk - 1)]
             return
@@ -161,12 +164,12 @@ class G1ReachStanding(ReachTask, G1Balance):
         now = self.expert.cmd
         for i in idx:
             k = self.elapsed[i] - self.plan_start[i]
-            if self.elapsed[i] == 0 or k >= cfg.replan_steps:
+            if self.elapsed[i] == 0 or k >= cfg.replan_steps or self.replan[i]:
                 # Only the rows System 0 will look at before the next replan.
                 horizon = min(cfg.chunk, cfg.replan_steps + self.lookahead)
                 _, self.plan[i, :horizon] = self.expert.plan(i, now[i], horizon)
                 self.plan[i, horizon:] = self.plan[i, horizon - 1]
-                self.plan_start[i], k = self.elapsed[i], 0
+                self.plan_start[i], k, self.replan[i] = self.elapsed[i], 0, False
             self.arm_now[i] = now[i]
             self.arm_ahead[i] = self.plan[i, min(k + self.lookahead, cfg.chunk - 1)]
 
@@ -213,12 +216,11 @@ class G1ReachStanding(ReachTask, G1Balance):
             terminated = fell
             again = np.flatnonzero(done & ~fell)
             if len(again):
-                elapsed = self.elapsed[again].copy()
                 keep_now, keep_ahead = self.arm_now[again].copy(), self.arm_ahead[again].copy()
                 ReachTask._reset_task(self, again)
                 self.reached[again] = -1
                 self.arm_now[again], self.arm_ahead[again] = keep_now, keep_ahead
-                self.plan_start[again] = elapsed - self.cfg.replan_steps  # replan now
+                self.replan[again] = True
             info["metrics"]["instructions_done"] = self.goals_done.astype(np.float64)
         if self.expert is not None:
             self._follow_expert(np.arange(self.num_envs))

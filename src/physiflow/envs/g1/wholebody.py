@@ -139,8 +139,10 @@ class G1WholeBody(G1Walk, G1Balance):
         # (before the parents' setup: g1-balance draws each env's task state in its own)
         self.command = np.zeros((n, 3))
         self.torso_command = np.zeros((n, 4))  # roll, pitch, yaw, height
-        self.external = np.zeros(n, dtype=bool)
-        """Envs whose commands come from ``set_commands`` (not redrawn until they reset)."""
+        self.external = np.zeros((n, 2), dtype=bool)
+        """Per env, whether its velocity and its torso command come from ``set_commands`` (not
+        redrawn until the env resets)."""
+        self._clip_warned: set[str] = set()
         self.level = self.cfg.curriculum.start if self.cfg.curriculum.enabled else 1.0
         self._score = np.zeros(n)  # summed tracking reward of the running episode
         self._block: list[tuple[bool, bool]] = []  # (lasted, tracked well) per finished episode
@@ -196,9 +198,11 @@ class G1WholeBody(G1Walk, G1Balance):
 
         NaN or infinite values are refused with a one-line error, before anything is set or
         simulated: they have no nearest safe value. Values outside the configured ranges (the
-        ranges the controller was trained on) are clipped to them with a logged warning: an
-        upper system that overshoots should get the nearest command the controller knows,
-        not a robot left without one."""
+        ranges the controller was trained on) are clipped to them with a warning logged the
+        first time each field is clipped: an upper system that overshoots should get the
+        nearest command the controller knows, not a robot left without one."""
+        if velocity is None and torso is None:
+            raise UserError("set_commands needs a velocity or a torso command")
         cfg, n = self.cfg, self.num_envs
         names = {
             "velocity": ("command_vx", "command_vy", "command_yaw"),
@@ -209,7 +213,10 @@ class G1WholeBody(G1Walk, G1Balance):
             if value is None:
                 continue
             fields = names[kind]
-            a = np.asarray(value, dtype=np.float64)
+            try:
+                a = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise UserError(f"{kind} command: expected numbers, got {value!r}") from None
             if a.shape == (len(fields),):
                 a = np.tile(a, (n, 1))
             if a.shape != (n, len(fields)):
@@ -222,21 +229,25 @@ class G1WholeBody(G1Walk, G1Balance):
             low = np.array([getattr(cfg, f)[0] for f in fields])
             high = np.array([getattr(cfg, f)[1] for f in fields])
             clipped = np.clip(a, low, high)
-            out = np.flatnonzero((clipped != a).any(0))
-            if len(out):
+            out = [
+                j
+                for j in np.flatnonzero((clipped != a).any(0))
+                if fields[j] not in self._clip_warned
+            ]
+            if out:
+                self._clip_warned.update(fields[j] for j in out)
                 logging.getLogger("physiflow").warning(
-                    "%s command outside the trained range, clipped: %s",
+                    "%s command outside the trained range, clipped (logged once a field): %s",
                     kind,
-                    ", ".join(
-                        f"{fields[j]} to [{low[j]:g}, {high[j]:g}]" for j in out
-                    ),
+                    ", ".join(f"{fields[j]} to [{low[j]:g}, {high[j]:g}]" for j in out),
                 )
             checked[kind] = clipped
         if "velocity" in checked:
             self.command[:] = checked["velocity"]
+            self.external[:, 0] = True
         if "torso" in checked:
             self.torso_command[:] = checked["torso"]
-        self.external[:] = True
+            self.external[:, 1] = True
 
     def _reset_task(self, idx: np.ndarray) -> None:
         self.external[idx] = False
@@ -347,9 +358,14 @@ class G1WholeBody(G1Walk, G1Balance):
     # -- episodes and the curriculum ----------------------------------------------------------
     def step(self, action):
         every = int(round(self.cfg.resample_s / self.cfg.ctrl_dt))
-        resample = (self.elapsed > 0) & (self.elapsed % every == 0) & ~self.external
+        resample = (self.elapsed > 0) & (self.elapsed % every == 0) & ~self.external.all(1)
         if resample.any():
-            self._draw_commands(np.flatnonzero(resample))
+            idx = np.flatnonzero(resample)
+            given = self.external[idx]
+            kept = self.command[idx].copy(), self.torso_command[idx].copy()
+            self._draw_commands(idx)  # both kinds; the ones given from above are put back
+            self.command[idx] = np.where(given[:, :1], kept[0], self.command[idx])
+            self.torso_command[idx] = np.where(given[:, 1:], kept[1], self.torso_command[idx])
         # (past g1-walk's step, which would resample its own commands)
         return super(G1Walk, self).step(action)
 

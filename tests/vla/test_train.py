@@ -304,3 +304,14 @@ def test_a_dataset_of_failed_demonstrations_only_is_a_one_line_error(tmp_path):
     w.close()
     with pytest.raises(UserError, match="none of the 1 demonstrations .* --failed-demos keep"):
         VLAData(tmp_path / "ds", chunk=2, failed_demos="drop")
+
+
+def test_minutes_alone_lift_the_step_limit():
+    from physiflow.utils.fit import UNLIMITED
+    from physiflow.vla.train import VLATrainConfig
+
+    assert VLATrainConfig().steps == 4000
+    assert VLATrainConfig(minutes=30).steps == UNLIMITED  # the time budget ends the run
+    assert VLATrainConfig(minutes=30, steps=100).steps == 100  # whichever comes first
+    with pytest.raises(UserError, match="--steps must be >= 1"):
+        VLATrainConfig(steps=0)

@@ -34,6 +34,10 @@ from physiflow.utils.optim import (
 from physiflow.utils.run import Run
 
 
+UNLIMITED = 10**12
+"""--steps of a run that --minutes alone ends."""
+
+
 @dataclass(frozen=True)
 class FitConfig:
     """What every dataset trainer takes (the VLA's, SigLIP's, PhysiFlow's)."""
@@ -43,7 +47,9 @@ class FitConfig:
     resume: Path | None = None
     """Continue the run in this directory (its saved config; new --steps / --minutes apply)."""
     seed: int = 0
-    steps: int = 4000
+    steps: int | None = None
+    """Gradient steps: 4000 by default, no limit when --minutes is given (the run ends at
+    whichever limit comes first)."""
     minutes: float | None = None
     """Also stop once this much training time has passed (summed over resumed sessions)."""
     batch_size: int = 32
@@ -66,6 +72,8 @@ class FitConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if self.steps is None:
+            object.__setattr__(self, "steps", 4000 if self.minutes is None else UNLIMITED)
         check_step_size(self.lr, self.weight_decay)
         for name in ("steps", "batch_size", "save_every", "log_every"):
             if getattr(self, name) < 1:

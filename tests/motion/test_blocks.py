@@ -129,8 +129,8 @@ def test_the_cvae_prior_and_posterior_and_the_curriculum():
     assert kl.shape == (2,) and (kl >= 0).all()
     cur = CurriculumConfig(beta=0.1, kl_start=10, kl_warmup=20, steps_schedule=(0, 5, 50))
     assert [cur.kl_weight(s) for s in (0, 10, 20, 30, 99)] == pytest.approx([0, 0, 0.05, 0.1, 0.1])
-    assert [cur.max_instruction_steps(s) for s in (0, 4, 5, 49, 50)] == [1, 1, 2, 2, 3]
-    with pytest.raises(UserError, match="steps_schedule must start at 0"):
+    assert [cur.admitted_steps(s) for s in (0, 4, 5, 49, 50)] == [1, 1, 2, 2, None]
+    with pytest.raises(UserError, match="steps-schedule must start at 0"):
         CurriculumConfig(steps_schedule=(1, 2))
 
 

@@ -315,3 +315,47 @@ def test_minutes_alone_lift_the_step_limit():
     assert VLATrainConfig(minutes=30, steps=100).steps == 100  # whichever comes first
     with pytest.raises(UserError, match="--steps must be >= 1"):
         VLATrainConfig(steps=0)
+
+
+def test_the_task_curriculum_admits_single_steps_first(tmp_path):
+    """``--steps-schedule 0 2``: until step 2 every sample comes from a single-step episode;
+    from then on from any."""
+    from physiflow.il.dataset import DatasetWriter, Feature
+    from physiflow.utils.fit import admitted_steps
+    from physiflow.vla.train import VLAData
+
+    keys = ("step", "at_goal", "possible", "num_steps")
+    features = {
+        "observation.state": Feature("float32", (2,)),
+        "action": Feature("float32", (1,)),
+        "observation.images.head": Feature("image", (8, 8, 3)),
+        **{f"observation.{k}": Feature("float32", (1,)) for k in keys},
+    }
+    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
+    for n in (1, 2, 3):
+        steps = np.repeat(np.arange(n), 2).astype(np.float32)[:, None]
+        t = len(steps)
+        w.add_episode(
+            {
+                "observation.state": np.zeros((t, 2), np.float32),
+                "action": np.zeros((t, 1), np.float32),
+                "observation.images.head": np.zeros((t, 8, 8, 3), np.uint8),
+                "observation.step": steps,
+                "observation.at_goal": np.ones((t, 1), np.float32),
+                "observation.possible": np.ones((t, 1), np.float32),
+                "observation.num_steps": np.full((t, 1), float(n), np.float32),
+            },
+            task="raise your left arm",
+        )
+    w.close()
+    data = VLAData(tmp_path / "ds", chunk=2)
+    rng = np.random.default_rng(0)
+    idx = np.arange(len(data.frames))
+    assert admitted_steps((0, 2), 1) == 1 and admitted_steps((0, 2), 2) is None
+    first = data.admit(idx, admitted_steps((0, 2), 1), rng)
+    assert set(data.count[data.frames[first]].tolist()) == {1}
+    assert data.admit(idx, admitted_steps((0, 2), 2), rng).tolist() == idx.tolist()
+    with pytest.raises(UserError, match="steps-schedule must start at 0"):
+        from physiflow.vla.train import VLATrainConfig
+
+        VLATrainConfig(steps_schedule=(5,))

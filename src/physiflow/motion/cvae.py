@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from physiflow.errors import UserError
+from physiflow.utils.fit import admitted_steps, check_steps_schedule
 from physiflow.vla.blocks import Block, sinusoidal
 
 
@@ -63,11 +64,7 @@ class CurriculumConfig:
                 f"curriculum beta, kl_start and kl_warmup must be >= 0, got {self.beta}, "
                 f"{self.kl_start}, {self.kl_warmup}"
             )
-        s = self.steps_schedule
-        if not s or s[0] != 0 or list(s) != sorted(s):
-            raise UserError(
-                f"curriculum steps_schedule must start at 0 and not decrease, got {tuple(s)}"
-            )
+        check_steps_schedule(self.steps_schedule)
 
     def kl_weight(self, step: int) -> float:
         if step < self.kl_start:
@@ -76,9 +73,9 @@ class CurriculumConfig:
             return self.beta
         return self.beta * min(1.0, (step - self.kl_start) / self.kl_warmup)
 
-    def max_instruction_steps(self, step: int) -> int:
-        """How many instruction steps an episode may have at this training step."""
-        return sum(1 for s in self.steps_schedule if step >= s)
+    def admitted_steps(self, step: int) -> int | None:
+        """The most instruction steps an episode may have at this training step (None: any)."""
+        return admitted_steps(self.steps_schedule, step)
 
 
 class GaussianHead(nn.Module):

@@ -155,30 +155,11 @@ class _PhysiFlowObjective(nn.Module):
         return out
 
 
-def _check_curriculum(cfg: PhysiFlowTrainConfig, counts: np.ndarray) -> None:
-    """A one-line error if the task curriculum admits no frame at the start; a warning for
-    episodes it never admits."""
-    import logging
-
-    first = cfg.curriculum.max_instruction_steps(0)
-    if not (counts <= first).any():
-        raise UserError(
-            f"the task curriculum starts with {first}-step episodes and {cfg.dataset} has none "
-            f"(its episodes have {sorted(set(counts.tolist()))} steps); set --steps-schedule"
-        )
-    most = len(cfg.curriculum.steps_schedule)
-    if (counts > most).any():
-        logging.getLogger("physiflow").warning(
-            f"{int((counts > most).sum())} frames belong to episodes of more than {most} steps, "
-            "which --steps-schedule never admits; they are not trained on"
-        )
-
-
 def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
     cfg = _resolve(cfg, PhysiFlowTrainConfig)
     seed_everything(cfg.seed)
     data = _data(cfg)
-    _check_curriculum(cfg, data.count[data.frames])
+    data.check_schedule(cfg.curriculum.steps_schedule)
     model = PhysiFlowModel(_model_config(cfg, data))
     resume = cfg.resume is not None
     if cfg.vit is not None and not resume:
@@ -190,20 +171,14 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
         )
     run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
               device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
-    counts = data.count[data.frames]  # per sample
     try:
         language = MiniLM()
         objective = _PhysiFlowObjective(model)
 
         def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
             rng = np.random.default_rng([cfg.seed, run.rank, step])
-            # The task curriculum: samples of episodes with more steps than allowed yet are
-            # replaced by allowed ones.
-            allowed = counts <= cfg.curriculum.max_instruction_steps(step)
-            late = ~allowed[idx]
-            if late.any():
-                idx = idx.copy()
-                idx[late] = rng.choice(np.flatnonzero(allowed), size=int(late.sum()))
+            # The task curriculum: single steps first, then longer instructions.
+            idx = data.admit(idx, cfg.curriculum.admitted_steps(step), rng)
             b = data.batch(idx, rng)
             b["lang"], b["lang_mask"] = language(b["texts"])
             b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}

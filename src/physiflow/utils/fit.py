@@ -34,6 +34,22 @@ from physiflow.utils.optim import (
 from physiflow.utils.run import Run
 
 
+def check_steps_schedule(schedule: tuple[int, ...]) -> None:
+    """A task curriculum's schedule: the training step at which episodes of 1, 2, 3, ...
+    instruction steps enter the mix. It starts at 0 and does not decrease."""
+    if not schedule or schedule[0] != 0 or list(schedule) != sorted(schedule):
+        raise UserError(
+            f"--steps-schedule must start at 0 and not decrease, got {tuple(schedule)}"
+        )
+
+
+def admitted_steps(schedule: tuple[int, ...], step: int) -> int | None:
+    """The most instruction steps an episode may have at this training step, or None once the
+    schedule's last stage has begun (then every episode, however many steps it has)."""
+    most = sum(1 for s in schedule if step >= s)
+    return None if most >= len(schedule) else most
+
+
 UNLIMITED = 10**12
 """--steps of a run that --minutes alone ends."""
 

@@ -14,7 +14,14 @@ from torch import nn
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
 from physiflow.utils.config import to_plain
-from physiflow.utils.fit import Fit, FitConfig, fit, resumed
+from physiflow.utils.fit import (
+    Fit,
+    FitConfig,
+    admitted_steps,
+    check_steps_schedule,
+    fit,
+    resumed,
+)
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding, words
@@ -38,6 +45,14 @@ class VLATrainConfig(FitConfig):
     """The text's hybrid schedule (head ``both``): token loss alone for these steps first."""
     model: VLAConfig = field(default_factory=VLAConfig)
     """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
+    steps_schedule: tuple[int, ...] = (0,)
+    """Multi-step data: the training step at which episodes of 1, 2, 3 instruction steps
+    enter the mix (``0 2000 4000``: single steps alone first); episodes of more steps than
+    the schedule names enter with the last. The default: all from the start."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_steps_schedule(self.steps_schedule)
 
     @staticmethod
     def from_dict(d: dict) -> VLATrainConfig:
@@ -80,6 +95,7 @@ class VLAData:
 
     def __init__(self, path: Path, chunk: int, failed_demos: str = "keep"):
         self.ds = ds = Dataset(path)
+        self.path = path
         if IMAGE_KEY not in ds.features:
             raise UserError(f"dataset {path} has no {IMAGE_KEY!r}; record g1-reach with images")
         self.chunk = chunk
@@ -136,6 +152,33 @@ class VLAData:
         ok = np.zeros(int(ds.episode_index.max()) + 1, dtype=bool)
         ok[ds.episode_index[last]] = done | (self.possible[last] < 0.5)
         return ok
+
+    def check_schedule(self, schedule: tuple[int, ...]) -> None:
+        """A one-line error if a task curriculum's first stage would admit no frame."""
+        first = admitted_steps(schedule, 0)
+        if first is not None and self.multistep:
+            counts = self.count[self.frames]
+            if not (counts <= first).any():
+                raise UserError(
+                    f"the task curriculum starts with {first}-step episodes and {self.path} has "
+                    f"none (its episodes have {sorted(set(counts.tolist()))} steps); set "
+                    "--steps-schedule"
+                )
+
+    def admit(
+        self, idx: np.ndarray, most: int | None, rng: np.random.Generator
+    ) -> np.ndarray:
+        """The task curriculum: samples ``idx`` whose episode has more than ``most``
+        instruction steps replaced by samples drawn from those that have at most that many
+        (``most`` None: all admitted)."""
+        if most is None or not self.multistep:
+            return idx
+        allowed = self.count[self.frames] <= most
+        late = ~allowed[idx]
+        if late.any():
+            idx = idx.copy()
+            idx[late] = rng.choice(np.flatnonzero(allowed), size=int(late.sum()))
+        return idx
 
     def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict:
         """The samples ``idx`` (positions in ``frames``)."""
@@ -250,8 +293,12 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     language = word_emb if word_emb is not None else MiniLM(max_len=model.cfg.max_tokens)
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
 
+    data.check_schedule(cfg.steps_schedule)
+
     def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
-        b = data.batch(idx, np.random.default_rng([cfg.seed, run.rank, step]))
+        rng = np.random.default_rng([cfg.seed, run.rank, step])
+        idx = data.admit(idx, admitted_steps(cfg.steps_schedule, step), rng)
+        b = data.batch(idx, rng)
         if word_emb is None:
             b["lang"], b["lang_mask"] = language(b["texts"])
         b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}

@@ -120,9 +120,7 @@ def test_an_unknown_expert_targets_is_a_one_line_error():
 def test_the_next_instruction_in_place_replans_from_where_the_arms_are():
     """``on_done="next"`` with the expert's chunk targets: a new instruction is planned at the
     next step from the row of the chunk the arms were on, and the episode goes on."""
-    env = env_with(
-        "arm_source=expert", "expert_targets=plan", "on_done=next", "push.enabled=false"
-    )
+    env = env_with("arm_source=expert", "expert_targets=plan", "on_done=next", "push.enabled=false")
     obs = env.reset(seed=3)
     env.set_instruction(0, "raise your right arm")
     act = load_policy(SYSTEM0).actor(env)

@@ -165,7 +165,7 @@ def test_the_walk_and_balance_views_are_their_tasks_observations():
 
 def test_commands_from_above_are_kept_clipped_to_the_trained_range_with_a_warning(caplog):
     e = G1WholeBody(num_envs=2, seed=1)
-    obs = e.reset()
+    e.reset()
     with caplog.at_level("WARNING", logger="physiflow"):
         e.set_commands(velocity=[2.0, 0.0, -3.0], torso=[0.0, 0.1, 0.0, 0.7])
     assert "command_vx to [-0.5, 1]" in caplog.text and "command_yaw to [-0.8, 0.8]" in caplog.text

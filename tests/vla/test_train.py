@@ -182,38 +182,48 @@ def test_resume_is_exact(tmp_path, demos):
         torch.testing.assert_close(a.model[key], b.model[key], rtol=0, atol=0)
 
 
-def test_a_chunk_label_ends_with_its_step(tmp_path):
-    """Multi-step demos: the actions of a frame's chunk stop at the end of its step (padded
-    with that step's last action), so the expert never learns to leave a goal on its own."""
+def _multistep_dataset(root, episodes, action=None):
+    """A tiny hierarchy dataset: ``episodes`` of (steps, at_goal, possible, num_steps), each
+    a per-frame list or a scalar; ``action(e, t)`` [t, 1] per episode (default zeros)."""
     from physiflow.il.dataset import DatasetWriter, Feature
-    from physiflow.vla.train import VLAData
 
+    keys = ("step", "at_goal", "possible", "num_steps")
     features = {
         "observation.state": Feature("float32", (2,)),
         "action": Feature("float32", (1,)),
         "observation.images.head": Feature("image", (8, 8, 3)),
-        "observation.step": Feature("float32", (1,)),
-        "observation.at_goal": Feature("float32", (1,)),
-        "observation.possible": Feature("float32", (1,)),
-        "observation.num_steps": Feature("float32", (1,)),
+        **{f"observation.{k}": Feature("float32", (1,)) for k in keys},
     }
-    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
-    for steps in ([0, 0, 0, 1, 1], [0, 0, 1, 1, 1, 1]):
-        t = len(steps)
+    w = DatasetWriter(root, fps=50, features=features)
+    for e, values in enumerate(episodes):
+        t = len(values[0])
+        frames = {
+            f"observation.{k}": np.broadcast_to(np.asarray(v, np.float32), (t,))[:, None].copy()
+            for k, v in zip(keys, values, strict=True)
+        }
         w.add_episode(
             {
                 "observation.state": np.zeros((t, 2), np.float32),
-                "action": np.arange(t, dtype=np.float32)[:, None] * 10.0,
+                "action": np.zeros((t, 1), np.float32) if action is None else action(e, t),
                 "observation.images.head": np.zeros((t, 8, 8, 3), np.uint8),
-                "observation.step": np.array(steps, np.float32)[:, None],
-                "observation.at_goal": np.zeros((t, 1), np.float32),
-                "observation.possible": np.ones((t, 1), np.float32),
-                "observation.num_steps": np.full((t, 1), 2.0, np.float32),
+                **frames,
             },
             task="first a, then b",
         )
     w.close()
-    data = VLAData(tmp_path / "ds", chunk=3)
+    return root
+
+
+def test_a_chunk_label_ends_with_its_step(tmp_path):
+    """Multi-step demos: the actions of a frame's chunk stop at the end of its step (padded
+    with that step's last action), so the expert never learns to leave a goal on its own."""
+    from physiflow.vla.train import VLAData
+
+    episodes = [(steps, 0, 1, 2) for steps in ([0, 0, 0, 1, 1], [0, 0, 1, 1, 1, 1])]
+    root = _multistep_dataset(
+        tmp_path / "ds", episodes, action=lambda e, t: np.arange(t, dtype=np.float32)[:, None] * 10
+    )
+    data = VLAData(root, chunk=3)
     w = data.ds.windows(np.arange(len(data.ds)), horizon=3, until=data.until)
     raw = (w["action"][..., 0] / 10.0).astype(int).tolist()
     assert raw == [
@@ -235,75 +245,28 @@ def test_a_chunk_label_ends_with_its_step(tmp_path):
 def test_failed_demonstrations_are_dropped(tmp_path):
     """A multi-step episode counts when its last frame is on its last step with the goal
     holding, or when its instruction was impossible; the others' frames are not sampled."""
-    from physiflow.il.dataset import DatasetWriter, Feature
     from physiflow.vla.train import VLAData
 
-    features = {
-        "observation.state": Feature("float32", (2,)),
-        "action": Feature("float32", (1,)),
-        "observation.images.head": Feature("image", (8, 8, 3)),
-        "observation.step": Feature("float32", (1,)),
-        "observation.at_goal": Feature("float32", (1,)),
-        "observation.possible": Feature("float32", (1,)),
-        "observation.num_steps": Feature("float32", (1,)),
-    }
-    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
     # (steps, at_goal at the end, possible): done; stopped on step 0 of 2; on the last step
     # but the hand left; impossible (refused).
-    episodes = [([0, 0, 1, 1], 1, 1), ([0, 0, 0], 0, 1), ([0, 1, 1], 0, 1), ([0, 0], 0, 0)]
-    for steps, goal, possible in episodes:
-        t = len(steps)
-        at_goal = np.zeros((t, 1), np.float32)
-        at_goal[-1] = goal
-        w.add_episode(
-            {
-                "observation.state": np.zeros((t, 2), np.float32),
-                "action": np.full((t, 1), len(steps), np.float32),
-                "observation.images.head": np.zeros((t, 8, 8, 3), np.uint8),
-                "observation.step": np.array(steps, np.float32)[:, None],
-                "observation.at_goal": at_goal,
-                "observation.possible": np.full((t, 1), possible, np.float32),
-                "observation.num_steps": np.full((t, 1), 2.0, np.float32),
-            },
-            task="first a, then b",
-        )
-    w.close()
-    data = VLAData(tmp_path / "ds", chunk=2, failed_demos="drop")
+    cases = [([0, 0, 1, 1], 1, 1), ([0, 0, 0], 0, 1), ([0, 1, 1], 0, 1), ([0, 0], 0, 0)]
+    episodes = [(steps, [0] * (len(steps) - 1) + [goal], p, 2) for steps, goal, p in cases]
+    root = _multistep_dataset(tmp_path / "ds", episodes)
+    data = VLAData(root, chunk=2, failed_demos="drop")
     assert data.episode_succeeded().tolist() == [True, False, False, True]
     assert data.failed_episodes == 2
     assert data.frames.tolist() == [0, 1, 2, 3, 10, 11]
     # Samples are positions in ``frames``: sample 4 is the refused episode's first frame.
     assert data.batch(np.array([4]))["refuse"].tolist() == [1.0]
-    assert len(VLAData(tmp_path / "ds", chunk=2).frames) == 12  # the default keeps them all
+    assert len(VLAData(root, chunk=2).frames) == 12  # the default keeps them all
 
 
 def test_a_dataset_of_failed_demonstrations_only_is_a_one_line_error(tmp_path):
-    from physiflow.il.dataset import DatasetWriter, Feature
     from physiflow.vla.train import VLAData
 
-    keys = ("step", "at_goal", "possible", "num_steps")
-    features = {
-        "observation.state": Feature("float32", (2,)),
-        "action": Feature("float32", (1,)),
-        "observation.images.head": Feature("image", (8, 8, 3)),
-        **{f"observation.{k}": Feature("float32", (1,)) for k in keys},
-    }
-    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
-    w.add_episode(
-        {
-            "observation.state": np.zeros((3, 2), np.float32),
-            "action": np.zeros((3, 1), np.float32),
-            "observation.images.head": np.zeros((3, 8, 8, 3), np.uint8),
-            "observation.step": np.zeros((3, 1), np.float32),
-            "observation.at_goal": np.zeros((3, 1), np.float32),
-            "observation.possible": np.ones((3, 1), np.float32),
-            "observation.num_steps": np.ones((3, 1), np.float32),
-        },
-        task="raise your left arm",
-    )
-    w.close()
+    root = _multistep_dataset(tmp_path / "ds", [([0, 0, 0], 0, 1, 1)])
     with pytest.raises(UserError, match="none of the 1 demonstrations .* --failed-demos keep"):
-        VLAData(tmp_path / "ds", chunk=2, failed_demos="drop")
+        VLAData(root, chunk=2, failed_demos="drop")
 
 
 def test_minutes_alone_lift_the_step_limit():
@@ -320,35 +283,11 @@ def test_minutes_alone_lift_the_step_limit():
 def test_the_task_curriculum_admits_single_steps_first(tmp_path):
     """``--steps-schedule 0 2``: until step 2 every sample comes from a single-step episode;
     from then on from any."""
-    from physiflow.il.dataset import DatasetWriter, Feature
     from physiflow.utils.fit import admitted_steps
-    from physiflow.vla.train import VLAData
+    from physiflow.vla.train import VLAData, VLATrainConfig
 
-    keys = ("step", "at_goal", "possible", "num_steps")
-    features = {
-        "observation.state": Feature("float32", (2,)),
-        "action": Feature("float32", (1,)),
-        "observation.images.head": Feature("image", (8, 8, 3)),
-        **{f"observation.{k}": Feature("float32", (1,)) for k in keys},
-    }
-    w = DatasetWriter(tmp_path / "ds", fps=50, features=features)
-    for n in (1, 2, 3):
-        steps = np.repeat(np.arange(n), 2).astype(np.float32)[:, None]
-        t = len(steps)
-        w.add_episode(
-            {
-                "observation.state": np.zeros((t, 2), np.float32),
-                "action": np.zeros((t, 1), np.float32),
-                "observation.images.head": np.zeros((t, 8, 8, 3), np.uint8),
-                "observation.step": steps,
-                "observation.at_goal": np.ones((t, 1), np.float32),
-                "observation.possible": np.ones((t, 1), np.float32),
-                "observation.num_steps": np.full((t, 1), float(n), np.float32),
-            },
-            task="raise your left arm",
-        )
-    w.close()
-    data = VLAData(tmp_path / "ds", chunk=2)
+    episodes = [(np.repeat(np.arange(n), 2), 1, 1, n) for n in (1, 2, 3)]
+    data = VLAData(_multistep_dataset(tmp_path / "ds", episodes), chunk=2)
     rng = np.random.default_rng(0)
     idx = np.arange(len(data.frames))
     assert admitted_steps((0, 2), 1) == 1 and admitted_steps((0, 2), 2) is None
@@ -356,6 +295,4 @@ def test_the_task_curriculum_admits_single_steps_first(tmp_path):
     assert set(data.count[data.frames[first]].tolist()) == {1}
     assert data.admit(idx, admitted_steps((0, 2), 2), rng).tolist() == idx.tolist()
     with pytest.raises(UserError, match="steps-schedule must start at 0"):
-        from physiflow.vla.train import VLATrainConfig
-
         VLATrainConfig(steps_schedule=(5,))

@@ -38,9 +38,7 @@ def check_steps_schedule(schedule: tuple[int, ...]) -> None:
     """A task curriculum's schedule: the training step at which episodes of 1, 2, 3, ...
     instruction steps enter the mix. It starts at 0 and does not decrease."""
     if not schedule or schedule[0] != 0 or list(schedule) != sorted(schedule):
-        raise UserError(
-            f"--steps-schedule must start at 0 and not decrease, got {tuple(schedule)}"
-        )
+        raise UserError(f"--steps-schedule must start at 0 and not decrease, got {tuple(schedule)}")
 
 
 def admitted_steps(schedule: tuple[int, ...], step: int) -> int | None:

@@ -165,9 +165,7 @@ class VLAData:
                     "--steps-schedule"
                 )
 
-    def admit(
-        self, idx: np.ndarray, most: int | None, rng: np.random.Generator
-    ) -> np.ndarray:
+    def admit(self, idx: np.ndarray, most: int | None, rng: np.random.Generator) -> np.ndarray:
         """The task curriculum: samples ``idx`` whose episode has more than ``most``
         instruction steps replaced by samples drawn from those that have at most that many
         (``most`` None: all admitted)."""
@@ -323,7 +321,5 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             "env_options": list(ds.env_options),
         }
 
-    spec = Fit(
-        modules, objective, inputs, meta, len(data.frames), f"vla {cfg.model.head}", unused
-    )
+    spec = Fit(modules, objective, inputs, meta, len(data.frames), f"vla {cfg.model.head}", unused)
     return fit(cfg, run, spec)

@@ -185,8 +185,36 @@ class RealArgs:
     """Kill System 2's process at this simulated time of the first episode."""
     pin: bool = True
     """Give System 0 a core of its own (the upper systems' local processes share the others,
-    at a lower priority) and keep Python's cycle collector out of the control loop: what a
-    real-time controller on a shared computer does. Needs >= 2 cores; ignored otherwise."""
+    at a lower priority), the real-time scheduler where permitted, and keep Python's cycle
+    collector out of the control loop: what a real-time controller on a shared computer
+    does. Needs >= 2 cores; ignored otherwise."""
+
+
+def realtime_priority(priority: int = 50) -> str:
+    """Put this process (System 0 and the physics) under the real-time FIFO scheduler, as a
+    robot's control loop runs, so that nothing of normal priority on its core can delay a
+    step: on this machine, without it, one step in about 5,000 started 30-40 ms late (the
+    process was not scheduled) and missed its deadline. Linux keeps 5 % of each second for
+    the rest (``sched_rt_runtime_us``), and the loop sleeps most of each period. Where it is
+    not permitted (no CAP_SYS_NICE), the loop runs as before; returns which it got."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return "SCHED_FIFO"
+    except (AttributeError, OSError) as e:
+        print(f"physiflow: System 0 runs without real-time priority ({e})", file=sys.stderr)
+        return "SCHED_OTHER"
+
+
+def steal_s() -> float | None:
+    """CPU time the hypervisor has taken from this virtual machine so far (``steal`` of
+    /proc/stat, all cores), or None where there is none to read: a control step the host
+    did not run is late whatever the loop does."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def split_cores(pin: bool) -> tuple[set[int] | None, set[int] | None]:
@@ -195,6 +223,30 @@ def split_cores(pin: bool) -> tuple[set[int] | None, set[int] | None]:
     if not pin or len(cores) < 2:
         return None, None
     return {cores[0]}, set(cores[1:])
+
+
+def warm_up(env, system2, system1, system0, observe, timeout_s: float = 60.0) -> None:
+    """One request to each upper system and one System 0 step, answered before the clock
+    starts: the first call of each (the camera's renderer, ZeroMQ's connection, torch's
+    first forward pass, the servers' first inference) takes tens of milliseconds or more, and
+    inside the loop that missed the first episode's first deadlines."""
+    import time
+
+    def answer(channel, *request):
+        if not channel.submit(*request):
+            return None
+        deadline = time.perf_counter() + timeout_s
+        while channel.in_flight and time.perf_counter() < deadline:
+            channel.newest()
+            time.sleep(0.001)
+        return None if channel.in_flight else channel.released
+
+    plan = answer(system2, observe(env, "system2", 0.0), 0.0)
+    if plan is not None:
+        answer(system1, observe(env, "system1", 0.0), 0.0, plan)
+    system0(None, 0.0, env._obs())
+    for channel in (system1, system2):
+        channel.drain()
 
 
 def run_real(args: RealArgs) -> dict:
@@ -221,6 +273,7 @@ def run_real(args: RealArgs) -> dict:
     servers: list[Served] = []
     before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     control, upper = split_cores(args.pin)
+    scheduler = None
     try:
         addresses = {}
         for role, given in (("system2", args.system2_address), ("system1", args.system1_address)):
@@ -241,10 +294,11 @@ def run_real(args: RealArgs) -> dict:
             return obs
 
         env.reset(seed=args.seed)
-        observe(env, image=True)  # the camera's renderer is made on first use: seconds
+        warm_up(env, s2, s1, system0, observe_remote)
         if control is not None:
             os.sched_setaffinity(0, control)
-        start = time.time()
+            scheduler = realtime_priority()
+        start, stolen = time.time(), steal_s()
         while time.time() - start < budget:
             env.reset(seed=args.seed + i)
             executor.__init__(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
@@ -309,8 +363,12 @@ def run_real(args: RealArgs) -> dict:
             "cores": {"system0": sorted(control), "upper": sorted(upper)}
             if control is not None
             else None,
+            "system0_scheduler": scheduler,
+            "host_steal_s": None if stolen is None else round(steal_s() - stolen, 2),
         }
     finally:
+        if scheduler == "SCHED_FIFO":
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         if before is not None:
             os.sched_setaffinity(0, before)
         for server in servers:

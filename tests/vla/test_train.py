@@ -182,6 +182,26 @@ def test_resume_is_exact(tmp_path, demos):
         torch.testing.assert_close(a.model[key], b.model[key], rtol=0, atol=0)
 
 
+def test_init_starts_from_another_runs_weights(tmp_path, demos, capsys):
+    """``--init A``: a new run starts from A's weights (one step at a negligible lr keeps
+    them); a checkpoint of another kind is a one-line error."""
+    import torch
+
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+
+    base = ["train", "vla", "--dataset", str(demos), "--language", "learned", *TINY]
+    assert main([*base, "--out", str(tmp_path / "a"), "--steps", "10"]) == 0
+    init = ["--init", str(tmp_path / "a"), "--lr", "1e-12", "--steps", "1"]
+    assert main([*base, "--out", str(tmp_path / "b"), *init]) == 0
+    assert "0 new tensors" in capsys.readouterr().out
+    a, b = (load_checkpoint(latest_checkpoint(tmp_path / r / "checkpoints")) for r in "ab")
+    for key in a.model:
+        torch.testing.assert_close(a.model[key], b.model[key], rtol=0, atol=1e-6)
+    wrong = ["--init", "checkpoints/g1-balance", "--steps", "1"]
+    assert main([*base, "--out", str(tmp_path / "c"), *wrong]) != 0
+    assert "expected a VLA checkpoint" in capsys.readouterr().err
+
+
 def _multistep_dataset(root, episodes, action=None):
     """A tiny hierarchy dataset: ``episodes`` of (steps, at_goal, possible, num_steps), each
     a per-frame list or a scalar; ``action(e, t)`` [t, 1] per episode (default zeros)."""

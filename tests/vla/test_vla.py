@@ -198,6 +198,25 @@ def _tiny_split_vla(width: int) -> VLA:
     )
 
 
+def test_film_reads_the_clause_of_the_step():
+    """``film_pool="step"``: FiLM's input is an attention pooling of the instruction's tokens
+    with the step as query. A zero query is the mean of the real tokens; a query aligned with
+    one token's key picks that token, padding never."""
+    m = _tiny_split_vla(16)
+    lang = torch.randn(1, 4, 8)
+    mask = torch.tensor([[True, True, True, False]])
+    step = torch.tensor([1])
+    with torch.no_grad():
+        torch.testing.assert_close(m._film_input(lang, mask, step), lang[:, :3].mean(1))
+        keys = m.film_key(lang)[0]  # [4, W]
+        m.film_query.weight[1] = 1e3 * keys[2] / keys[2].norm()
+        picked = m._film_input(lang, mask, step)
+    # token 2's key is the query's direction: its score exceeds the others' by far
+    scores = keys @ m.film_query.weight[1]
+    assert scores[2] > scores[:2].max() + 50
+    torch.testing.assert_close(picked, lang[:, 2], atol=1e-4, rtol=0)
+
+
 def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():
     m = _tiny_split_vla(16).eval()
     batch = _batch_like(m)

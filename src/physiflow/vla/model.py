@@ -14,6 +14,7 @@ token loss trains the backbone); with the flow head alone it must, and does.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -86,6 +87,13 @@ class VLAConfig:
     encoder): the mean language feature scales and shifts every patch embedding, so "is this
     patch the named ball?" is a per-token question from the first layer on, instead of a
     binding the fusion layers must learn across tokens. Starts as the identity."""
+    film_pool: Literal["mean", "step"] = "step"
+    """What FiLM reads of the instruction. ``mean``: the mean of its token features. ``step``
+    (multi-step models with the step in the prefix): an attention pooling of them whose query
+    is the step being carried out, so that the image is read for the clause of that step.
+    Measured on 20 two-step scenes of the model trained with ``mean``: the first step was done
+    in 9 of them, and in all 20 when its clause alone was the instruction. The query starts at
+    zero: uniform attention, the mean."""
 
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):
@@ -136,6 +144,10 @@ class VLA(nn.Module):
             self.film = nn.Linear(c.lang_dim, 2 * w)
             nn.init.zeros_(self.film.weight)
             nn.init.zeros_(self.film.bias)
+            if c.film_pool == "step" and self._step_in_prefix:
+                self.film_key = nn.Linear(c.lang_dim, w, bias=False)
+                self.film_query = nn.Embedding(c.max_steps, w)
+                nn.init.zeros_(self.film_query.weight)
         self.state_mlp = nn.Sequential(nn.Linear(c.state_dim, w), nn.ReLU(), nn.Linear(w, w))
         self.modality = nn.Embedding(4, w)
         self.backbone = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
@@ -180,7 +192,7 @@ class VLA(nn.Module):
         x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)  # [B, N, W]
         x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
         if self.cfg.film:
-            pooled = masked_mean(lang, lang_mask)
+            pooled = self._film_input(lang, lang_mask, step)
             gamma, beta = self.film(pooled)[:, None].chunk(2, dim=-1)
             x = x * (1.0 + gamma) + beta
         for blk in self.vit:
@@ -211,6 +223,15 @@ class VLA(nn.Module):
             h, kv = blk(h, mask)
             kvs.append(kv)
         return kvs, keep, h
+
+    def _film_input(self, lang: Tensor, lang_mask: Tensor, step: Tensor | None) -> Tensor:
+        """[B, lang_dim]: the instruction as FiLM reads it (``film_pool``)."""
+        if not hasattr(self, "film_query"):
+            return masked_mean(lang, lang_mask)
+        scores = (self.film_key(lang) * self.film_query(step)[:, None]).sum(-1)
+        scores = scores / math.sqrt(self.cfg.width)
+        scores = scores.masked_fill(~lang_mask.bool(), float("-inf"))
+        return (torch.softmax(scores, dim=-1)[..., None] * lang).sum(1)
 
     # -- System 2's heads (multi-step instructions) ----------------------------------------
     @staticmethod

@@ -29,9 +29,16 @@ def load_vla_model(c: ckpt.Checkpoint) -> VLA:
     # subnormal range makes every elementwise op on it an order of magnitude slower (measured:
     # the feed-forward ReLU went from 26 to 378 us a call); at these sizes they carry nothing.
     torch.set_flush_denormal(True)
-    # Older runs had no FiLM, their step (if any) entered the expert, and they read 16 tokens.
+    # Older runs had no FiLM (or one reading the mean of the instruction), their step (if any)
+    # entered the expert, and they read 16 tokens.
     cfg = VLAConfig(
-        **{"film": False, "step_in": "expert", "max_tokens": 16, **c.meta["vla_config"]}
+        **{
+            "film": False,
+            "step_in": "expert",
+            "max_tokens": 16,
+            "film_pool": "mean",
+            **c.meta["vla_config"],
+        }
     )
     model = VLA(cfg)
     ckpt.load_into(model, {k[6:]: v for k, v in c.model.items() if k.startswith("model.")}, c.path)

@@ -13,6 +13,7 @@ from torch import nn
 
 from physiflow.errors import UserError
 from physiflow.il.dataset import Dataset
+from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.fit import (
     Fit,
@@ -43,6 +44,10 @@ class VLATrainConfig(FitConfig):
     language: Literal["minilm", "learned"] = "minilm"
     token_pretrain_steps: int = 0
     """The text's hybrid schedule (head ``both``): token loss alone for these steps first."""
+    init: Path | None = None
+    """Start from this VLA's weights (a run or checkpoint directory) instead of at random:
+    the same architecture flags, tensors this model has and it lacks (a newer option's) keep
+    their initial values. Its data normalisation is recomputed from --dataset."""
     model: VLAConfig = field(default_factory=VLAConfig)
     """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
     steps_schedule: tuple[int, ...] = (0,)
@@ -63,11 +68,12 @@ class VLATrainConfig(FitConfig):
         model.update({k: v for k, v in d.items() if k in arch and k not in own})
         model.setdefault("film", False)  # runs from before FiLM conditioning
         model.setdefault("step_in", "expert")  # runs from before the step entered the prefix
+        model.setdefault("film_pool", "mean")  # runs from before FiLM read the step's clause
         if "insulate" in d and "model" not in d:
             model["insulate"] = d["insulate"]
         kw = {k: v for k, v in d.items() if k in own}
         kw.setdefault("failed_demos", "keep")  # runs from before failures were dropped
-        for key in ("dataset", "out", "resume"):
+        for key in ("dataset", "out", "resume", "init"):
             kw[key] = None if kw.get(key) is None else Path(kw[key])
         return VLATrainConfig(**kw, model=VLAConfig(**model))
 
@@ -240,6 +246,25 @@ def build(
     return model, words_module
 
 
+def warm_start(modules: dict[str, nn.Module], source: Path) -> None:
+    """Each of ``modules``' tensors from the VLA at ``source`` (``VLATrainConfig.init``) where
+    it has them; a one-line error for another kind of checkpoint or a tensor of another
+    shape (another architecture, or another vocabulary of learned words)."""
+    from physiflow.utils.loaders import resolve_checkpoint
+
+    c = ckpt.load_checkpoint(resolve_checkpoint(source))
+    if c.meta.get("kind") != "vla":
+        raise UserError(f"--init {source}: expected a VLA checkpoint, got {c.meta.get('kind')!r}")
+    fresh = 0
+    for name, module in modules.items():
+        n = len(name) + 1
+        state = {k[n:]: v for k, v in c.model.items() if k.startswith(name + ".")}
+        new = {k: v for k, v in module.state_dict().items() if k not in state}
+        ckpt.load_into(module, {**state, **new}, c.path)  # the new tensors as built
+        fresh += len(new)
+    print(f"started from {c.path} ({fresh} new tensors at their initial values)", flush=True)
+
+
 def train_vla(cfg: VLATrainConfig) -> dict:
     resume = cfg.resume is not None
     if resume:
@@ -283,6 +308,8 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         int(data.count.max()) if data.multistep else 0,
     )
     modules = {"model": model} | ({"words": word_emb} if word_emb is not None else {})
+    if cfg.init is not None and ckpt.latest_checkpoint(run.out / "checkpoints") is None:
+        warm_start(modules, cfg.init)  # a resumed run has its own weights
     # The flow expert reads only the keys and values of the backbone's last layer, so that
     # layer's output half gets no gradient; with head "both" the expert also sits out the
     # token pre-training steps.

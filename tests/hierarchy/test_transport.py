@@ -152,3 +152,16 @@ def test_a_system_that_is_gone_never_blocks_the_control_loop():
     assert channel.in_flight == 0 and channel.lost + channel.dropped >= 1
     assert time.perf_counter() - start < 1.0
     channel.close()
+
+
+def test_missed_deadlines_are_matched_to_the_hosts_steal():
+    """Step 2 starts 30 ms late (missed: 32 ms > 20 ms) and the core's steal counter moved
+    after step 3, a tick later: booked to the host. Step 0's miss had no steal near it."""
+    from physiflow.hierarchy.real import missed_under_steal
+
+    lateness = [0.0, 0.0, 0.030, 0.0, 0.0, 0.0, 0.0]
+    work = [0.025, 0.002, 0.002, 0.002, 0.002, 0.002, 0.002]
+    steal = [0.0, 0.0, 0.0, 0.01, 0.01, 0.01, 0.01]
+    assert missed_under_steal(lateness, work, steal, dt=0.02) == 1
+    assert missed_under_steal(lateness, work, [0.0] * 7, dt=0.02) == 0
+    assert missed_under_steal(lateness, work, [], dt=0.02) == 0

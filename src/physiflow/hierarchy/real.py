@@ -205,16 +205,31 @@ def realtime_priority(priority: int = 50) -> str:
         return "SCHED_OTHER"
 
 
-def steal_s() -> float | None:
+def steal_s(core: int | None = None) -> float | None:
     """CPU time the hypervisor has taken from this virtual machine so far (``steal`` of
-    /proc/stat, all cores), or None where there is none to read: a control step the host
-    did not run is late whatever the loop does."""
+    /proc/stat: all cores, or ``core``'s), or None where there is none to read: a control
+    step the host did not run is late whatever the loop does."""
+    name = "cpu" if core is None else f"cpu{core}"
     try:
         with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+            for line in f:
+                fields = line.split()
+                if fields and fields[0] == name:
+                    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
-        return None
+        pass
+    return None
+
+
+def missed_under_steal(lateness, work, steal, dt: float) -> int:
+    """Of an episode's missed deadlines (a step that ended after its period), how many fell
+    within a step of one in which the host took System 0's core (``steal`` [steps]: the
+    core's steal counter read after each step; it moves in scheduler ticks, so a stolen
+    stretch can be booked to a neighbouring step)."""
+    missed = np.flatnonzero(np.asarray(lateness) + np.asarray(work) > dt)
+    stolen = np.diff(np.asarray(steal), prepend=steal[0]) > 0 if len(steal) else []
+    near = [bool(np.any(stolen[max(k - 1, 0) : k + 2])) for k in missed if k < len(stolen)]
+    return int(sum(near))
 
 
 def split_cores(pin: bool) -> tuple[set[int] | None, set[int] | None]:
@@ -298,6 +313,8 @@ def run_real(args: RealArgs) -> dict:
         if control is not None:
             os.sched_setaffinity(0, control)
             scheduler = realtime_priority()
+        core = min(control) if control is not None and steal_s(min(control)) is not None else None
+        under_steal = 0
         start, stolen = time.time(), steal_s()
         while time.time() - start < budget:
             env.reset(seed=args.seed + i)
@@ -305,8 +322,12 @@ def run_real(args: RealArgs) -> dict:
             for channel in (s1, s2):  # no reply of the last episode may count in this one
                 channel.drain()
 
-            def fault(k: int, t: float, first=(i == 0)) -> None:
+            marks: list[float] = []
+
+            def fault(k: int, t: float, first=(i == 0), marks=marks) -> None:
                 nonlocal killed
+                if core is not None:
+                    marks.append(steal_s(core) or 0.0)
                 if first and args.crash2 is not None and killed is None and t >= args.crash2:
                     server = next((s for s in servers if s.role == "system2"), None)
                     if server is not None:
@@ -332,6 +353,10 @@ def run_real(args: RealArgs) -> dict:
             finally:
                 gc.enable()
             results.append(ep)
+            if core is not None:
+                under_steal += missed_under_steal(
+                    ep.lateness_s, ep.work_s, marks, env.spec.control_dt
+                )
             lateness.append(ep.lateness_s)
             work.append(ep.work_s)
             i += 1
@@ -365,6 +390,7 @@ def run_real(args: RealArgs) -> dict:
             else None,
             "system0_scheduler": scheduler,
             "host_steal_s": None if stolen is None else round(steal_s() - stolen, 2),
+            "missed_deadlines_under_host_steal": None if core is None else under_steal,
         }
     finally:
         if scheduler == "SCHED_FIFO":

@@ -171,7 +171,7 @@ def run_record(args: RecordArgs) -> dict:
 
 # -- the demo --------------------------------------------------------------------------------
 
-DEMO_INSTRUCTION = "touch the red ball with your left hand, then raise your right arm"
+DEMO_INSTRUCTION = "touch the red ball with your right hand, then raise your left arm"
 
 
 @dataclass(frozen=True)
@@ -182,7 +182,10 @@ class DemoArgs:
     camera, the systems' timeline)."""
 
     out: Path = Path("runs/demo")
-    seed: int = 3
+    seed: int = 20_000
+    """The scene: 20000 is the first of the benchmark's held-out scenes (demonstrations were
+    recorded from seed 1), and the default instruction's colour-hand pairs are of the
+    training compositions."""
     instruction: str = DEMO_INSTRUCTION
     """Any instruction in the scene's language (one to three steps)."""
     stall2: tuple[float, float] = (1.0, 1.0)

@@ -159,6 +159,11 @@ class StepDecider:
         self.refuse_votes: list[float] = []
         self.refused: str | None = None
 
+    @property
+    def deciding_refusal(self) -> bool:
+        """Still collecting the answers the refusal is decided on."""
+        return self.refused is None and len(self.refuse_votes) < self.refuse_calls
+
     def update(self, t: float, p_done: float, p_refuse: float, steps: int) -> None:
         if self.refused is None and len(self.refuse_votes) < self.refuse_calls:
             self.refuse_votes.append(p_refuse)
@@ -209,6 +214,8 @@ class Psi0System2:
         done, refuse, count = m.heads(h, keep, state, torch.tensor([d.step]))
         p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
         steps = int(count.argmax()) + 1
+        if d.deciding_refusal and m._step_in_prefix:
+            p_refuse = max(p_refuse, self._refuse_later_steps(image, lang, mask, state, steps))
         self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
         before = d.step
         d.update(obs["t"], p_done, p_refuse, steps)
@@ -217,6 +224,18 @@ class Psi0System2:
         if d.step != before and m._step_in_prefix:  # System 1 needs the new step's prefix
             kvs, keep, _ = m.encode(image, lang, mask, None, torch.tensor([d.step]))
         return self._conditioning(kvs, keep), d.step, d.finished, None
+
+    def _refuse_later_steps(self, image, lang, mask, state, steps: int) -> float:
+        """The refuse head on the prefixes of the instruction's later steps. A prefix is
+        computed for its step (FiLM reads that step's clause), so an impossible second clause
+        is seen best from the second step's prefix; the refusal is decided in the first
+        calls, while the robot is still on step one."""
+        m, p = self.vla.model, 0.0
+        for k in range(1, min(steps, m.cfg.max_steps)):
+            _, keep, h = m.encode(image, lang, mask, None, torch.tensor([k]))
+            refuse = m.heads(h, keep, state, torch.tensor([k]))[1]
+            p = max(p, float(torch.sigmoid(refuse)))
+        return p
 
     @staticmethod
     def _conditioning(kvs, keep) -> dict:

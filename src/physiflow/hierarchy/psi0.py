@@ -165,7 +165,7 @@ class StepDecider:
         return self.refused is None and len(self.refuse_votes) < self.refuse_calls
 
     def update(self, t: float, p_done: float, p_refuse: float, steps: int) -> None:
-        if self.refused is None and len(self.refuse_votes) < self.refuse_calls:
+        if self.deciding_refusal:
             self.refuse_votes.append(p_refuse)
             enough = len(self.refuse_votes) >= min(2, self.refuse_calls)
             if enough and np.mean(self.refuse_votes) > self.threshold:

@@ -116,10 +116,17 @@ def main() -> None:
     p.add_argument("action", choices=("run", "table"))
     p.add_argument("sections", nargs="*", default=["single", "twostep", "stalls", "delays"])
     p.add_argument("--episodes", type=int, default=100)
+    p.add_argument(
+        "--assembly",
+        choices=ASSEMBLIES,
+        action="append",
+        help="run only this assembly (repeatable; default both): the virtual clock is "
+        "deterministic, so the other's results from the same seeds stand",
+    )
     a = p.parse_args()
     if a.action == "run":
         for section in a.sections:
-            for assembly in ASSEMBLIES:
+            for assembly in a.assembly or ASSEMBLIES:
                 cmd = [sys.executable, str(HERE / "triple_system.py"), section]
                 cmd += ["--assembly", assembly, "--episodes", str(a.episodes)]
                 subprocess.run(cmd, check=True)

@@ -2,6 +2,7 @@
 scene's shapes drives the free-standing G1 under the shipped System 0 for a second; the wrong
 kind of checkpoint and a model of other shapes are one-line errors."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from physiflow.cli import main
 from physiflow.errors import UserError
 from physiflow.hierarchy.assembly import Assembly, AssemblyConfig, make_env
+from physiflow.hierarchy.commands import Faults
 from physiflow.hierarchy.physiflow import physiflow_systems
 
 SYSTEM0 = Path("checkpoints/g1-balance")
@@ -75,6 +77,27 @@ def test_wrong_checkpoints_for_the_physiflow_roles_are_one_line_errors(tiny, tmp
     env.close()
     with pytest.raises(UserError, match="--name must be psi0 or physiflow"):
         AssemblyConfig(name="helix")
+
+
+def test_each_assembly_runs_at_its_own_rates_unless_told_otherwise():
+    """Psi0: System 2 at 5 Hz, System 1 at 10 Hz; PhysiFlow (text 4.2.2): 10 Hz and 50 Hz.
+    Given timings win; faults applied to a config keep its assembly's rates."""
+    from physiflow.hierarchy.clock import Timing
+    from physiflow.hierarchy.runtime import Timings
+
+    periods = {
+        name: (c.timings.system2.period_s, c.timings.system1.period_s)
+        for name, c in (("psi0", AssemblyConfig()), ("physiflow", AssemblyConfig("physiflow")))
+    }
+    assert periods == {"psi0": (0.2, 0.1), "physiflow": (0.1, 0.02)}
+    given = Timings(system2=Timing(0.5), system1=Timing(0.05))
+    assert AssemblyConfig("physiflow", timings=given).timings == given
+    stalled = dataclasses.replace(
+        AssemblyConfig("physiflow"),
+        timings=Faults(stall2=(1.0, 2.0)).apply(AssemblyConfig("physiflow").timings, 0.02),
+    )
+    assert stalled.timings.system1.period_s == 0.02
+    assert stalled.timings.system2.stalls
 
 
 def test_rtc_inpainting_weights_by_hand():

@@ -32,6 +32,21 @@ SCENE_OPTIONS = ("push.enabled=false",)
 """The default scene: no pushes (``--push`` switches g1-balance's pushes on)."""
 
 
+ASSEMBLY_TIMINGS = {
+    # Psi0: System 2 (the VLA backbone) at 5 Hz taking 50-100 ms, System 1 (the flow expert)
+    # at 10 Hz taking 10-20 ms; a chunk covers 1 s, so a new one every 0.1 s replans well
+    # before it runs out.
+    "psi0": lambda: Timings(system2=Timing(0.2, (0.05, 0.1)), system1=Timing(0.1, (0.01, 0.02))),
+    # PhysiFlow (text 4.2.2): System 2's latents at 10 Hz, System 1's motion at 50 Hz, each
+    # taking what it measured on a 2-core CPU (docs/results/hierarchy.md).
+    "physiflow": lambda: Timings(
+        system2=Timing(0.1, (0.01, 0.02)), system1=Timing(0.02, (0.005, 0.01))
+    ),
+}
+"""Each assembly's rates and compute times under the virtual clock (and its real-mode
+periods)."""
+
+
 @dataclass(frozen=True)
 class AssemblyConfig:
     name: Literal["psi0", "physiflow"] = "psi0"
@@ -46,13 +61,9 @@ class AssemblyConfig:
     """PhysiFlow: a ``physiflow train physiflow`` checkpoint (System 2 and System 1)."""
     mode: str = "ensemble"
     """How System 0 executes chunks across delay: sync, latest, ensemble or rtc."""
-    timings: Timings = field(
-        default_factory=lambda: Timings(
-            system2=Timing(0.2, (0.05, 0.1)), system1=Timing(0.1, (0.01, 0.02))
-        )
-    )
-    """System 2 at 5 Hz taking 50-100 ms, System 1 at 10 Hz taking 10-20 ms (a chunk covers
-    1 s, so a new one every 0.1 s replans well before it runs out)."""
+    timings: Timings | None = None
+    """When System 2 and System 1 run and how long they take; None: the assembly's own
+    (``ASSEMBLY_TIMINGS``)."""
     staleness: Staleness = field(default_factory=Staleness)
     coupled: bool = False
     """Ablation: System 0 waits for each of System 1's chunks (a naive single loop): the
@@ -62,6 +73,8 @@ class AssemblyConfig:
     by PD alone."""
 
     def __post_init__(self) -> None:
+        if self.timings is None and self.name in ASSEMBLY_TIMINGS:
+            object.__setattr__(self, "timings", ASSEMBLY_TIMINGS[self.name]())
         if self.mode not in MODES:
             raise UserError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.name not in ("psi0", "physiflow"):

@@ -4,7 +4,8 @@
 - **System 2**, ``PhysiFlowSystem2`` (neocortical): from the head camera, the instruction, the
   arm state and the step it is on, the condition c and from it the CVAE prior's mean, the
   semantic-motion latent z, sent to System 1; its heads decide refusal, steps and the end
-  (``StepDecider``, as Psi_0's System 2 decides them).
+  (``StepDecider``, as Psi_0's System 2 decides them, the refusal also asked of each later
+  step's condition while it is being decided).
 - **System 1**, ``PhysiFlowSystem1`` (basal-ganglionic): the latent flow, a chunk of motion
   targets from System 2's newest z and the arm state of now.
 - **System 0**: the System 0 checkpoint the assembly is given (``hierarchy/psi0.py``'s
@@ -19,7 +20,7 @@ import torch
 from physiflow.errors import UserError
 from physiflow.hierarchy.execution import Guide
 from physiflow.hierarchy.messages import Plan
-from physiflow.hierarchy.psi0 import StepDecider, UpperModel
+from physiflow.hierarchy.psi0 import StepDecider, UpperModel, refusal_of_later_steps
 
 
 class PhysiFlowSystem2:
@@ -46,6 +47,13 @@ class PhysiFlowSystem2:
         done, refuse, count = m.heads(c, state, torch.tensor([d.step]))
         p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
         steps = int(count.argmax()) + 1
+        if d.deciding_refusal:  # a later clause may be the impossible one
+
+            def refuse_at(k: int) -> torch.Tensor:
+                ck = m.condition(image, lang, mask, state, torch.tensor([k]))
+                return m.heads(ck, state, torch.tensor([k]))[1]
+
+            p_refuse = max(p_refuse, refusal_of_later_steps(refuse_at, steps, m.cfg.max_steps))
         self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
         before = d.step
         d.update(obs["t"], p_done, p_refuse, steps)

@@ -183,6 +183,17 @@ class StepDecider:
             self.since = None
 
 
+def refusal_of_later_steps(refuse_at, steps: int, max_steps: int) -> float:
+    """The largest "cannot be carried out" of the refuse head asked on each later step of the
+    instruction (``refuse_at(k)``: its logit with step k queried). System 2 reads a step's
+    clause best when that step is queried, so an impossible second clause is seen best there;
+    the refusal is decided in the first calls, while the robot is still on step one."""
+    p = 0.0
+    for k in range(1, min(steps, max_steps)):
+        p = max(p, float(torch.sigmoid(refuse_at(k))))
+    return p
+
+
 class Psi0System2:
     def __init__(
         self,
@@ -226,16 +237,13 @@ class Psi0System2:
         return self._conditioning(kvs, keep), d.step, d.finished, None
 
     def _refuse_later_steps(self, image, lang, mask, state, steps: int) -> float:
-        """The refuse head on the prefixes of the instruction's later steps. A prefix is
-        computed for its step (FiLM reads that step's clause), so an impossible second clause
-        is seen best from the second step's prefix; the refusal is decided in the first
-        calls, while the robot is still on step one."""
-        m, p = self.vla.model, 0.0
-        for k in range(1, min(steps, m.cfg.max_steps)):
+        m = self.vla.model
+
+        def refuse_at(k: int) -> torch.Tensor:
             _, keep, h = m.encode(image, lang, mask, None, torch.tensor([k]))
-            refuse = m.heads(h, keep, state, torch.tensor([k]))[1]
-            p = max(p, float(torch.sigmoid(refuse)))
-        return p
+            return m.heads(h, keep, state, torch.tensor([k]))[1]
+
+        return refusal_of_later_steps(refuse_at, steps, m.cfg.max_steps)
 
     @staticmethod
     def _conditioning(kvs, keep) -> dict:

@@ -9,6 +9,7 @@ train (from their runs' ``summary.json``).
 
     python benchmarks/assemblies.py run single twostep stalls delays
     python benchmarks/assemblies.py table
+    python benchmarks/assemblies.py video      # docs/assemblies.mp4: both on one episode
 """
 
 from __future__ import annotations
@@ -111,9 +112,31 @@ def table() -> dict:
     return result
 
 
+def video(seed: int = 20_000) -> Path:
+    """``physiflow demo`` of each assembly on the same scene, instruction, pushes and System 2
+    stall, the two videos side by side (Psi0 left, PhysiFlow right) in docs/assemblies.mp4."""
+    import imageio.v2 as imageio
+    import numpy as np
+
+    clips = []
+    for a in ASSEMBLIES:
+        out = ROOT / "runs" / "assemblies-video" / a
+        if (out / "result.json").exists():
+            (out / "result.json").unlink()  # the demo never overwrites: this one is ours
+        cmd = ["physiflow", "demo", "--assembly", a, "--seed", str(seed), "--out", str(out)]
+        subprocess.run([*cmd, "--no-progress"], check=True)
+        clips.append(imageio.mimread(str(out / "demo.mp4"), memtest=False))
+    n = max(len(c) for c in clips)
+    frames = [np.concatenate([c[min(i, len(c) - 1)] for c in clips], axis=1) for i in range(n)]
+    path = ROOT / "docs" / "assemblies.mp4"
+    imageio.mimwrite(str(path), frames, fps=25, macro_block_size=1)
+    print(f"wrote {path} ({n} frames)")
+    return path
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("action", choices=("run", "table"))
+    p.add_argument("action", choices=("run", "table", "video"))
     p.add_argument("sections", nargs="*", default=["single", "twostep", "stalls", "delays"])
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument(
@@ -124,6 +147,9 @@ def main() -> None:
         "deterministic, so the other's results from the same seeds stand",
     )
     a = p.parse_args()
+    if a.action == "video":
+        video()
+        return
     if a.action == "run":
         for section in a.sections:
             for assembly in a.assembly or ASSEMBLIES:

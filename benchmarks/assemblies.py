@@ -105,11 +105,27 @@ def table() -> dict:
     result["delays_success"] = delays
     out = HERE / "results" / "assemblies.json"
     out.write_text(json.dumps(result, indent=1) + "\n")
-    for key, cells in result.items():
-        if "/" in key:
-            line = " | ".join(f"{a}: {_share(c)}, {c['falls']} falls" for a, c in cells.items())
-            print(f"{key}: {line}")
+    print(markdown(result))
     return result
+
+
+def _cell(c: dict | None) -> str:
+    if c is None:
+        return "—"
+    return f"{_share(c)}, {c['falls']} falls, {c['mean_length_s']:.1f} s"
+
+
+def markdown(result: dict) -> str:
+    """The comparison as the docs' table: one row per suite, one column per assembly."""
+    lines = ["| suite | episodes | Ψ₀ | PhysiFlow |", "|---|---|---|---|"]
+    for key, cells in result.items():
+        if "/" not in key:
+            continue
+        n = next(iter(cells.values()))["episodes"]
+        lines.append(
+            f"| {key} | {n} | {_cell(cells.get('psi0'))} | {_cell(cells.get('physiflow'))} |"
+        )
+    return "\n".join(lines)
 
 
 def video(seed: int = 20_000) -> Path:

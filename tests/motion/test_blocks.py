@@ -158,3 +158,20 @@ def test_the_latent_flow_learns_a_chunk_per_latent_and_samples_it():
     assert chunk.shape == (2, 4, 2)
     assert (chunk - target).abs().mean() < 0.2, (chunk - target).abs().mean()
     assert not model.mask[:2, 2:].any() and model.mask[2:].all()
+
+
+def test_system1s_onnx_graph_gives_the_modules_chunk():
+    """PhysiFlow's System 1 through onnxruntime: the same chunk as ``LatentFlow.sample`` from
+    the same generator; a batch falls back to the module."""
+    from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig, OnnxLatentFlow
+
+    torch.manual_seed(0)
+    cfg = LatentFlowConfig(latent=3, state_dim=5, motion_dim=2, chunk=6, width=16, heads=2, depth=2)
+    flow = LatentFlow(cfg).eval()
+    graph = OnnxLatentFlow(flow, threads=1)
+    z, state = torch.randn(2, 3), torch.randn(2, 5)
+    for rows in (slice(0, 1), slice(1, 2), slice(0, 2)):
+        eager = flow.sample(z[rows], state[rows], torch.Generator().manual_seed(4))
+        fast = graph(z[rows], state[rows], torch.Generator().manual_seed(4))
+        assert fast.shape == eager.shape
+        assert torch.allclose(fast, eager, atol=1e-5), (fast - eager).abs().max()

@@ -67,8 +67,12 @@ class PhysiFlowSystem2:
 
 class PhysiFlowSystem1:
     def __init__(self, upper: UpperModel, seed: int = 0):
+        from physiflow.motion.latent_flow import OnnxLatentFlow
+
         self.upper = upper
         self.generator = torch.Generator().manual_seed(seed)
+        # The Euler steps as one onnxruntime graph (what makes 50 Hz fit on a laptop CPU).
+        self.sample = OnnxLatentFlow(upper.model.system1)
 
     def reset(self, seed: int | None = None) -> None:
         if seed is not None:
@@ -81,7 +85,7 @@ class PhysiFlowSystem1:
             return np.repeat(obs["command"][None], m.cfg.chunk, axis=0)
         z, state = torch.as_tensor(plan.conditioning["z"]), self.upper.state(obs)
         if guide is None:
-            chunk = m.sample(z, state, self.generator)
+            chunk = self.sample(z, state, self.generator)
         else:
             target, weights = guide.inpainting(m.cfg.chunk)
             chunk = m.system1.sample_guided(

@@ -90,3 +90,47 @@ class LatentFlow(nn.Module):
         return guided_euler(
             lambda x, t: self.velocity(z, state, x, t), noise, target, weights, c.flow_steps, beta
         )
+
+
+class _SampleGraph(nn.Module):
+    """(noise [1, H, D], z [1, latent], state [1, state_dim]) -> the chunk: ``flow_steps``
+    Euler steps, unrolled into one graph."""
+
+    def __init__(self, flow: LatentFlow):
+        super().__init__()
+        self.flow = flow
+
+    def forward(self, noise: Tensor, z: Tensor, state: Tensor) -> Tensor:
+        f = self.flow
+        return euler(lambda x, t: f.velocity(z, state, x, t), noise, f.cfg.flow_steps)
+
+
+class OnnxLatentFlow:
+    """``LatentFlow.sample`` for one observation through onnxruntime (the same noise from the
+    same generator, so the same chunk to float precision): System 1 at 50 Hz, where eager
+    PyTorch's dispatch of some 300 small operators per chunk costs as much as their
+    arithmetic. Batches fall back to the module."""
+
+    def __init__(self, flow: LatentFlow, threads: int | None = None):
+        from physiflow.vla.export import onnx_session
+
+        c = flow.cfg
+        self.flow = flow
+        example = (
+            torch.zeros(1, c.chunk, c.motion_dim),
+            torch.zeros(1, c.latent),
+            torch.zeros(1, c.state_dim),
+        )
+        self.session = onnx_session(
+            _SampleGraph(flow), example, ["noise", "z", "state"], threads=threads
+        )
+
+    @torch.no_grad()
+    def __call__(self, z: Tensor, state: Tensor, generator=None, noise: Tensor | None = None):
+        c = self.flow.cfg
+        if z.shape[0] != 1:
+            return self.flow.sample(z, state, generator, noise)
+        if noise is None:
+            noise = torch.randn(1, c.chunk, c.motion_dim, generator=generator)
+        feed = {"noise": noise.numpy(), "z": z.float().numpy(), "state": state.float().numpy()}
+        return torch.from_numpy(self.session.run(None, feed)[0])

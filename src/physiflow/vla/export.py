@@ -24,6 +24,40 @@ from physiflow.vla.flow import euler
 from physiflow.vla.model import VLA
 
 
+def onnx_session(
+    graph: nn.Module,
+    example: tuple[Tensor, ...],
+    input_names: list[str],
+    dynamic_axes: dict | None = None,
+    threads: int | None = None,
+):
+    """``graph`` traced on ``example`` into ONNX and loaded into an onnxruntime session with
+    every graph optimisation (``threads`` intra-op threads; default torch's)."""
+    import onnxruntime as ort
+
+    buffer = io.BytesIO()
+    with warnings.catch_warnings(), torch.no_grad():
+        # The TorchScript exporter (the newer one needs onnxscript); a traced graph of fixed
+        # control flow is what both give.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            graph.eval(),
+            example,
+            buffer,
+            input_names=input_names,
+            output_names=["out"],
+            dynamic_axes=dynamic_axes or {},
+            opset_version=17,
+            dynamo=False,
+        )
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads or torch.get_num_threads()
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3  # errors only: stderr stays ours
+    return ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+
 class ExpertGraph(nn.Module):
     """(noise [1, H, D], the prefix's per-layer keys and values [1, heads, P, W/heads] each,
     and, for a model with ``state_in="expert"``, the expert's own token [1, 1, W]) -> the
@@ -46,8 +80,6 @@ class OnnxExpert:
     threads); anything the graph does not cover falls back to the model itself."""
 
     def __init__(self, model: VLA, threads: int | None = None):
-        import onnxruntime as ort
-
         cfg = model.cfg
         self.model = model
         heads, dh, p = cfg.heads, cfg.width // cfg.heads, 8
@@ -59,28 +91,12 @@ class OnnxExpert:
         )
         kv = [f"{a}{i}" for i in range(cfg.depth) for a in "kv"]
         self.names = ["noise", *kv, *(["cond"] if own else [])]
-        buffer = io.BytesIO()
-        with warnings.catch_warnings(), torch.no_grad():
-            # The TorchScript exporter (the newer one needs onnxscript); a traced graph of
-            # fixed control flow is what both give.
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                ExpertGraph(model).eval(),
-                example,
-                buffer,
-                input_names=self.names,
-                output_names=["chunk"],
-                dynamic_axes={n: {2: "prefix"} for n in kv},
-                opset_version=17,
-                dynamo=False,
-            )
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads or torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # errors only: stderr stays ours
-        self.session = ort.InferenceSession(
-            buffer.getvalue(), options, providers=["CPUExecutionProvider"]
+        self.session = onnx_session(
+            ExpertGraph(model),
+            example,
+            self.names,
+            dynamic_axes={n: {2: "prefix"} for n in kv},
+            threads=threads,
         )
 
     @torch.no_grad()

@@ -38,9 +38,10 @@ ASSEMBLY_TIMINGS = {
     # before it runs out.
     "psi0": lambda: Timings(system2=Timing(0.2, (0.05, 0.1)), system1=Timing(0.1, (0.01, 0.02))),
     # PhysiFlow (text 4.2.2): System 2's latents at 10 Hz, System 1's motion at 50 Hz, each
-    # taking what it measured on a 2-core CPU (docs/results/hierarchy.md).
+    # taking what it measured on a 2-core CPU, one thread per episode (System 2 6.3 ms p50,
+    # 8.5 ms p95; System 1 through onnxruntime 15.9 ms p50, 19.3 ms p95).
     "physiflow": lambda: Timings(
-        system2=Timing(0.1, (0.01, 0.02)), system1=Timing(0.02, (0.005, 0.01))
+        system2=Timing(0.1, (0.006, 0.009)), system1=Timing(0.02, (0.015, 0.02))
     ),
 }
 """Each assembly's rates and compute times under the virtual clock (and its real-mode

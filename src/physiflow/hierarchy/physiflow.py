@@ -67,12 +67,19 @@ class PhysiFlowSystem2:
 
 class PhysiFlowSystem1:
     def __init__(self, upper: UpperModel, seed: int = 0):
-        from physiflow.motion.latent_flow import OnnxLatentFlow
-
         self.upper = upper
         self.generator = torch.Generator().manual_seed(seed)
-        # The Euler steps as one onnxruntime graph (what makes 50 Hz fit on a laptop CPU).
-        self.sample = OnnxLatentFlow(upper.model.system1)
+        self._sample = None
+
+    @property
+    def sample(self):
+        """The Euler steps as one onnxruntime graph (what makes 50 Hz fit on a laptop CPU),
+        exported on first use: a process that serves only System 2 never builds it."""
+        if self._sample is None:
+            from physiflow.motion.latent_flow import OnnxLatentFlow
+
+            self._sample = OnnxLatentFlow(self.upper.model.system1)
+        return self._sample
 
     def reset(self, seed: int | None = None) -> None:
         if seed is not None:

@@ -122,11 +122,14 @@ def test_gemma_blocks_shapes_one_kv_head_and_causality():
 def test_the_cvae_prior_and_posterior_and_the_curriculum():
     torch.manual_seed(0)
     cvae = SemanticCVAE(width=16, latent=4, motion_dim=3, heads=2, depth=1)
-    motion, c = torch.randn(2, 10, 3), torch.randn(2, 16)
-    z, kl = cvae.loss_terms(motion, c, torch.zeros(2, 4))
-    mu_q, _ = cvae.posterior_of(motion, c)
-    assert torch.allclose(z, mu_q)  # eps = 0: the posterior mean
+    motion, c = torch.randn(2, 10, 3), torch.randn(2, 3, 16)  # K = 3 condition vectors
+    z, kl = cvae.loss_terms(motion, c, torch.zeros(2, 3, 4))
+    mu_q, logvar_q = cvae.posterior_of(motion, c)
+    assert z.shape == (2, 3, 4) and torch.allclose(z, mu_q)  # eps = 0: the posterior mean
+    mu_p, logvar_p = cvae.prior(c)
+    per_vector = [gaussian_kl(mu_q[:, k], logvar_q[:, k], mu_p[:, k], logvar_p[:, k]) for k in range(3)]
     assert kl.shape == (2,) and (kl >= 0).all()
+    assert torch.allclose(kl, sum(per_vector))  # summed over z's K vectors
     cur = CurriculumConfig(beta=0.1, kl_start=10, kl_warmup=20, steps_schedule=(0, 5, 50))
     assert [cur.kl_weight(s) for s in (0, 10, 20, 30, 99)] == pytest.approx([0, 0, 0.05, 0.1, 0.1])
     assert [cur.admitted_steps(s) for s in (0, 4, 5, 49, 50)] == [1, 1, 2, 2, None]
@@ -141,15 +144,17 @@ def test_the_latent_flow_learns_a_chunk_per_latent_and_samples_it():
     from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
 
     torch.manual_seed(0)
-    cfg = LatentFlowConfig(latent=2, state_dim=3, motion_dim=2, chunk=4, width=32, heads=2, depth=1)
+    cfg = LatentFlowConfig(
+        latent=2, latent_tokens=1, state_dim=3, motion_dim=2, chunk=4, width=32, heads=2, depth=1
+    )
     model = LatentFlow(cfg)
-    z = torch.eye(2)
+    z = torch.eye(2)[:, None]  # K = 1 latent vector each
     state = torch.zeros(2, 3)
     target = torch.stack([torch.full((4, 2), 0.8), torch.full((4, 2), -0.8)])
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
     for _ in range(400):
-        zz, tt = z.repeat(16, 1), target.repeat(16, 1, 1)
+        zz, tt = z.repeat(16, 1, 1), target.repeat(16, 1, 1)
         loss = model.flow_loss(zz, state.repeat(16, 1), tt, generator=g).mean()
         opt.zero_grad()
         loss.backward()
@@ -166,10 +171,12 @@ def test_system1s_onnx_graph_gives_the_modules_chunk():
     from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig, OnnxLatentFlow
 
     torch.manual_seed(0)
-    cfg = LatentFlowConfig(latent=3, state_dim=5, motion_dim=2, chunk=6, width=16, heads=2, depth=2)
+    cfg = LatentFlowConfig(
+        latent=3, latent_tokens=2, state_dim=5, motion_dim=2, chunk=6, width=16, heads=2, depth=2
+    )
     flow = LatentFlow(cfg).eval()
     graph = OnnxLatentFlow(flow, threads=1)
-    z, state = torch.randn(2, 3), torch.randn(2, 5)
+    z, state = torch.randn(2, 2, 3), torch.randn(2, 5)
     for rows in (slice(0, 1), slice(1, 2), slice(0, 2)):
         eager = flow.sample(z[rows], state[rows], torch.Generator().manual_seed(4))
         fast = graph(z[rows], state[rows], torch.Generator().manual_seed(4))

@@ -49,8 +49,11 @@ def reparameterize(mu: Tensor, logvar: Tensor, eps: Tensor) -> Tensor:
 class CurriculumConfig:
     """The KL weight's schedule and the task curriculum, by training step."""
 
-    beta: float = 0.01
-    """The KL weight once warmed up."""
+    beta: float = 0.001
+    """The KL weight once warmed up. The flow loss is a mean over the chunk's H x D numbers
+    and the KL a sum over z's; at 0.01 the KL held the posterior so close to the prior that
+    the prior's mean spread no wider across frames than its own standard deviation (measured
+    on the 2026-12-21 run), leaving System 1 a z half drowned in noise in training."""
     kl_start: int = 500
     """Steps with beta = 0 (the posterior and decoder learn to use z first)."""
     kl_warmup: int = 2000
@@ -110,8 +113,8 @@ class MotionEncoder(nn.Module):
 
 
 class SemanticCVAE(nn.Module):
-    """c = pooled condition [B, W] (from ``encode_condition`` of the System 2 model that
-    owns this); prior p(z | c), posterior q(z | motion, c)."""
+    """c = the condition's K vectors [B, K, W] (``PhysiFlowModel.condition``); prior
+    p(z_k | c_k), posterior q(z_k | motion, c_k), each z_k a diagonal Gaussian."""
 
     def __init__(self, width: int, latent: int, motion_dim: int, heads: int, depth: int):
         super().__init__()
@@ -121,10 +124,13 @@ class SemanticCVAE(nn.Module):
         self.latent = latent
 
     def posterior_of(self, motion: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        return self.posterior(torch.cat([self.motion(motion), c], -1))
+        m = self.motion(motion)[:, None].expand(-1, c.shape[1], -1)
+        return self.posterior(torch.cat([m, c], -1))
 
     def loss_terms(self, motion: Tensor, c: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
-        """(z drawn from the posterior [B, latent], KL to the prior [B])."""
+        """(z drawn from the posterior [B, K, latent], KL to the prior summed over z's K
+        vectors [B])."""
         mu_q, logvar_q = self.posterior_of(motion, c)
         mu_p, logvar_p = self.prior(c)
-        return reparameterize(mu_q, logvar_q, eps), gaussian_kl(mu_q, logvar_q, mu_p, logvar_p)
+        kl = gaussian_kl(mu_q, logvar_q, mu_p, logvar_p).sum(-1)
+        return reparameterize(mu_q, logvar_q, eps), kl

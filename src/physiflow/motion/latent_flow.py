@@ -10,8 +10,8 @@ space of a separate motion autoencoder: the CVAE's posterior already compresses 
 motion into z, and a second autoencoder would add a model and a training stage between
 System 2's intent and the motion without a measured gain here.
 
-Tokens: [z, state, a_1 .. a_H]. The two conditioning tokens attend to each other; the action
-tokens attend to both and to every action token (a prefix-LM mask: the chunk is denoised as
+Tokens: [z_1 .. z_K, state, a_1 .. a_H]. The K + 1 conditioning tokens attend to each other;
+the action tokens attend to them and to every action token (a prefix-LM mask: the chunk is denoised as
 a whole, as pi0's action expert does).
 """
 
@@ -31,6 +31,7 @@ from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, vel
 @dataclass(frozen=True)
 class LatentFlowConfig:
     latent: int = 32
+    latent_tokens: int = 4
     state_dim: int = 34
     motion_dim: int = 14
     chunk: int = 50
@@ -51,18 +52,18 @@ class LatentFlow(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
         self.stack = GemmaStack(w, c.heads, c.depth, causal=False)
         self.action_out = nn.Linear(w, c.motion_dim)
-        n = c.chunk + 2
+        n, k = c.chunk + c.latent_tokens + 1, c.latent_tokens + 1
         mask = torch.ones(n, n, dtype=torch.bool)
-        mask[:2, 2:] = False  # the conditioning tokens do not read the noisy actions
+        mask[:k, k:] = False  # the conditioning tokens do not read the noisy actions
         self.register_buffer("mask", mask, persistent=False)
 
     def velocity(self, z: Tensor, state: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
-        """v(a^tau, tau | z, state): [B, H, D] -> [B, H, D]."""
+        """v(a^tau, tau | z, state): z [B, K, latent], x_tau [B, H, D] -> [B, H, D]."""
         w = self.cfg.width
         t = sinusoidal(tau * 1000.0, w)[:, None].expand(-1, x_tau.shape[1], -1)
         actions = self.time_mlp(torch.cat([self.action_in(x_tau), t], -1))
-        h = torch.cat([self.z_in(z)[:, None], self.state_in(state)[:, None], actions], 1)
-        return self.action_out(self.stack(h, self.mask)[:, 2:])
+        h = torch.cat([self.z_in(z), self.state_in(state)[:, None], actions], 1)
+        return self.action_out(self.stack(h, self.mask)[:, z.shape[1] + 1 :])
 
     def flow_loss(self, z: Tensor, state: Tensor, motion: Tensor, generator=None) -> Tensor:
         """|| v(a^tau, tau) - (a - w) ||^2 averaged, tau from ``sample_tau``; [B] per sample."""
@@ -93,7 +94,7 @@ class LatentFlow(nn.Module):
 
 
 class _SampleGraph(nn.Module):
-    """(noise [1, H, D], z [1, latent], state [1, state_dim]) -> the chunk: ``flow_steps``
+    """(noise [1, H, D], z [1, K, latent], state [1, state_dim]) -> the chunk: ``flow_steps``
     Euler steps, unrolled into one graph."""
 
     def __init__(self, flow: LatentFlow):
@@ -118,7 +119,7 @@ class OnnxLatentFlow:
         self.flow = flow
         example = (
             torch.zeros(1, c.chunk, c.motion_dim),
-            torch.zeros(1, c.latent),
+            torch.zeros(1, c.latent_tokens, c.latent),
             torch.zeros(1, c.state_dim),
         )
         self.session = onnx_session(

@@ -2,7 +2,9 @@
 
 - **System 2** (neocortical, 5-10 Hz): the SigLIP-trained ViT's patch tokens, the instruction's
   token features, the state and the step being carried out, fused by a small transformer
-  into a condition c; from c the CVAE's prior gives the semantic-motion latent z (its mean at
+  into K condition vectors c_1..c_K (K learned query tokens that attend over the fused tokens,
+  so that where a ball is in the image survives into what System 1 reads); from each the
+  CVAE's prior gives one semantic-motion latent vector, z = (z_1..z_K) (the prior's mean at
   run time), and three heads say whether the step is done, whether the instruction can be
   carried out at all, and how many steps it has (as Psi_0's System 2 does).
 - **System 1** (basal-ganglionic, 50 Hz): ``LatentFlow``, a chunk of motion targets from z
@@ -31,7 +33,7 @@ from physiflow.errors import UserError
 from physiflow.motion.cvae import SemanticCVAE
 from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
 from physiflow.motion.siglip import SigLIP, ViT
-from physiflow.vla.blocks import Block, masked_mean, sinusoidal
+from physiflow.vla.blocks import Block, sinusoidal
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,11 @@ class PhysiFlowConfig:
     embed: int = 64
     """SigLIP's embedding width (image and text towers)."""
     latent: int = 32
-    """z: the semantic-motion latent System 2 sends."""
+    """Width of each semantic-motion latent vector System 2 sends."""
+    latent_tokens: int = 4
+    """K: how many latent vectors (each read from the fused tokens by its own learned query).
+    One vector averaged over the fused tokens lost where the target is (see
+    docs/results/assemblies.md)."""
     posterior_depth: int = 1
     flow_depth: int = 3
     flow_steps: int = 10
@@ -64,7 +70,8 @@ class PhysiFlowConfig:
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:
-        positive = ("chunk", "patch", "width", "heads", "vit_depth", "depth", "latent", "embed")
+        positive = ("chunk", "patch", "width", "heads", "vit_depth", "depth", "latent", "embed",
+                    "latent_tokens")  # fmt: skip
         for name in (*positive, "flow_depth", "flow_steps", "posterior_depth"):
             if getattr(self, name) < 1:
                 raise UserError(
@@ -88,6 +95,7 @@ class PhysiFlowConfig:
     def flow(self) -> LatentFlowConfig:
         return LatentFlowConfig(
             latent=self.latent,
+            latent_tokens=self.latent_tokens,
             state_dim=self.state_dim,
             motion_dim=self.motion_dim,
             chunk=self.chunk,
@@ -115,6 +123,7 @@ class PhysiFlowModel(nn.Module):
         self.step_embed = nn.Embedding(max(c.max_steps, 1), w)
         self.modality = nn.Embedding(4, w)
         self.fusion = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
+        self.queries = nn.Parameter(0.02 * torch.randn(c.latent_tokens, w))
         self.cvae = SemanticCVAE(w, c.latent, c.motion_dim, c.heads, c.posterior_depth)
         self.done_head = nn.Sequential(nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, 1))
         self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
@@ -125,9 +134,10 @@ class PhysiFlowModel(nn.Module):
     def condition(
         self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor, step: Tensor
     ):
-        """c [B, W]: image [B, 3, S, S] in [0, 1], lang [B, L, lang_dim] with its mask, state
-        [B, state_dim], step [B] (the step being carried out)."""
-        b = image.shape[0]
+        """c [B, K, W]: the K query tokens after the fusion layers over image [B, 3, S, S] in
+        [0, 1], lang [B, L, lang_dim] with its mask, state [B, state_dim] and step [B] (the
+        step being carried out)."""
+        b, k = image.shape[0], self.cfg.latent_tokens
         parts = [
             self.siglip.vit.tokens(image) + self.modality.weight[IMAGE],
             self.lang_proj(lang) + self.modality.weight[LANGUAGE],
@@ -136,22 +146,25 @@ class PhysiFlowModel(nn.Module):
         ]
         h = torch.cat(parts, 1)
         h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), self.cfg.width)
-        n_img = parts[0].shape[1]
-        ones = torch.ones(b, n_img, dtype=torch.bool, device=h.device)
-        keep = torch.cat([ones, lang_mask.bool(), ones[:, :2]], 1)
+        h = torch.cat([h, self.queries.expand(b, -1, -1)], 1)
+        def ones(n: int) -> Tensor:
+            return torch.ones(b, n, dtype=torch.bool, device=h.device)
+
+        keep = torch.cat([ones(parts[0].shape[1]), lang_mask.bool(), ones(2 + k)], 1)
         mask = None if bool(keep.all()) else keep[:, None, None, :]
         for blk in self.fusion:
             h, _ = blk(h, mask)
-        return masked_mean(h, keep)
+        return h[:, -k:]
 
     def heads(self, c: Tensor, state: Tensor, query: Tensor):
         """Logits of "step ``query`` is done" [B], "cannot be carried out" [B], and the step
-        count [B, max_steps]."""
+        count [B, max_steps], from the mean of c's K vectors."""
+        c = c.mean(1)
         done = self.done_head(torch.cat([c, self.state_mlp(state), self.step_embed(query)], -1))
         return done[:, 0], self.refuse_head(c)[:, 0], self.count_head(c)
 
     def intent(self, c: Tensor) -> Tensor:
-        """z at run time: the prior's mean."""
+        """z [B, K, latent] at run time: the prior's mean."""
         return self.cvae.prior(c)[0]
 
     # -- System 1 -------------------------------------------------------------------------
@@ -166,7 +179,7 @@ class PhysiFlowModel(nn.Module):
         c = self.condition(batch["image"], batch["lang"], batch["lang_mask"], batch["state"], step)
         out: dict[str, Tensor] = {}
         if self.cfg.latent_mode == "cvae":
-            eps = torch.randn(c.shape[0], self.cfg.latent, generator=generator).to(c)
+            eps = torch.randn(*c.shape[:2], self.cfg.latent, generator=generator).to(c)
             z, kl = self.cvae.loss_terms(batch["actions"], c, eps)
         else:
             z, kl = self.intent(c), torch.zeros(c.shape[0], device=c.device)

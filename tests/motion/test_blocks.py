@@ -127,7 +127,9 @@ def test_the_cvae_prior_and_posterior_and_the_curriculum():
     mu_q, logvar_q = cvae.posterior_of(motion, c)
     assert z.shape == (2, 3, 4) and torch.allclose(z, mu_q)  # eps = 0: the posterior mean
     mu_p, logvar_p = cvae.prior(c)
-    per_vector = [gaussian_kl(mu_q[:, k], logvar_q[:, k], mu_p[:, k], logvar_p[:, k]) for k in range(3)]
+    per_vector = [
+        gaussian_kl(mu_q[:, k], logvar_q[:, k], mu_p[:, k], logvar_p[:, k]) for k in range(3)
+    ]
     assert kl.shape == (2,) and (kl >= 0).all()
     assert torch.allclose(kl, sum(per_vector))  # summed over z's K vectors
     cur = CurriculumConfig(beta=0.1, kl_start=10, kl_warmup=20, steps_schedule=(0, 5, 50))

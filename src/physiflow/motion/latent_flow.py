@@ -11,8 +11,8 @@ motion into z, and a second autoencoder would add a model and a training stage b
 System 2's intent and the motion without a measured gain here.
 
 Tokens: [z_1 .. z_K, state, a_1 .. a_H]. The K + 1 conditioning tokens attend to each other;
-the action tokens attend to them and to every action token (a prefix-LM mask: the chunk is denoised as
-a whole, as pi0's action expert does).
+the action tokens attend to them and to every action token (a prefix-LM mask: the chunk is
+denoised as a whole, as pi0's action expert does).
 """
 
 from __future__ import annotations

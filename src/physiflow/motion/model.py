@@ -147,6 +147,7 @@ class PhysiFlowModel(nn.Module):
         h = torch.cat(parts, 1)
         h = h + sinusoidal(torch.arange(h.shape[1], device=h.device), self.cfg.width)
         h = torch.cat([h, self.queries.expand(b, -1, -1)], 1)
+
         def ones(n: int) -> Tensor:
             return torch.ones(b, n, dtype=torch.bool, device=h.device)
 

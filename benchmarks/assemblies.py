@@ -117,11 +117,12 @@ def _cell(c: dict | None) -> str:
 
 def markdown(result: dict) -> str:
     """The comparison as the docs' table: one row per suite, one column per assembly."""
-    lines = ["| suite | episodes | Ψ₀ | PhysiFlow |", "|---|---|---|---|"]
+    lines = ["| suite | episodes (Ψ₀ / PhysiFlow) | Ψ₀ | PhysiFlow |", "|---|---|---|---|"]
     for key, cells in result.items():
         if "/" not in key:
             continue
-        n = next(iter(cells.values()))["episodes"]
+        counts = sorted({c["episodes"] for c in cells.values()})
+        n = " / ".join(str(c["episodes"]) for c in cells.values()) if len(counts) > 1 else counts[0]
         lines.append(
             f"| {key} | {n} | {_cell(cells.get('psi0'))} | {_cell(cells.get('physiflow'))} |"
         )

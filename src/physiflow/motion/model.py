@@ -3,7 +3,7 @@
 - **System 2** (neocortical, 5-10 Hz): the SigLIP-trained ViT's patch tokens, the instruction's
   token features, the state and the step being carried out, fused by a small transformer
   into K condition vectors c_1..c_K (K learned query tokens that attend over the fused tokens,
-  so that where a ball is in the image survives into what System 1 reads); from each the
+  rather than one average of them); from each the
   CVAE's prior gives one semantic-motion latent vector, z = (z_1..z_K) (the prior's mean at
   run time), and three heads say whether the step is done, whether the instruction can be
   carried out at all, and how many steps it has (as Psi_0's System 2 does).
@@ -59,8 +59,8 @@ class PhysiFlowConfig:
     """Width of each semantic-motion latent vector System 2 sends."""
     latent_tokens: int = 4
     """K: how many latent vectors (each read from the fused tokens by its own learned query).
-    One vector averaged over the fused tokens lost where the target is (see
-    docs/results/assemblies.md)."""
+    One vector averaged over the fused tokens reached 0.20 of held-out scenes, four read by
+    queries 0.39 (docs/results/assemblies.md)."""
     posterior_depth: int = 1
     flow_depth: int = 3
     flow_steps: int = 10

@@ -184,3 +184,28 @@ def test_system1s_onnx_graph_gives_the_modules_chunk():
         fast = graph(z[rows], state[rows], torch.Generator().manual_seed(4))
         assert fast.shape == eager.shape
         assert torch.allclose(fast, eager, atol=1e-5), (fast - eager).abs().max()
+
+
+def test_physiflow_film_starts_as_the_identity_and_reads_the_steps_clause():
+    """``--film``: System 2's patch embeddings scaled and shifted from the step's clause
+    (``vla.blocks.clause_pool``). At initialisation the condition is the model's without
+    FiLM; once FiLM's weights move, the condition depends on the step's clause."""
+    from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
+
+    kw = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
+    kw |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
+    torch.manual_seed(0)
+    plain = PhysiFlowModel(PhysiFlowConfig(**kw))
+    filmed = PhysiFlowModel(PhysiFlowConfig(**kw, film=True))
+    filmed.load_state_dict(plain.state_dict(), strict=False)  # FiLM's own weights stay new
+    image, state = torch.rand(1, 3, 16, 16), torch.randn(1, 3)
+    lang, mask = torch.randn(1, 5, 8), torch.tensor([[True, True, True, True, False]])
+    with torch.no_grad():
+        c = plain.condition(image, lang, mask, state, torch.tensor([0]))
+        assert c.shape == (1, 4, 16)  # K = 4 latent vectors of the fusion's width
+        torch.testing.assert_close(filmed.condition(image, lang, mask, state, torch.tensor([0])), c)
+        filmed.film.weight.normal_()
+        filmed.film_query.weight[1].normal_()
+        at = [filmed.condition(image, lang, mask, state, torch.tensor([k])) for k in (0, 1)]
+    assert not torch.allclose(at[0], c, atol=1e-4)
+    assert not torch.allclose(at[0], at[1], atol=1e-4)  # a different step reads another clause

@@ -33,7 +33,7 @@ from physiflow.errors import UserError
 from physiflow.motion.cvae import SemanticCVAE
 from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
 from physiflow.motion.siglip import SigLIP, ViT
-from physiflow.vla.blocks import Block, sinusoidal
+from physiflow.vla.blocks import Block, clause_pool, sinusoidal
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,11 @@ class PhysiFlowConfig:
     """K: how many latent vectors (each read from the fused tokens by its own learned query).
     One vector averaged over the fused tokens reached 0.20 of held-out scenes, four read by
     queries 0.39 (docs/results/assemblies.md)."""
+    film: bool = False
+    """Condition the ViT's patch embeddings on the clause of the step being carried out
+    (FiLM through ``vla.blocks.clause_pool``, as Psi_0's VLA does), so that "is this patch the
+    named ball?" is asked of every patch from the first layer on. Starts as the identity, so a
+    SigLIP-trained ViT starts as it was trained."""
     posterior_depth: int = 1
     flow_depth: int = 3
     flow_steps: int = 10
@@ -124,6 +129,12 @@ class PhysiFlowModel(nn.Module):
         self.modality = nn.Embedding(4, w)
         self.fusion = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
         self.queries = nn.Parameter(0.02 * torch.randn(c.latent_tokens, w))
+        if c.film:
+            self.film = nn.Linear(c.lang_dim, 2 * w)
+            self.film_key = nn.Linear(c.lang_dim, w, bias=False)
+            self.film_query = nn.Embedding(max(c.max_steps, 1), w)
+            for p in (self.film.weight, self.film.bias, self.film_query.weight):
+                nn.init.zeros_(p)
         self.cvae = SemanticCVAE(w, c.latent, c.motion_dim, c.heads, c.posterior_depth)
         self.done_head = nn.Sequential(nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, 1))
         self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
@@ -138,8 +149,12 @@ class PhysiFlowModel(nn.Module):
         [0, 1], lang [B, L, lang_dim] with its mask, state [B, state_dim] and step [B] (the
         step being carried out)."""
         b, k = image.shape[0], self.cfg.latent_tokens
+        film = None
+        if self.cfg.film:
+            clause = clause_pool(lang, lang_mask, self.film_key(lang), self.film_query(step))
+            film = self.film(clause).chunk(2, dim=-1)
         parts = [
-            self.siglip.vit.tokens(image) + self.modality.weight[IMAGE],
+            self.siglip.vit.tokens(image, film) + self.modality.weight[IMAGE],
             self.lang_proj(lang) + self.modality.weight[LANGUAGE],
             (self.state_mlp(state) + self.modality.weight[STATE])[:, None],
             (self.step_embed(step) + self.modality.weight[STEP])[:, None],

@@ -56,10 +56,14 @@ class ViT(nn.Module):
         self.blocks = nn.ModuleList(Block(width, heads) for _ in range(depth))
         self.width = width
 
-    def tokens(self, image: Tensor) -> Tensor:
-        """image [B, 3, S, S] in [0, 1] -> patch tokens [B, N, W]."""
+    def tokens(self, image: Tensor, film: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """image [B, 3, S, S] in [0, 1] -> patch tokens [B, N, W]; ``film`` (gamma, beta)
+        [B, W] scales and shifts every patch embedding before the blocks, x (1 + gamma) + beta
+        (FiLM, as the VLA conditions its ViT on the instruction)."""
         x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2)
         x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.width)
+        if film is not None:
+            x = x * (1.0 + film[0][:, None]) + film[1][:, None]
         for blk in self.blocks:
             x, _ = blk(x)
         return x

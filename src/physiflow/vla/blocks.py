@@ -25,6 +25,16 @@ def masked_mean(x: Tensor, keep: Tensor) -> Tensor:
     return (x * m).sum(1) / m.sum(1).clamp(min=1.0)
 
 
+def clause_pool(lang: Tensor, lang_mask: Tensor, keys: Tensor, query: Tensor) -> Tensor:
+    """[B, lang_dim]: an attention pooling of the instruction's token features ``lang``
+    [B, L, lang_dim] (``lang_mask`` [B, L]), scored by ``keys`` [B, L, W] against ``query``
+    [B, W] (the step being carried out), so that a model reads the clause of that step; a zero
+    query is the mean over real tokens."""
+    scores = (keys * query[:, None]).sum(-1) / math.sqrt(keys.shape[-1])
+    scores = scores.masked_fill(~lang_mask.bool(), float("-inf"))
+    return (torch.softmax(scores, dim=-1)[..., None] * lang).sum(1)
+
+
 class Attention(nn.Module):
     """softmax(Q K^T / sqrt(d_k) + mask) V over ``heads`` heads. ``kv`` lets queries attend to
     extra keys/values (a cached prefix) placed before their own."""

@@ -14,7 +14,6 @@ token loss trains the backbone); with the flow head alone it must, and does.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -24,7 +23,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from physiflow.errors import UserError
-from physiflow.vla.blocks import Block, masked_mean, sinusoidal
+from physiflow.vla.blocks import Block, clause_pool, masked_mean, sinusoidal
 from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
 IMAGE, LANGUAGE, STATE, ACTION = range(4)
@@ -228,10 +227,7 @@ class VLA(nn.Module):
         """[B, lang_dim]: the instruction as FiLM reads it (``film_pool``)."""
         if not hasattr(self, "film_query"):
             return masked_mean(lang, lang_mask)
-        scores = (self.film_key(lang) * self.film_query(step)[:, None]).sum(-1)
-        scores = scores / math.sqrt(self.cfg.width)
-        scores = scores.masked_fill(~lang_mask.bool(), float("-inf"))
-        return (torch.softmax(scores, dim=-1)[..., None] * lang).sum(1)
+        return clause_pool(lang, lang_mask, self.film_key(lang), self.film_query(step))
 
     # -- System 2's heads (multi-step instructions) ----------------------------------------
     @staticmethod

@@ -123,10 +123,11 @@ def test_the_cvae_prior_and_posterior_and_the_curriculum():
     torch.manual_seed(0)
     cvae = SemanticCVAE(width=16, latent=4, motion_dim=3, heads=2, depth=1)
     motion, c = torch.randn(2, 10, 3), torch.randn(2, 3, 16)  # K = 3 condition vectors
-    z, kl = cvae.loss_terms(motion, c, torch.zeros(2, 3, 4))
+    z, kl, prior_mean = cvae.loss_terms(motion, c, torch.zeros(2, 3, 4))
     mu_q, logvar_q = cvae.posterior_of(motion, c)
     assert z.shape == (2, 3, 4) and torch.allclose(z, mu_q)  # eps = 0: the posterior mean
     mu_p, logvar_p = cvae.prior(c)
+    assert torch.equal(prior_mean, mu_p)
     per_vector = [
         gaussian_kl(mu_q[:, k], logvar_q[:, k], mu_p[:, k], logvar_p[:, k]) for k in range(3)
     ]
@@ -209,3 +210,33 @@ def test_physiflow_film_starts_as_the_identity_and_reads_the_steps_clause():
         at = [filmed.condition(image, lang, mask, state, torch.tensor([k])) for k in (0, 1)]
     assert not torch.allclose(at[0], c, atol=1e-4)
     assert not torch.allclose(at[0], at[1], atol=1e-4)  # a different step reads another clause
+
+
+def test_physiflow_loss_adds_system1s_flow_on_the_priors_mean():
+    """``prior_flow``: the objective gains System 1's flow loss with z = the prior's mean (what
+    it reads at run time), weighted; 0 is the plain CVAE objective, and the deterministic
+    ablation has no second term."""
+    from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
+
+    kw = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
+    kw |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
+    batch = {
+        "image": torch.rand(2, 3, 16, 16), "lang": torch.randn(2, 5, 8),
+        "lang_mask": torch.ones(2, 5, dtype=torch.bool), "state": torch.randn(2, 3),
+        "actions": torch.randn(2, 4, 2), "step": torch.tensor([0, 1]),
+        "query": torch.tensor([0, 1]), "done": torch.tensor([0.0, 1.0]),
+        "refuse": torch.tensor([0.0, 0.0]), "count": torch.tensor([1, 1]),
+    }  # fmt: skip
+
+    def loss(**extra):
+        torch.manual_seed(0)
+        model = PhysiFlowModel(PhysiFlowConfig(**kw, **extra))
+        return model.loss(batch, beta=0.1, generator=torch.Generator().manual_seed(3))
+
+    plain, hybrid = loss(prior_flow=0.0), loss(prior_flow=0.5)
+    assert "flow_prior" not in plain and hybrid["flow_prior"] > 0
+    torch.testing.assert_close(plain["flow"], hybrid["flow"])  # the same draws come first
+    torch.testing.assert_close(hybrid["loss"], plain["loss"] + 0.5 * hybrid["flow_prior"])
+    assert "flow_prior" not in loss(latent_mode="deterministic")
+    with pytest.raises(UserError, match="--prior-flow must be >= 0"):
+        PhysiFlowConfig(**kw, prior_flow=-1.0)

@@ -127,10 +127,10 @@ class SemanticCVAE(nn.Module):
         m = self.motion(motion)[:, None].expand(-1, c.shape[1], -1)
         return self.posterior(torch.cat([m, c], -1))
 
-    def loss_terms(self, motion: Tensor, c: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
+    def loss_terms(self, motion: Tensor, c: Tensor, eps: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(z drawn from the posterior [B, K, latent], KL to the prior summed over z's K
-        vectors [B])."""
+        vectors [B], the prior's mean [B, K, latent])."""
         mu_q, logvar_q = self.posterior_of(motion, c)
         mu_p, logvar_p = self.prior(c)
         kl = gaussian_kl(mu_q, logvar_q, mu_p, logvar_p).sum(-1)
-        return reparameterize(mu_q, logvar_q, eps), kl
+        return reparameterize(mu_q, logvar_q, eps), kl, mu_p

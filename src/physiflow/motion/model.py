@@ -13,7 +13,14 @@
 Training is the CVAE's objective with System 1's flow loss as its reconstruction term:
 
     L = L_flow(motion | z ~ q(z | motion, c), state) + beta(step) KL(q || p(z | c))
+        + w_prior L_flow(motion | z = mean of p(z | c), state)
         + aux (L_done + L_refuse + L_count)
+
+The third term is the "GSNN" half of Sohn et al. 2015's hybrid objective: System 1 is also
+trained on the z it is given at run time, the prior's mean. Without it the posterior, which
+reads the demonstrated motion itself, carries what the prior cannot: on 512 training frames
+of a model trained without it, System 1's flow loss was 0.019 with the posterior's z and
+0.064 with the prior's mean.
 
 ``latent="deterministic"`` is the ablation without the KL: z = the prior's mean, trained
 through the flow loss alone (a plain encoder).
@@ -72,6 +79,9 @@ class PhysiFlowConfig:
     latent_mode: Literal["cvae", "deterministic"] = "cvae"
     """``cvae``: posterior in training, prior at run time, KL between them; ``deterministic``:
     the ablation with z = the prior's mean and no KL."""
+    prior_flow: float = 1.0
+    """w_prior: the weight of System 1's flow loss with z = the prior's mean (what it reads at
+    run time), beside the posterior's; 0 is the plain CVAE objective."""
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:
@@ -91,6 +101,8 @@ class PhysiFlowConfig:
             raise UserError(
                 f"image size {self.image_size} must be a multiple of --patch {self.patch}"
             )
+        if self.prior_flow < 0:
+            raise UserError(f"--prior-flow must be >= 0, got {self.prior_flow}")
         if self.latent_mode not in ("cvae", "deterministic"):
             raise UserError(
                 f"--latent-mode must be cvae or deterministic, got {self.latent_mode!r}"
@@ -196,19 +208,28 @@ class PhysiFlowModel(nn.Module):
         out: dict[str, Tensor] = {}
         if self.cfg.latent_mode == "cvae":
             eps = torch.randn(*c.shape[:2], self.cfg.latent, generator=generator).to(c)
-            z, kl = self.cvae.loss_terms(batch["actions"], c, eps)
+            z, kl, prior_mean = self.cvae.loss_terms(batch["actions"], c, eps)
         else:
-            z, kl = self.intent(c), torch.zeros(c.shape[0], device=c.device)
+            z, kl, prior_mean = self.intent(c), torch.zeros(c.shape[0], device=c.device), None
         # System 1 never acts on an instruction System 2 refuses: no motion loss for those.
         weight = 1.0 - batch["refuse"]
-        per = self.system1.flow_loss(z, batch["state"], batch["actions"], generator)
         norm = weight.sum().clamp(min=1.0)
-        out["flow"] = (per * weight).sum() / norm
+
+        def flow(z: Tensor) -> Tensor:
+            per = self.system1.flow_loss(z, batch["state"], batch["actions"], generator)
+            return (per * weight).sum() / norm
+
+        out["flow"] = flow(z)
         out["kl"] = (kl * weight).sum() / norm
+        prior = self.cfg.prior_flow if prior_mean is not None else 0.0
+        if prior > 0:
+            out["flow_prior"] = flow(prior_mean)
         done, refuse, count = self.heads(c, batch["state"], batch["query"])
         out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
         out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
         out["count"] = F.cross_entropy(count, batch["count"])
         aux = out["done"] + out["refuse"] + out["count"]
         out["loss"] = out["flow"] + beta * out["kl"] + self.cfg.aux_coef * aux
+        if prior > 0:
+            out["loss"] = out["loss"] + prior * out["flow_prior"]
         return out

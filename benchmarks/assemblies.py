@@ -10,6 +10,7 @@ train (from their runs' ``summary.json``).
     python benchmarks/assemblies.py run single twostep stalls delays
     python benchmarks/assemblies.py table
     python benchmarks/assemblies.py video      # docs/assemblies.mp4: both on one episode
+    python benchmarks/assemblies.py gap        # System 1's flow loss, prior's z vs posterior's
 """
 
 from __future__ import annotations
@@ -153,7 +154,7 @@ def video(seed: int = 20_000) -> Path:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("action", choices=("run", "table", "video"))
+    p.add_argument("action", choices=("run", "table", "video", "gap"))
     p.add_argument("sections", nargs="*", default=["single", "twostep", "stalls", "delays"])
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument(
@@ -163,7 +164,16 @@ def main() -> None:
         help="run only this assembly (repeatable; default both): the virtual clock is "
         "deterministic, so the other's results from the same seeds stand",
     )
+    p.add_argument("--physiflow", type=Path, default=ROOT / "checkpoints" / "physiflow")
+    p.add_argument("--dataset", type=Path, default=ROOT / "data" / "reach-standing-plan")
     a = p.parse_args()
+    if a.action == "gap":
+        from physiflow.motion.train import latent_gap
+
+        result = {"checkpoint": str(a.physiflow), **latent_gap(a.physiflow, a.dataset)}
+        print(json.dumps(result))
+        (HERE / "results" / "physiflow_gap.json").write_text(json.dumps(result, indent=1) + "\n")
+        return
     if a.action == "video":
         video()
         return

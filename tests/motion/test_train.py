@@ -88,6 +88,11 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
     ]
     betas = [r["loss/beta"] for r in rows if "loss/beta" in r]
     assert betas[0] < betas[-1]  # the KL weight warms up
+    assert all(r["loss/flow_prior"] > 0 for r in rows if "loss/flow" in r)  # --prior-flow 1
+    from physiflow.motion.train import latent_gap
+
+    gap = latent_gap(tmp_path / "full", dataset, frames=64)
+    assert gap["frames"] > 0 and all(np.isfinite(v) and v > 0 for k, v in gap.items())
 
 
 def test_a_dataset_without_step_labels_is_a_one_line_error(tmp_path, capsys):

@@ -196,3 +196,45 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
         return fit(cfg, run, spec)
     finally:
         run.close()
+
+
+@torch.no_grad()
+def latent_gap(checkpoint: Path, dataset: Path, frames: int = 512, seed: int = 0) -> dict:
+    """What System 1 loses by reading the prior's z at run time instead of the posterior's
+    in training: its flow loss on ``frames`` training frames (feasible instructions) with z
+    = a posterior draw (what the CVAE term trains on), the posterior's mean, the prior's mean
+    (what System 2 sends), a prior draw, and zeros (no intent at all). The same flow noise
+    and times for each."""
+    from physiflow.utils.loaders import load_policy
+
+    loaded = load_policy(checkpoint)
+    if getattr(loaded, "kind", None) != "physiflow":
+        raise UserError(f"{checkpoint} is not a physiflow checkpoint")
+    model = loaded.model.eval()
+    data = VLAData(dataset, model.cfg.chunk, "drop")
+    language = MiniLM()
+    rng = np.random.default_rng(seed)
+    sums: dict[str, float] = {}
+    n = 0
+    size = min(64, len(data.frames))
+    for it in range(max(1, frames // size)):
+        b = data.batch(rng.choice(len(data.frames), size, replace=False), rng)
+        b["lang"], b["lang_mask"] = language(b["texts"])
+        keep = b["refuse"] < 0.5
+        c = model.condition(b["image"], b["lang"], b["lang_mask"], b["state"], b["step"])
+        mu_q, logvar_q = model.cvae.posterior_of(b["actions"], c)
+        mu_p, logvar_p = model.cvae.prior(c)
+        eps = torch.randn(mu_q.shape, generator=torch.Generator().manual_seed(seed + it))
+        zs = {
+            "posterior_draw": mu_q + (0.5 * logvar_q).exp() * eps,
+            "posterior_mean": mu_q,
+            "prior_mean": mu_p,
+            "prior_draw": mu_p + (0.5 * logvar_p).exp() * eps,
+            "zeros": torch.zeros_like(mu_p),
+        }
+        for name, z in zs.items():
+            g = torch.Generator().manual_seed(seed + 1000 + it)
+            per = model.system1.flow_loss(z, b["state"], b["actions"], g)[keep]
+            sums[name] = sums.get(name, 0.0) + float(per.sum())
+        n += int(keep.sum())
+    return {"frames": n, **{f"flow_{k}": round(v / max(n, 1), 5) for k, v in sums.items()}}

@@ -88,7 +88,6 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
     ]
     betas = [r["loss/beta"] for r in rows if "loss/beta" in r]
     assert betas[0] < betas[-1]  # the KL weight warms up
-    assert all(r["loss/flow_prior"] > 0 for r in rows if "loss/flow" in r)  # --prior-flow 1
     from physiflow.motion.train import latent_gap
 
     gap = latent_gap(tmp_path / "full", dataset, frames=64)

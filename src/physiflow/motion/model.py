@@ -16,11 +16,12 @@ Training is the CVAE's objective with System 1's flow loss as its reconstruction
         + w_prior L_flow(motion | z = mean of p(z | c), state)
         + aux (L_done + L_refuse + L_count)
 
-The third term is the "GSNN" half of Sohn et al. 2015's hybrid objective: System 1 is also
-trained on the z it is given at run time, the prior's mean. Without it the posterior, which
-reads the demonstrated motion itself, carries what the prior cannot: on 512 training frames
-of a model trained without it, System 1's flow loss was 0.019 with the posterior's z and
-0.064 with the prior's mean.
+The third term (``prior_flow``, 0 by default) is the "GSNN" half of Sohn et al. 2015's hybrid
+objective: System 1 also trained on the z it is given at run time, the prior's mean. Without
+it the posterior, which reads the demonstrated motion itself, carries what the prior cannot:
+on 493 training frames System 1's flow loss was 0.018 with a posterior draw and 0.064 with
+the prior's mean; with ``prior_flow`` 1, 0.023 and 0.029. Success on 50 validation scenes
+did not move (0.46 and 0.46, docs/results/assemblies.md), and a step costs 1.4 times as much.
 
 ``latent="deterministic"`` is the ablation without the KL: z = the prior's mean, trained
 through the flow loss alone (a plain encoder).
@@ -79,9 +80,11 @@ class PhysiFlowConfig:
     latent_mode: Literal["cvae", "deterministic"] = "cvae"
     """``cvae``: posterior in training, prior at run time, KL between them; ``deterministic``:
     the ablation with z = the prior's mean and no KL."""
-    prior_flow: float = 1.0
+    prior_flow: float = 0.0
     """w_prior: the weight of System 1's flow loss with z = the prior's mean (what it reads at
-    run time), beside the posterior's; 0 is the plain CVAE objective."""
+    run time), beside the posterior's; 0 is the plain CVAE objective. At 1 (70 min,
+    ``training/physiflow-prior``) it closed the flow loss's gap between the two z but not the
+    success rate's gap to Psi_0, at 1.4 times the cost of a step."""
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:

@@ -170,9 +170,12 @@ def main() -> None:
     if a.action == "gap":
         from physiflow.motion.train import latent_gap
 
-        result = {"checkpoint": str(a.physiflow), **latent_gap(a.physiflow, a.dataset)}
+        result = latent_gap(a.physiflow, a.dataset)
         print(json.dumps(result))
-        (HERE / "results" / "physiflow_gap.json").write_text(json.dumps(result, indent=1) + "\n")
+        path = HERE / "results" / "physiflow_gap.json"  # one entry per checkpoint measured
+        known = json.loads(path.read_text()) if path.exists() else {}
+        known[str(a.physiflow)] = result
+        path.write_text(json.dumps(known, indent=1) + "\n")
         return
     if a.action == "video":
         video()

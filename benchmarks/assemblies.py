@@ -11,6 +11,7 @@ train (from their runs' ``summary.json``).
     python benchmarks/assemblies.py table
     python benchmarks/assemblies.py video      # docs/assemblies.mp4: both on one episode
     python benchmarks/assemblies.py gap        # System 1's flow loss, prior's z vs posterior's
+    python benchmarks/assemblies.py approach --episodes 30  # how near failed palms came
 """
 
 from __future__ import annotations
@@ -152,9 +153,46 @@ def video(seed: int = 20_000) -> Path:
     return path
 
 
+def approach(checkpoint: Path, episodes: int = 30, seed: int = 30_000) -> dict:
+    """PhysiFlow's single-step episodes (validation scenes from ``seed``): in each failed one,
+    the named palm's closest approach to its target and its distance at the end (metres)."""
+    import numpy as np
+
+    from physiflow.hierarchy.assembly import Assembly, make_env, upper_options
+    from physiflow.hierarchy.commands import EvalArgs, assembly_config, scene_options
+
+    args = EvalArgs(assembly="physiflow", physiflow=checkpoint, episode_s=6.0, seed=seed)
+    cfg = assembly_config(args)
+    env = make_env((*scene_options(args), *upper_options(cfg)), seed)
+    assembly = Assembly(cfg, env)
+    failed = []
+    for i in range(episodes):
+        distance: list[float] = []
+
+        def on_step(k: int, t: float, distance=distance) -> None:
+            palm = env.palms()[env.hand[0]][0]
+            distance.append(float(np.linalg.norm(palm - env.target_point()[0])))
+
+        episode = assembly.run(seed + i, on_step)
+        if not episode.success and distance:
+            failed.append({"seed": seed + i, "closest_m": min(distance), "end_m": distance[-1]})
+    closest = np.array([f["closest_m"] for f in failed])
+    end = np.array([f["end_m"] for f in failed])
+    result = {
+        "episodes": episodes,
+        "failed": len(failed),
+        "closest_median_m": round(float(np.median(closest)), 3) if failed else None,
+        "came_within_5cm": int((closest < 0.05).sum()),
+        "ended_2cm_farther": int((end > closest + 0.02).sum()),
+        "per_episode": failed,
+    }
+    print(json.dumps({k: v for k, v in result.items() if k != "per_episode"}))
+    return result
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("action", choices=("run", "table", "video", "gap"))
+    p.add_argument("action", choices=("run", "table", "video", "gap", "approach"))
     p.add_argument("sections", nargs="*", default=["single", "twostep", "stalls", "delays"])
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument(
@@ -173,6 +211,13 @@ def main() -> None:
         result = latent_gap(a.physiflow, a.dataset)
         print(json.dumps(result))
         path = HERE / "results" / "physiflow_gap.json"  # one entry per checkpoint measured
+        known = json.loads(path.read_text()) if path.exists() else {}
+        known[str(a.physiflow)] = result
+        path.write_text(json.dumps(known, indent=1) + "\n")
+        return
+    if a.action == "approach":
+        result = approach(a.physiflow, a.episodes)
+        path = HERE / "results" / "physiflow_approach.json"
         known = json.loads(path.read_text()) if path.exists() else {}
         known[str(a.physiflow)] = result
         path.write_text(json.dumps(known, indent=1) + "\n")

@@ -92,6 +92,10 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
 
     gap = latent_gap(tmp_path / "full", dataset, frames=64)
     assert gap["frames"] > 0 and all(np.isfinite(v) and v > 0 for k, v in gap.items())
+    from physiflow.errors import UserError
+
+    with pytest.raises(UserError, match="siglip.*expected"):  # a one-line error
+        latent_gap(tmp_path / "sig", dataset)
 
 
 def test_a_dataset_without_step_labels_is_a_one_line_error(tmp_path, capsys):

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from physiflow.errors import UserError
-from physiflow.motion.cvae import CurriculumConfig
+from physiflow.motion.cvae import CurriculumConfig, reparameterize
 from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import from_plain, to_plain
@@ -209,7 +209,10 @@ def latent_gap(checkpoint: Path, dataset: Path, frames: int = 512, seed: int = 0
 
     loaded = load_policy(checkpoint)
     if getattr(loaded, "kind", None) != "physiflow":
-        raise UserError(f"{checkpoint} is not a physiflow checkpoint")
+        raise UserError(
+            f"{checkpoint} is a {getattr(loaded, 'kind', '?')} checkpoint; expected a physiflow "
+            "one (physiflow train physiflow)"
+        )
     model = loaded.model.eval()
     data = VLAData(dataset, model.cfg.chunk, "drop")
     language = MiniLM()
@@ -226,10 +229,10 @@ def latent_gap(checkpoint: Path, dataset: Path, frames: int = 512, seed: int = 0
         mu_p, logvar_p = model.cvae.prior(c)
         eps = torch.randn(mu_q.shape, generator=torch.Generator().manual_seed(seed + it))
         zs = {
-            "posterior_draw": mu_q + (0.5 * logvar_q).exp() * eps,
+            "posterior_draw": reparameterize(mu_q, logvar_q, eps),
             "posterior_mean": mu_q,
             "prior_mean": mu_p,
-            "prior_draw": mu_p + (0.5 * logvar_p).exp() * eps,
+            "prior_draw": reparameterize(mu_p, logvar_p, eps),
             "zeros": torch.zeros_like(mu_p),
         }
         for name, z in zs.items():

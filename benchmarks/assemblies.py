@@ -170,8 +170,7 @@ def approach(checkpoint: Path, episodes: int = 30, seed: int = 30_000) -> dict:
         distance: list[float] = []
 
         def on_step(k: int, t: float, distance=distance) -> None:
-            palm = env.palms()[env.hand[0]][0]
-            distance.append(float(np.linalg.norm(palm - env.target_point()[0])))
+            distance.append(float(env.target_distance()[0]))
 
         episode = assembly.run(seed + i, on_step)
         if not episode.success and distance:

@@ -224,15 +224,13 @@ class PhysiFlowModel(nn.Module):
 
         out["flow"] = flow(z)
         out["kl"] = (kl * weight).sum() / norm
-        prior = self.cfg.prior_flow if prior_mean is not None else 0.0
-        if prior > 0:
-            out["flow_prior"] = flow(prior_mean)
         done, refuse, count = self.heads(c, batch["state"], batch["query"])
         out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
         out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
         out["count"] = F.cross_entropy(count, batch["count"])
         aux = out["done"] + out["refuse"] + out["count"]
         out["loss"] = out["flow"] + beta * out["kl"] + self.cfg.aux_coef * aux
-        if prior > 0:
-            out["loss"] = out["loss"] + prior * out["flow_prior"]
+        if prior_mean is not None and self.cfg.prior_flow > 0:
+            out["flow_prior"] = flow(prior_mean)
+            out["loss"] = out["loss"] + self.cfg.prior_flow * out["flow_prior"]
         return out

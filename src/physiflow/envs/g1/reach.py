@@ -501,7 +501,8 @@ class ReachTask:
         d = ball - sh
         return sh + d / np.linalg.norm(d) * np.clip(np.linalg.norm(d) - 0.07, 0.21, 0.38)
 
-    def _target_distance(self) -> np.ndarray:
+    def target_distance(self) -> np.ndarray:
+        """[N] metres from each env's named palm to its active step's target point."""
         palms = self.palms()
         palm = np.stack([palms[h][i] for i, h in enumerate(self.hand)])
         return np.linalg.norm(palm - self.target_point(), axis=1)
@@ -691,7 +692,7 @@ class G1Reach(ReachTask, G1Env):
         # Done once the last step has held for its hold time (a success) or when an impossible
         # instruction's time is up; out of time otherwise.
         terminated = p["finished"] | p["refuse_over"]
-        dist = self._target_distance()
+        dist = self.target_distance()
         info: dict[str, Any] = {
             "success": p["finished"] | p["refused_ok"],
             "step_done": p["step_done"],

@@ -185,7 +185,7 @@ class G1ReachStanding(ReachTask, G1Balance):
         q = self.sim.qpos[:, self.robot.qpos_adr[self.arm_act]] - self.arm_default
         return {
             "arm_tracking_error_rad": np.abs(q - self.arm_now).mean(1),
-            "target_distance_m": self._target_distance(),
+            "target_distance_m": self.target_distance(),
         }
 
     # -- episodes -----------------------------------------------------------------------------

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from physiflow.envs import make
-from physiflow.envs.g1.wholebody import Curriculum, G1WholeBody, WholeBodyConfig
+from physiflow.envs.g1.wholebody import Curriculum, G1WholeBody, WholeBodyConfig, WindowMean
 from physiflow.errors import UserError
 
 
@@ -94,6 +94,30 @@ def test_reward_terms_and_metrics_are_named(env):
     metrics = {"lin_vel_error", "yaw_rate_error", "torso_error_rad", "height_error_m"}
     assert metrics | {"arm_tracking_error_rad", "curriculum_level"} <= set(info["metrics"])
     assert env.cfg.sim_dt == 0.001 and env.cfg.substeps == 20
+
+
+def test_window_mean_by_hand():
+    w = WindowMean(2, 3)
+    assert w.mean().tolist() == [0.0, 0.0]  # nothing pushed yet
+    for x in (1.0, 2.0, 3.0, 4.0):
+        w.push(np.array([x, -x]))
+    assert w.mean().tolist() == [3.0, -3.0]  # (2 + 3 + 4) / 3: the 1 has left the window
+    w.reset(np.array([1]))
+    w.push(np.array([5.0, 6.0]))
+    assert w.mean().tolist() == [4.0, 6.0]  # (3 + 4 + 5) / 3; env 1: one value since reset
+
+
+def test_heading_rate_error_is_the_yaw_rate_error_averaged_over_a_second():
+    e = G1WholeBody(num_envs=2, seed=1)
+    e.reset()
+    signed = []
+    for _ in range(60):  # past the 50-step window
+        _, _, term, trunc, info = e.step(np.zeros((2, 15)))
+        assert not (term | trunc).any()
+        signed.append(e.command[:, 2] - e.sim.qvel[:, 5])
+        assert np.allclose(np.abs(signed[-1]), info["metrics"]["yaw_rate_error"])
+    expected = np.abs(np.mean(signed[-50:], axis=0))
+    assert np.allclose(info["metrics"]["heading_rate_error"], expected)
 
 
 def test_bad_command_ranges_are_one_line_errors():

@@ -145,6 +145,7 @@ class G1WholeBody(G1Walk, G1Balance):
         self._clip_warned: set[str] = set()
         self.level = self.cfg.curriculum.start if self.cfg.curriculum.enabled else 1.0
         self._score = np.zeros(n)  # summed tracking reward of the running episode
+        self._heading = WindowMean(n, round(HEADING_WINDOW_S / self.cfg.ctrl_dt))
         self._block: list[tuple[bool, bool]] = []  # (lasted, tracked well) per finished episode
         # Reaching motions: a library of arm poses, then per env its hand, poses and timing.
         if REACH_POSES not in _LIBRARY:  # the same kinematics in every g1-wholebody env
@@ -260,6 +261,7 @@ class G1WholeBody(G1Walk, G1Balance):
         self.reach_hold[idx] = self.rng.uniform(*cfg.reach_hold_s, size=k)
         self._draw_commands(idx)  # velocity, torso and height
         self._score[idx] = 0.0
+        self._heading.reset(idx)
 
     def arm_reference(self, t: np.ndarray) -> np.ndarray:
         """``g1-balance``'s references, and for the reaching envs: after 0.5 s at home, cycles
@@ -336,6 +338,7 @@ class G1WholeBody(G1Walk, G1Balance):
         del values["upright"]  # the torso command says how upright
         values.update(self._walk_terms())
         e = self._errors()
+        self._heading.push(e["yaw_rate"])
         values.update(
             torso=rw.tracking(rw.squared_norm(e["torso"]), sigma=0.05),
             height=rw.tracking(e["height"] ** 2, sigma=0.005),
@@ -350,6 +353,7 @@ class G1WholeBody(G1Walk, G1Balance):
             **G1Balance._task_metrics(self),
             "lin_vel_error": np.linalg.norm(e["lin_vel"], axis=1),
             "yaw_rate_error": np.abs(e["yaw_rate"]),
+            "heading_rate_error": np.abs(self._heading.mean()),
             "torso_error_rad": np.linalg.norm(e["torso"], axis=1),
             "height_error_m": np.abs(e["height"]),
             "curriculum_level": np.full(self.num_envs, self.level),
@@ -398,6 +402,37 @@ class G1WholeBody(G1Walk, G1Balance):
 
     def load_state_dict(self, state: dict) -> None:
         self.level = float(state["level"])
+
+
+HEADING_WINDOW_S = 1.0
+"""The window of ``heading_rate_error``: the yaw-rate error averaged over the last second.
+A walking pelvis yaws back and forth with every step (0.50 rad/s of instantaneous error for
+commands averaging 0.06 rad/s, 0.22 rad/s over 1 s, docs/results/g1.md), so the
+instantaneous ``yaw_rate_error`` measures the gait's wobble as much as the turning; over one
+second, about two steps, the wobble cancels and what remains is the heading the robot keeps."""
+
+
+class WindowMean:
+    """Per env, the mean of the last ``window`` values pushed (of fewer since a reset)."""
+
+    def __init__(self, n: int, window: int):
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.values = np.zeros((n, window))
+        self.count = np.zeros(n, dtype=np.int64)
+
+    def push(self, x: np.ndarray) -> None:
+        rows = np.arange(len(self.count))
+        self.values[rows, self.count % self.values.shape[1]] = x
+        self.count += 1
+
+    def mean(self) -> np.ndarray:
+        seen = np.minimum(self.count, self.values.shape[1])
+        return self.values.sum(1) / np.maximum(seen, 1)
+
+    def reset(self, idx: np.ndarray) -> None:
+        self.values[idx] = 0.0
+        self.count[idx] = 0
 
 
 REACH_POSES = 64

@@ -240,3 +240,45 @@ def test_physiflow_loss_adds_system1s_flow_on_the_priors_mean():
     assert "flow_prior" not in loss(latent_mode="deterministic")
     with pytest.raises(UserError, match="--prior-flow must be >= 0"):
         PhysiFlowConfig(**kw, prior_flow=-1.0)
+
+
+def test_physiflow_goal_readout_by_hand():
+    """``goal``: a linear readout of z (the posterior's draw and the prior's mean) trained
+    towards the step's final arm targets; refused instructions carry no goal. With the readout
+    at zero, each term is the mean square of the goal: row 0's (1 + 4) / 2 = 2.5, row 1
+    refused."""
+    from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
+
+    kw = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
+    kw |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
+    batch = {
+        "image": torch.rand(2, 3, 16, 16), "lang": torch.randn(2, 5, 8),
+        "lang_mask": torch.ones(2, 5, dtype=torch.bool), "state": torch.randn(2, 3),
+        "actions": torch.randn(2, 4, 2), "step": torch.tensor([0, 1]),
+        "query": torch.tensor([0, 1]), "done": torch.tensor([0.0, 1.0]),
+        "refuse": torch.tensor([0.0, 1.0]), "count": torch.tensor([1, 1]),
+        "goal": torch.tensor([[1.0, 2.0], [3.0, 4.0]]),
+    }  # fmt: skip
+
+    def model(**extra):
+        torch.manual_seed(0)
+        return PhysiFlowModel(PhysiFlowConfig(**kw, **extra))
+
+    def loss(m):
+        return m.loss(batch, beta=0.1, generator=torch.Generator().manual_seed(3))
+
+    plain, readout = model(), model(goal=0.5)
+    assert not hasattr(plain, "goal_head")
+    torch.nn.init.zeros_(readout.goal_head.weight)
+    torch.nn.init.zeros_(readout.goal_head.bias)
+    a, b = loss(plain), loss(readout)
+    assert b["goal_prior"].item() == pytest.approx(2.5) == b["goal_posterior"].item()
+    torch.testing.assert_close(b["loss"], a["loss"] + 0.5 * (2.5 + 2.5))
+    # The readout trains the prior: its gradient reaches the prior's head.
+    m = model(goal=1.0)
+    loss(m)["goal_prior"].backward()
+    assert m.cvae.prior.net[0].weight.grad.abs().sum() > 0
+    det = loss(model(goal=1.0, latent_mode="deterministic"))
+    assert "goal_prior" in det and "goal_posterior" not in det
+    with pytest.raises(UserError, match="--goal must be >= 0"):
+        PhysiFlowConfig(**kw, goal=-1.0)

@@ -14,6 +14,7 @@ Training is the CVAE's objective with System 1's flow loss as its reconstruction
 
     L = L_flow(motion | z ~ q(z | motion, c), state) + beta(step) KL(q || p(z | c))
         + w_prior L_flow(motion | z = mean of p(z | c), state)
+        + w_goal (|G z_q - goal|^2 + |G mean(p) - goal|^2)
         + aux (L_done + L_refuse + L_count)
 
 The third term (``prior_flow``, 0 by default) is the "GSNN" half of Sohn et al. 2015's hybrid
@@ -22,6 +23,9 @@ it the posterior, which reads the demonstrated motion itself, carries what the p
 on 493 training frames System 1's flow loss was 0.018 with a posterior draw and 0.064 with
 the prior's mean; with ``prior_flow`` 1, 0.023 and 0.029. Success on 50 validation scenes
 did not move (0.46 and 0.46, docs/results/assemblies.md), and a step costs 1.4 times as much.
+
+The fourth (``goal``, 0 by default) is a linear readout G of z trained to give the arm
+targets held at the end of the demonstrated step: z is asked to say where the motion ends.
 
 ``latent="deterministic"`` is the ablation without the KL: z = the prior's mean, trained
 through the flow loss alone (a plain encoder).
@@ -85,6 +89,13 @@ class PhysiFlowConfig:
     run time), beside the posterior's; 0 is the plain CVAE objective. At 1 (70 min,
     ``training/physiflow-prior``) it closed the flow loss's gap between the two z but not the
     success rate's gap to Psi_0, at 1.4 times the cost of a step."""
+    goal: float = 0.0
+    """The weight of the goal readout: a linear map from z (the posterior's draw and the
+    prior's mean) to the arm targets the demonstration held at the end of the step, trained
+    by squared error. It asks z to say where the motion ends, which System 1 can compare with
+    the state of now; without it, with z fixed at its first value, System 1 brought the palm
+    to 4.5 cm of the ball and then away to 25 cm (docs/results/assemblies.md). 0: no readout
+    (the plain CVAE)."""
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:
@@ -106,6 +117,8 @@ class PhysiFlowConfig:
             )
         if self.prior_flow < 0:
             raise UserError(f"--prior-flow must be >= 0, got {self.prior_flow}")
+        if self.goal < 0:
+            raise UserError(f"--goal must be >= 0, got {self.goal}")
         if self.latent_mode not in ("cvae", "deterministic"):
             raise UserError(
                 f"--latent-mode must be cvae or deterministic, got {self.latent_mode!r}"
@@ -155,6 +168,8 @@ class PhysiFlowModel(nn.Module):
         self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
         self.count_head = nn.Linear(w, max(c.max_steps, 1))
         self.system1 = LatentFlow(c.flow)
+        if c.goal > 0:
+            self.goal_head = nn.Linear(c.latent_tokens * c.latent, c.motion_dim)
 
     # -- System 2 -------------------------------------------------------------------------
     def condition(
@@ -233,4 +248,17 @@ class PhysiFlowModel(nn.Module):
         if prior_mean is not None and self.cfg.prior_flow > 0:
             out["flow_prior"] = flow(prior_mean)
             out["loss"] = out["loss"] + self.cfg.prior_flow * out["flow_prior"]
+        if self.cfg.goal > 0:
+
+            def goal(z: Tensor) -> Tensor:
+                per = (self.goal_head(z.flatten(1)) - batch["goal"]).pow(2).mean(-1)
+                return (per * weight).sum() / norm
+
+            # Deterministic: z is the prior's mean, read once.
+            out["goal_prior"] = goal(z if prior_mean is None else prior_mean)
+            added = out["goal_prior"]
+            if prior_mean is not None:
+                out["goal_posterior"] = goal(z)
+                added = added + out["goal_posterior"]
+            out["loss"] = out["loss"] + self.cfg.goal * added
         return out

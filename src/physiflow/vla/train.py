@@ -199,6 +199,9 @@ class VLAData:
         }
         if self.multistep:
             out.update(self._step_labels(idx, rng or np.random.default_rng(0)))
+            # The step's goal: the target the expert held at the end of the step's segment.
+            goal = self.ds.arrays["action"][self.until[idx] - 1]
+            out["goal"] = torch.from_numpy(self.to_unit(goal)).float()
         return out
 
     def _step_labels(self, idx: np.ndarray, rng: np.random.Generator) -> dict:

@@ -78,7 +78,7 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
     # the ViT starts from the SigLIP run (one step at a negligible lr moves nothing)
     assert a.meta["vit"] == str(tmp_path / "sig")
     assert _run("physiflow", *common, "--out", str(tmp_path / "one"), "--steps", "1",
-                "--lr", "1e-12") == 0  # fmt: skip
+                "--lr", "1e-12", "--goal", "1") == 0  # fmt: skip
     one = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "one" / "checkpoints"))
     for key in ("vit.patch_embed.weight", "image_head.weight", "text_head.0.weight"):
         torch.testing.assert_close(one.model[f"model.siglip.{key}"], sig.model[f"siglip.{key}"])
@@ -96,6 +96,20 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
 
     with pytest.raises(UserError, match="siglip.*expected"):  # a one-line error
         latent_gap(tmp_path / "sig", dataset)
+
+
+def test_the_goal_label_is_the_last_target_of_the_step(dataset):
+    """``VLAData``'s goal: the action at the last frame of the sample's step segment (the
+    second step of a two-step episode has its own), in the unit range."""
+    from physiflow.vla.train import VLAData
+
+    data = VLAData(dataset, 4)
+    ds = data.ds
+    for i in (0, 5, 11, 12, 17, 18, 23):  # episode 0: one step; episode 1: two of 6 frames
+        e = ds.episode_index[i]
+        same = np.flatnonzero((ds.episode_index == e) & (data.step == data.step[i]))
+        want = data.to_unit(ds.arrays["action"][same[-1]])
+        np.testing.assert_allclose(data.batch(np.array([i]))["goal"][0].numpy(), want)
 
 
 def test_a_dataset_without_step_labels_is_a_one_line_error(tmp_path, capsys):

@@ -56,6 +56,27 @@ def test_held_out_compositions_and_new_templates():
         assert env.instructions[i].startswith("tap the ")
 
 
+def test_impossible_instructions_name_only_allowed_compositions():
+    """A held-out (colour, hand) pair never appears in a recording with the training
+    compositions, not even as the absent ball of an impossible instruction (seen only there,
+    it would teach that the pair is impossible)."""
+    from physiflow.envs.g1.reach import HELD_OUT, SPLITS
+
+    from physiflow.envs import make
+
+    options = ("num_steps=1,3", "impossible_prob=1.0")
+    env = make("g1-reach", num_envs=64, seed=3, options=options, compositions=SPLITS["train"])
+    absent = 0
+    for _ in range(3):
+        env.reset()
+        for i in range(env.num_envs):
+            assert not env.possible[i]
+            for kind, color, hand in env.steps[i]:
+                assert kind == "raise" or (color, hand) not in HELD_OUT, env.instructions[i]
+            absent += "no " in env.refusal[i]
+    assert absent > 0  # absent colours are still drawn
+
+
 def test_camera_sees_the_balls():
     pytest.importorskip("mujoco")
     env = G1Reach(num_envs=2, seed=0)

@@ -333,14 +333,21 @@ class ReachTask:
             if impossible:
                 # Which step cannot be done, and why: an absent colour or an unknown action.
                 j = int(self.rng.integers(len(steps)))
-                if self.rng.random() < 0.5:
-                    kind, _, hand = steps[j]
-                    keep = {
-                        c
-                        for s, (kd, c, _) in enumerate(steps)
-                        if s != j and (s == 0 or kd != "raise")
-                    }
-                    choices = [c for c in colors if c not in keep]
+                kind, _, hand = steps[j]
+                keep = {
+                    c for s, (kd, c, _) in enumerate(steps) if s != j and (s == 0 or kd != "raise")
+                }
+                # The absent colour with the step's hand stays a composition this env may
+                # name: a held-out pair seen only in impossible instructions would teach that
+                # the pair itself is impossible (it did: 17 "red ... left hand" instructions,
+                # all impossible, and System 2 refused held-out ones).
+                choices = [
+                    c
+                    for c in colors
+                    if c not in keep
+                    and (self.compositions is None or (c, hand) in self.compositions)
+                ]
+                if choices and self.rng.random() < 0.5:
                     absent = choices[int(self.rng.integers(len(choices)))]
                     steps[j] = ("touch" if kind == "raise" else kind, absent, hand)
                     reason = f"there is no {absent} ball on the table"

@@ -28,7 +28,7 @@ RESULTS = HERE / "results" / "triple_system"
 ASSEMBLIES = ("psi0", "physiflow")
 TRAINING = {
     "psi0": [ROOT / "training" / "psi0-vla"],
-    "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow"],
+    "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow-goal"],
 }
 """The runs that trained each assembly's System 2 and System 1."""
 ROWS = {

@@ -60,9 +60,8 @@ def test_impossible_instructions_name_only_allowed_compositions():
     """A held-out (colour, hand) pair never appears in a recording with the training
     compositions, not even as the absent ball of an impossible instruction (seen only there,
     it would teach that the pair is impossible)."""
-    from physiflow.envs.g1.reach import HELD_OUT, SPLITS
-
     from physiflow.envs import make
+    from physiflow.envs.g1.reach import HELD_OUT, SPLITS
 
     options = ("num_steps=1,3", "impossible_prob=1.0")
     env = make("g1-reach", num_envs=64, seed=3, options=options, compositions=SPLITS["train"])

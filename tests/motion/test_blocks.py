@@ -230,7 +230,7 @@ def test_physiflow_loss_adds_system1s_flow_on_the_priors_mean():
 
     def loss(**extra):
         torch.manual_seed(0)
-        model = PhysiFlowModel(PhysiFlowConfig(**kw, **extra))
+        model = PhysiFlowModel(PhysiFlowConfig(**kw, goal=0.0, **extra))
         return model.loss(batch, beta=0.1, generator=torch.Generator().manual_seed(3))
 
     plain, hybrid = loss(prior_flow=0.0), loss(prior_flow=0.5)
@@ -267,7 +267,7 @@ def test_physiflow_goal_readout_by_hand():
     def loss(m):
         return m.loss(batch, beta=0.1, generator=torch.Generator().manual_seed(3))
 
-    plain, readout = model(), model(goal=0.5)
+    plain, readout = model(goal=0.0), model(goal=0.5)
     assert not hasattr(plain, "goal_head")
     torch.nn.init.zeros_(readout.goal_head.weight)
     torch.nn.init.zeros_(readout.goal_head.bias)

@@ -78,8 +78,14 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
     # the ViT starts from the SigLIP run (one step at a negligible lr moves nothing)
     assert a.meta["vit"] == str(tmp_path / "sig")
     assert _run("physiflow", *common, "--out", str(tmp_path / "one"), "--steps", "1",
-                "--lr", "1e-12", "--goal", "1") == 0  # fmt: skip
+                "--lr", "1e-12", "--goal", "0") == 0  # fmt: skip
     one = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "one" / "checkpoints"))
+    # a checkpoint from before the goal readout (no such field) loads without one
+    from physiflow.motion.policy import PhysiFlowLoaded
+
+    assert a.meta["physiflow_config"]["goal"] == 1.0 and "model.goal_head.weight" in a.model
+    del one.meta["physiflow_config"]["goal"]
+    assert PhysiFlowLoaded(one).model.cfg.goal == 0.0
     for key in ("vit.patch_embed.weight", "image_head.weight", "text_head.0.weight"):
         torch.testing.assert_close(one.model[f"model.siglip.{key}"], sig.model[f"siglip.{key}"])
     rows = [

@@ -24,7 +24,7 @@ on 493 training frames System 1's flow loss was 0.018 with a posterior draw and 
 the prior's mean; with ``prior_flow`` 1, 0.023 and 0.029. Success on 50 validation scenes
 did not move (0.46 and 0.46, docs/results/assemblies.md), and a step costs 1.4 times as much.
 
-The fourth (``goal``, 0 by default) is a linear readout G of z trained to give the arm
+The fourth (``goal``, 1 by default) is a linear readout G of z trained to give the arm
 targets held at the end of the demonstrated step: z is asked to say where the motion ends.
 
 ``latent="deterministic"`` is the ablation without the KL: z = the prior's mean, trained
@@ -89,13 +89,14 @@ class PhysiFlowConfig:
     run time), beside the posterior's; 0 is the plain CVAE objective. At 1 (70 min,
     ``training/physiflow-prior``) it closed the flow loss's gap between the two z but not the
     success rate's gap to Psi_0, at 1.4 times the cost of a step."""
-    goal: float = 0.0
+    goal: float = 1.0
     """The weight of the goal readout: a linear map from z (the posterior's draw and the
     prior's mean) to the arm targets the demonstration held at the end of the step, trained
     by squared error. It asks z to say where the motion ends, which System 1 can compare with
     the state of now; without it, with z fixed at its first value, System 1 brought the palm
-    to 4.5 cm of the ball and then away to 25 cm (docs/results/assemblies.md). 0: no readout
-    (the plain CVAE)."""
+    to 4.5 cm of the ball and then away to 25 cm. At 1, 70 min: 0.55 of 100 held-out
+    single-step scenes against 0.39 without (docs/results/assemblies.md). 0: no readout (the
+    plain CVAE; checkpoints from before the readout load as 0)."""
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:

@@ -18,6 +18,7 @@ class PhysiFlowLoaded:
         self.checkpoint = c
         meta = c.meta
         cfg = dict(meta["physiflow_config"])
+        cfg.setdefault("goal", 0.0)  # checkpoints from before the goal readout have none
         self.model = PhysiFlowModel(PhysiFlowConfig(**cfg)).eval()
         prefix = "model."
         state = {k[len(prefix) :]: v for k, v in c.model.items() if k.startswith(prefix)}

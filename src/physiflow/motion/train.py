@@ -59,6 +59,8 @@ def _resolve(cfg, cls):
         return cfg
     saved = saved_config(cfg.resume)
     saved.setdefault("failed_demos", "keep")  # runs from before failures were dropped
+    if cls is PhysiFlowTrainConfig:  # runs from before the goal readout
+        saved.setdefault("model", {}).setdefault("goal", 0.0)
     return resumed(cfg, from_plain(cls, saved))
 
 

@@ -1,5 +1,7 @@
 """g1-reach: instructions, success tests, the scripted expert, the camera."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -72,6 +74,11 @@ def test_impossible_instructions_name_only_allowed_compositions():
             assert not env.possible[i]
             for kind, color, hand in env.steps[i]:
                 assert kind == "raise" or (color, hand) not in HELD_OUT, env.instructions[i]
+            # and no clause of the text names one (unknown actions name the step's pair)
+            for clause in re.split(r",? (?:and )?then |, and finally ", env.instructions[i]):
+                color, hand = re.search(r"the (\w+) ball", clause), re.search(r"(\w+) hand", clause)
+                if color and hand:
+                    assert (color[1], hand[1]) not in HELD_OUT, env.instructions[i]
             absent += "no " in env.refusal[i]
     assert absent > 0  # absent colours are still drawn
 

@@ -354,6 +354,13 @@ class ReachTask:
                 else:
                     verb = UNKNOWN_ACTIONS[int(self.rng.integers(len(UNKNOWN_ACTIONS)))]
                     unknown = (j, verb)
+                    named = self.compositions
+                    if named is not None and (steps[j][1], hand) not in named:
+                        # (a raise step's colour is drawn freely; the verb would name it)
+                        allowed = sorted(c for c, h in named if h == hand)
+                        if allowed:
+                            color = allowed[int(self.rng.integers(len(allowed)))]
+                            steps[j] = (kind, color, hand)
                     reason = f"'{verb.split()[0]}' is not something this robot can do"
             # Every ball a step names is on the table (the first step's colour even for a
             # raise, as single-step scenes always had it), and others up to the drawn count.

@@ -189,6 +189,15 @@ def approach(checkpoint: Path, episodes: int = 30, seed: int = 30_000) -> dict:
     return result
 
 
+def _keep(name: str, checkpoint: Path, result: dict) -> None:
+    """``result`` as the entry of ``checkpoint`` in ``results/name`` (one entry per checkpoint
+    measured)."""
+    path = HERE / "results" / name
+    known = json.loads(path.read_text()) if path.exists() else {}
+    known[str(checkpoint)] = result
+    path.write_text(json.dumps(known, indent=1) + "\n")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("action", choices=("run", "table", "video", "gap", "approach"))
@@ -209,17 +218,10 @@ def main() -> None:
 
         result = latent_gap(a.physiflow, a.dataset)
         print(json.dumps(result))
-        path = HERE / "results" / "physiflow_gap.json"  # one entry per checkpoint measured
-        known = json.loads(path.read_text()) if path.exists() else {}
-        known[str(a.physiflow)] = result
-        path.write_text(json.dumps(known, indent=1) + "\n")
+        _keep("physiflow_gap.json", a.physiflow, result)
         return
     if a.action == "approach":
-        result = approach(a.physiflow, a.episodes)
-        path = HERE / "results" / "physiflow_approach.json"
-        known = json.loads(path.read_text()) if path.exists() else {}
-        known[str(a.physiflow)] = result
-        path.write_text(json.dumps(known, indent=1) + "\n")
+        _keep("physiflow_approach.json", a.physiflow, approach(a.physiflow, a.episodes))
         return
     if a.action == "video":
         video()

@@ -187,14 +187,29 @@ def test_system1s_onnx_graph_gives_the_modules_chunk():
         assert torch.allclose(fast, eager, atol=1e-5), (fast - eager).abs().max()
 
 
+TINY = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
+TINY |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
+"""A PhysiFlow model small enough to build in a test."""
+
+
+def _tiny_batch(refuse: list[float], **extra) -> dict:
+    """Two samples of ``TINY``'s shapes, step 0 and step 1 (the second done)."""
+    return {
+        "image": torch.rand(2, 3, 16, 16), "lang": torch.randn(2, 5, 8),
+        "lang_mask": torch.ones(2, 5, dtype=torch.bool), "state": torch.randn(2, 3),
+        "actions": torch.randn(2, 4, 2), "step": torch.tensor([0, 1]),
+        "query": torch.tensor([0, 1]), "done": torch.tensor([0.0, 1.0]),
+        "refuse": torch.tensor(refuse), "count": torch.tensor([1, 1]), **extra,
+    }  # fmt: skip
+
+
 def test_physiflow_film_starts_as_the_identity_and_reads_the_steps_clause():
     """``--film``: System 2's patch embeddings scaled and shifted from the step's clause
     (``vla.blocks.clause_pool``). At initialisation the condition is the model's without
     FiLM; once FiLM's weights move, the condition depends on the step's clause."""
     from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 
-    kw = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
-    kw |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
+    kw = TINY
     torch.manual_seed(0)
     plain = PhysiFlowModel(PhysiFlowConfig(**kw))
     filmed = PhysiFlowModel(PhysiFlowConfig(**kw, film=True))
@@ -218,15 +233,8 @@ def test_physiflow_loss_adds_system1s_flow_on_the_priors_mean():
     ablation has no second term."""
     from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 
-    kw = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
-    kw |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
-    batch = {
-        "image": torch.rand(2, 3, 16, 16), "lang": torch.randn(2, 5, 8),
-        "lang_mask": torch.ones(2, 5, dtype=torch.bool), "state": torch.randn(2, 3),
-        "actions": torch.randn(2, 4, 2), "step": torch.tensor([0, 1]),
-        "query": torch.tensor([0, 1]), "done": torch.tensor([0.0, 1.0]),
-        "refuse": torch.tensor([0.0, 0.0]), "count": torch.tensor([1, 1]),
-    }  # fmt: skip
+    kw = TINY
+    batch = _tiny_batch(refuse=[0.0, 0.0])
 
     def loss(**extra):
         torch.manual_seed(0)
@@ -249,16 +257,8 @@ def test_physiflow_goal_readout_by_hand():
     refused."""
     from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 
-    kw = dict(state_dim=3, motion_dim=2, image_size=16, lang_dim=8, max_steps=2, chunk=4)
-    kw |= dict(patch=8, width=16, heads=2, vit_depth=1, depth=1, embed=8, latent=4)
-    batch = {
-        "image": torch.rand(2, 3, 16, 16), "lang": torch.randn(2, 5, 8),
-        "lang_mask": torch.ones(2, 5, dtype=torch.bool), "state": torch.randn(2, 3),
-        "actions": torch.randn(2, 4, 2), "step": torch.tensor([0, 1]),
-        "query": torch.tensor([0, 1]), "done": torch.tensor([0.0, 1.0]),
-        "refuse": torch.tensor([0.0, 1.0]), "count": torch.tensor([1, 1]),
-        "goal": torch.tensor([[1.0, 2.0], [3.0, 4.0]]),
-    }  # fmt: skip
+    kw = TINY
+    batch = _tiny_batch(refuse=[0.0, 1.0], goal=torch.tensor([[1.0, 2.0], [3.0, 4.0]]))
 
     def model(**extra):
         torch.manual_seed(0)

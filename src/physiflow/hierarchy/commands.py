@@ -153,11 +153,19 @@ class RecordArgs:
     """Scene options PATH=VALUE on top of the recording's own, e.g. ``palm_frame=head``
     (the palms in the head camera's frame; kept with the dataset, and with what trains on it,
     so the hierarchy makes its scene the same way)."""
+    instructions: Path | None = None
+    """Instruction templates and joiners, one a line (the format of ``hierarchy eval
+    --instructions``), instead of the scene's own: a wider set of phrasings to train on,
+    e.g. ``benchmarks/instructions/reach_train_wide.txt``."""
 
 
 def run_record(args: RecordArgs) -> dict:
     from physiflow.hierarchy.demos import DEMO_OPTIONS, record_demos
+    from physiflow.vla.policy import read_instructions
 
+    templates, connectors = None, None
+    if args.instructions is not None:
+        templates, connectors = read_instructions(args.instructions)
     return record_demos(
         args.out,
         args.episodes,
@@ -166,6 +174,8 @@ def run_record(args: RecordArgs) -> dict:
         num_envs=args.num_envs,
         options=(*DEMO_OPTIONS, *args.option),
         compositions=_compositions(args.compositions),
+        templates=templates,
+        connectors=connectors or None,
     )
 
 

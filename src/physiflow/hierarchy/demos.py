@@ -63,6 +63,8 @@ def record_demos(
     options: tuple[str, ...] = DEMO_OPTIONS,
     compositions=None,
     progress: bool = True,
+    templates=None,
+    connectors=None,
 ) -> dict:
     """Record ``episodes`` episodes of the scripted System 1 over ``system0``."""
     policy = load_policy(system0)
@@ -77,7 +79,7 @@ def record_demos(
         progress=progress,
         bind_to_env=True,
         env_options=tuple(options),
-        env_kwargs={"compositions": compositions},
+        env_kwargs={"compositions": compositions, "templates": templates, "connectors": connectors},
         frame=_frame,
         frame_features=FEATURES,
         keep=lambda info, i: not info["fell"][i],

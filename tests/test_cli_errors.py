@@ -141,6 +141,17 @@ def test_instructions_that_are_not_utf8(capsys, tmp_path):
     assert "--instructions applies to g1-reach only" in err
 
 
+def test_hierarchy_phrasing_files_are_checked_before_anything_runs(capsys, tmp_path):
+    missing = str(tmp_path / "missing.txt")
+    out = tmp_path / "demos"
+    err = _error(capsys, ["hierarchy", "record", "--out", str(out), "--instructions", missing])
+    assert "missing.txt" in err and not out.exists()
+    bad = tmp_path / "bad.txt"
+    bad.write_text("{0} and {1}\n")
+    err = _error(capsys, ["hierarchy", "eval", "--vla", "None", "--instructions", str(bad)])
+    assert "has joiners but no step templates" in err
+
+
 def test_record_out_names_a_file(capsys, tmp_path):
     target = tmp_path / "existing.txt"
     target.write_text("keep me")

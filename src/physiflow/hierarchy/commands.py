@@ -115,13 +115,19 @@ def _compositions(items):
     return parse_compositions(items)
 
 
-def run_eval(args: EvalArgs) -> dict:
+def _phrasings(path: Path | None):
+    """``--instructions FILE`` -> (templates, joiners), or (None, None) for the scene's own."""
+    if path is None:
+        return None, None
     from physiflow.vla.policy import read_instructions
 
+    templates, connectors = read_instructions(path)
+    return templates, connectors or None
+
+
+def run_eval(args: EvalArgs) -> dict:
     AssemblyConfig.from_args(args).check_paths()
-    templates, connectors = None, None
-    if args.instructions is not None:
-        templates, connectors = read_instructions(args.instructions)
+    templates, connectors = _phrasings(args.instructions)
     result = evaluate(
         assembly_config(args),
         args.episodes,
@@ -129,7 +135,7 @@ def run_eval(args: EvalArgs) -> dict:
         scene_options(args),
         compositions=_compositions(args.compositions),
         templates=templates,
-        connectors=connectors or None,
+        connectors=connectors,
         events=args.events,
         progress=args.progress,
         workers=args.workers or len(os.sched_getaffinity(0)),
@@ -161,11 +167,8 @@ class RecordArgs:
 
 def run_record(args: RecordArgs) -> dict:
     from physiflow.hierarchy.demos import DEMO_OPTIONS, record_demos
-    from physiflow.vla.policy import read_instructions
 
-    templates, connectors = None, None
-    if args.instructions is not None:
-        templates, connectors = read_instructions(args.instructions)
+    templates, connectors = _phrasings(args.instructions)
     return record_demos(
         args.out,
         args.episodes,
@@ -175,7 +178,7 @@ def run_record(args: RecordArgs) -> dict:
         options=(*DEMO_OPTIONS, *args.option),
         compositions=_compositions(args.compositions),
         templates=templates,
-        connectors=connectors or None,
+        connectors=connectors,
     )
 
 

@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from physiflow.errors import UserError
 from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
 from physiflow.vla.model import VLA, VLAConfig
 from physiflow.vla.tokenizer import ActionTokenizer
@@ -178,11 +179,12 @@ def test_the_cached_expert_samples_exactly_what_the_plain_one_does():
     assert torch.allclose(cached, plain, atol=1e-5, rtol=1e-5)
 
 
-def _tiny_split_vla(width: int) -> VLA:
+def _tiny_split_vla(width: int, **kw) -> VLA:
     """A tiny Psi0-split VLA (state in the expert, two-step heads), seeded."""
     torch.manual_seed(0)
     return VLA(
         VLAConfig(
+            **kw,
             state_dim=3,
             action_dim=2,
             chunk=6,
@@ -215,6 +217,33 @@ def test_film_reads_the_clause_of_the_step():
     scores = keys @ m.film_query.weight[1]
     assert scores[2] > scores[:2].max() + 50
     torch.testing.assert_close(picked, lang[:, 2], atol=1e-4, rtol=0)
+
+
+def test_clause_tokens_put_only_the_steps_clause_into_the_prefix():
+    """``clause_tokens``: the prefix holds n poolings of the instruction queried by the step,
+    not its tokens; with the poolings aimed at one clause, changing the other clause's words
+    leaves the prefix (all System 1 and the done head read) as it was, while the count head,
+    which reads the whole instruction, sees the change."""
+    m = _tiny_split_vla(16, clause_tokens=2).eval()
+    b = _batch_like(m)
+    lang, mask, step = b["lang"], b["lang_mask"], torch.tensor([0])
+    with torch.no_grad():
+        kvs, keep, h = m.encode(b["image"], lang, mask, None, step)
+        assert h.shape[1] == m.cfg.num_patches + 2 + 1  # patches, 2 poolings, the step
+        assert keep.all()
+        keys = m.film_key(lang)[0]
+        m.film_query.weight[0] = 1e3 * keys[1] / keys[1].norm()  # step 0 reads token 1
+        other = lang.clone()
+        other[:, 3] = torch.randn(1, 8)  # a word of the other clause
+        outs = []
+        for words in (lang, other):
+            kvs, keep, h = m.encode(b["image"], words, mask, None, step)
+            count = m.heads(h, keep, b["state"], step, words, mask)[2]
+            outs.append((kvs[0][0], count))
+    torch.testing.assert_close(outs[0][0], outs[1][0], atol=1e-4, rtol=0)
+    assert not torch.allclose(outs[0][1], outs[1][1])
+    with pytest.raises(UserError, match="film-pool step"):
+        VLAConfig(clause_tokens=2, film_pool="mean")
 
 
 def test_rtc_guidance_pulls_the_chunk_onto_its_frozen_rows():

@@ -222,7 +222,7 @@ class Psi0System2:
         lang, mask = self.vla.lang(obs["instruction"])
         kvs, keep, h = m.encode(image, lang, mask, None, torch.tensor([d.step]))
         state = self.vla.state(obs)
-        done, refuse, count = m.heads(h, keep, state, torch.tensor([d.step]))
+        done, refuse, count = m.heads(h, keep, state, torch.tensor([d.step]), lang, mask)
         p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
         steps = int(count.argmax()) + 1
         if d.deciding_refusal and m._step_in_prefix:

@@ -85,7 +85,7 @@ def split_latency(repeats: int = 30) -> dict:
     def system2():
         with torch.inference_mode():
             _, k, h = model.encode(image, lang, mask, None, step)
-            model.heads(h, k, state, step)
+            model.heads(h, k, state, step, lang, mask)
 
     expert = OnnxExpert(model)
 

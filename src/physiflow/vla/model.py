@@ -93,6 +93,15 @@ class VLAConfig:
     Measured on 20 two-step scenes of the model trained with ``mean``: the first step was done
     in 9 of them, and in all 20 when its clause alone was the instruction. The query starts at
     zero: uniform attention, the mean."""
+    clause_tokens: int = 0
+    """Multi-step models with ``film_pool="step"``: > 0 puts the instruction into the prefix
+    as this many attention poolings of its token features, queried by the step being carried
+    out, instead of all its tokens; the count head reads the whole instruction beside it. The
+    prefix (what System 1 and the done and refuse heads read) then holds the step's clause
+    and nothing of the others. Measured with all tokens in the prefix: a colour x hand pair
+    never seen together was done in 19 of 20 single-step scenes and in 0.37 of two-step
+    ones, where the other clause names the colour's usual hand. Each pooling's query starts
+    at FiLM's, and they part in training (they sit at different positions)."""
 
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):
@@ -123,6 +132,10 @@ class VLAConfig:
             raise UserError("--state-in expert needs --head flow (the expert reads the state)")
         if self.max_steps < 0:
             raise UserError(f"--max-steps must be >= 0, got {self.max_steps}")
+        if self.clause_tokens < 0:
+            raise UserError(f"--clause-tokens must be >= 0, got {self.clause_tokens}")
+        if self.clause_tokens and not (self.film and self.film_pool == "step"):
+            raise UserError("--clause-tokens needs FiLM queried by the step (--film-pool step)")
 
     @property
     def num_patches(self) -> int:
@@ -147,6 +160,12 @@ class VLA(nn.Module):
                 self.film_key = nn.Linear(c.lang_dim, w, bias=False)
                 self.film_query = nn.Embedding(c.max_steps, w)
                 nn.init.zeros_(self.film_query.weight)
+                if c.clause_tokens:
+                    # Offsets from FiLM's query: each pooling starts as the clause FiLM reads.
+                    self.clause_query = nn.Parameter(torch.zeros(c.max_steps, c.clause_tokens, w))
+                    self.count_lang = nn.Sequential(
+                        nn.Linear(c.lang_dim, w), nn.GELU(), nn.Linear(w, c.max_steps)
+                    )
         self.state_mlp = nn.Sequential(nn.Linear(c.state_dim, w), nn.ReLU(), nn.Linear(w, w))
         self.modality = nn.Embedding(4, w)
         self.backbone = nn.ModuleList(Block(w, c.heads) for _ in range(c.depth))
@@ -196,10 +215,8 @@ class VLA(nn.Module):
             x = x * (1.0 + gamma) + beta
         for blk in self.vit:
             x, _ = blk(x)
-        parts = [
-            x + self.modality.weight[IMAGE],
-            self.lang_proj(lang) + self.modality.weight[LANGUAGE],
-        ]
+        words, lang_keep = self._language_tokens(lang, lang_mask, step)
+        parts = [x + self.modality.weight[IMAGE], words + self.modality.weight[LANGUAGE]]
         if in_prefix:
             parts.append(self.state_mlp(state)[:, None] + self.modality.weight[STATE])
         if step_token:
@@ -210,7 +227,7 @@ class VLA(nn.Module):
         keep = torch.cat(
             [
                 torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device),
-                lang_mask.bool(),
+                lang_keep,
                 torch.ones(b, int(in_prefix) + int(step_token), dtype=torch.bool, device=x.device),
             ],
             dim=1,
@@ -223,6 +240,20 @@ class VLA(nn.Module):
             kvs.append(kv)
         return kvs, keep, h
 
+    def _language_tokens(self, lang: Tensor, lang_mask: Tensor, step: Tensor | None):
+        """The instruction's prefix tokens [B, T, W] and their mask [B, T]: every token, or
+        the step's clause poolings (``clause_tokens``)."""
+        if not hasattr(self, "clause_query"):
+            return self.lang_proj(lang), lang_mask.bool()
+        keys = self.film_key(lang)
+        queries = self.film_query(step)[:, None] + self.clause_query[step]  # [B, n, W]
+        pooled = torch.stack(
+            [clause_pool(lang, lang_mask, keys, queries[:, j]) for j in range(queries.shape[1])],
+            1,
+        )
+        keep = torch.ones(pooled.shape[:2], dtype=torch.bool, device=lang.device)
+        return self.lang_proj(pooled), keep
+
     def _film_input(self, lang: Tensor, lang_mask: Tensor, step: Tensor | None) -> Tensor:
         """[B, lang_dim]: the instruction as FiLM reads it (``film_pool``)."""
         if not hasattr(self, "film_query"):
@@ -234,13 +265,25 @@ class VLA(nn.Module):
     def _pool(h: Tensor, keep: Tensor) -> Tensor:
         return masked_mean(h, keep)
 
-    def heads(self, h: Tensor, keep: Tensor, state: Tensor, step: Tensor):
+    def heads(
+        self,
+        h: Tensor,
+        keep: Tensor,
+        state: Tensor,
+        step: Tensor,
+        lang: Tensor | None = None,
+        lang_mask: Tensor | None = None,
+    ):
         """Logits [B] of "step ``step`` [B] is done" (from the prefix, the state and the step),
         of "the instruction cannot be carried out", and [B, max_steps] of how many steps the
-        instruction has (from the prefix alone)."""
+        instruction has (from the prefix, and with ``clause_tokens`` from the whole
+        instruction ``lang`` [B, L, lang_dim] too: the prefix holds one clause)."""
         pooled = self._pool(h, keep)
         done = self.done_head(torch.cat([pooled, self.state_mlp(state), self.step_embed(step)], -1))
-        return done[:, 0], self.refuse_head(pooled)[:, 0], self.count_head(pooled)
+        count = self.count_head(pooled)
+        if lang is not None and hasattr(self, "count_lang"):
+            count = count + self.count_lang(masked_mean(lang, lang_mask))
+        return done[:, 0], self.refuse_head(pooled)[:, 0], count
 
     @property
     def _step_in_prefix(self) -> bool:
@@ -486,7 +529,9 @@ class VLA(nn.Module):
             out["flow"] = self.flow_loss(kvs, keep, batch["actions"], generator, cond, weight)
             total = total + self.cfg.alpha * out["flow"]
         if self.cfg.max_steps:
-            done, refuse, count = self.heads(h, keep, batch["state"], batch["query"])
+            done, refuse, count = self.heads(
+                h, keep, batch["state"], batch["query"], batch["lang"], batch["lang_mask"]
+            )
             out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
             out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
             out["count"] = F.cross_entropy(count, batch["count"])

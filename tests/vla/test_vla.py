@@ -1,5 +1,7 @@
 """The VLA pieces against the text: flow matching, action tokens, attention layout."""
 
+import math
+
 import pytest
 import torch
 
@@ -357,3 +359,33 @@ def test_the_onnx_expert_samples_what_the_eager_one_does(state_in):
         eager = model.sample_expert(kvs, keep, b["state"], torch.Generator().manual_seed(2), steps)
     graph = expert(kvs, keep, b["state"], torch.Generator().manual_seed(2), steps)
     assert torch.equal(graph, eager)
+
+
+def test_clause_labels_find_each_steps_clause_and_the_loss_is_the_mass_outside_it():
+    """``ClauseFinder`` locates a step's clause among the tokens by the known single-step
+    instructions (longest match first); ``clause_loss`` is -log of the attention a pooling
+    puts inside it: a zero query spreads evenly, so 2 of 4 real tokens inside is log 2."""
+    from physiflow.vla.language import ClauseFinder
+
+    words = ["first", "then", "touch", "red", "blue", "left", "right", "raise", "arm", ","]
+    vocab = {w: i + 2 for i, w in enumerate(words)}
+
+    def tokenize(text):
+        return [0, *(vocab[w] for w in text.replace(",", " ,").split()), 1]  # [CLS] ... [SEP]
+
+    finder = ClauseFinder(tokenize, ["touch red left", "touch red", "raise left arm"])
+    text = "first touch red left , then raise left arm"
+    assert finder.spans(text, 2) == [(2, 5), (7, 10)]  # the longer "touch red left" wins
+    assert finder.spans(text, 3) is None  # not one match per step: no labels
+    masks = finder.masks(
+        [text, text, "touch red"], torch.tensor([0, 1, 0]), torch.tensor([2, 2, 1]), 12
+    )
+    assert masks[0].tolist() == [0, 0, 1, 1, 1] + [0] * 7
+    assert masks[1, 7:10].tolist() == [1, 1, 1] and masks[1].sum() == 3
+    assert masks[2].sum() == 0  # single-step instructions are not labelled
+
+    m = _tiny_split_vla(16)
+    lang, mask = torch.randn(2, 5, 8), torch.tensor([[True] * 4 + [False]] * 2)
+    clause = torch.tensor([[0.0, 1.0, 1.0, 0.0, 0.0], [0.0] * 5])  # the second row: unknown
+    loss = m.clause_loss(lang, mask, torch.tensor([0, 1]), clause)
+    assert abs(float(loss.detach()) - math.log(2.0)) < 1e-6

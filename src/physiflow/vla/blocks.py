@@ -30,9 +30,14 @@ def clause_pool(lang: Tensor, lang_mask: Tensor, keys: Tensor, query: Tensor) ->
     [B, L, lang_dim] (``lang_mask`` [B, L]), scored by ``keys`` [B, L, W] against ``query``
     [B, W] (the step being carried out), so that a model reads the clause of that step; a zero
     query is the mean over real tokens."""
+    return (clause_weights(lang_mask, keys, query)[..., None] * lang).sum(1)
+
+
+def clause_weights(lang_mask: Tensor, keys: Tensor, query: Tensor) -> Tensor:
+    """[B, L]: ``clause_pool``'s attention over the tokens (zero on padding)."""
     scores = (keys * query[:, None]).sum(-1) / math.sqrt(keys.shape[-1])
     scores = scores.masked_fill(~lang_mask.bool(), float("-inf"))
-    return (torch.softmax(scores, dim=-1)[..., None] * lang).sum(1)
+    return torch.softmax(scores, dim=-1)
 
 
 class Attention(nn.Module):

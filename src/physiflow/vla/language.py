@@ -75,3 +75,52 @@ class WordEmbedding(nn.Module):
     def forward(self, texts: list[str]) -> tuple[Tensor, Tensor]:
         ids = [torch.tensor([self.index.get(w, 0) for w in words(t)] or [0]) for t in texts]
         return pad([self.embed(i) for i in ids], self.max_len)
+
+
+class ClauseFinder:
+    """Where each step's clause lies among an instruction's tokens: training labels for the
+    poolings that read the step's clause (``VLATrainConfig.clause_labels``), never read at run
+    time. A clause is found by matching the token ids of known clauses, the instructions of
+    the dataset's single-step demonstrations, which are the parts its multi-step instructions
+    were composed from; at each position the longest match, left to right. An instruction
+    whose matches are not one per step gets no labels."""
+
+    def __init__(self, tokenize, clauses):
+        self.tokenize = tokenize
+        """text -> token ids, [CLS] and [SEP] included (MiniLM's tokenizer)."""
+        known = {tuple(tokenize(c)[1:-1]) for c in clauses}
+        self.by_first: dict[int, list[tuple[int, ...]]] = {}
+        for ids in sorted(known, key=len, reverse=True):
+            if ids:
+                self.by_first.setdefault(ids[0], []).append(ids)
+        self.cache: dict[tuple[str, int], list[tuple[int, int]] | None] = {}
+
+    def spans(self, text: str, steps: int) -> list[tuple[int, int]] | None:
+        """[(start, end)] token positions of each step's clause, or None."""
+        key = (text, steps)
+        if key not in self.cache:
+            ids, found, p = list(self.tokenize(text)), [], 0
+            while p < len(ids):
+                match = next(
+                    (c for c in self.by_first.get(ids[p], ()) if tuple(ids[p : p + len(c)]) == c),
+                    None,
+                )
+                if match is None:
+                    p += 1
+                    continue
+                found.append((p, p + len(match)))
+                p += len(match)
+            self.cache[key] = found if len(found) == steps else None
+        return self.cache[key]
+
+    def masks(self, texts: list[str], step: Tensor, steps: Tensor, length: int) -> Tensor:
+        """[B, length]: 1 on the tokens of step ``step[b]``'s clause of ``texts[b]`` (an
+        instruction of ``steps[b]`` steps); a row of zeros for single-step instructions and
+        where the clauses were not found."""
+        out = torch.zeros(len(texts), length)
+        for b, (text, k, n) in enumerate(zip(texts, step.tolist(), steps.tolist(), strict=True)):
+            spans = self.spans(text, n) if n > 1 else None
+            if spans is not None and k < len(spans):
+                start, end = spans[k]
+                out[b, start : min(end, length)] = 1.0
+        return out

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from physiflow.errors import UserError
-from physiflow.vla.blocks import Block, clause_pool, masked_mean, sinusoidal
+from physiflow.vla.blocks import Block, clause_pool, clause_weights, masked_mean, sinusoidal
 from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
 IMAGE, LANGUAGE, STATE, ACTION = range(4)
@@ -253,6 +253,22 @@ class VLA(nn.Module):
         )
         keep = torch.ones(pooled.shape[:2], dtype=torch.bool, device=lang.device)
         return self.lang_proj(pooled), keep
+
+    def clause_loss(self, lang: Tensor, lang_mask: Tensor, step: Tensor, clause: Tensor):
+        """-log of the attention mass that FiLM's pooling and each clause pooling for ``step``
+        [B] put on the step's clause (``clause`` [B, L], 1 on its tokens; rows of zeros, whose
+        clause is not known, are left out), averaged over poolings and rows."""
+        keys = self.film_key(lang)
+        queries = [self.film_query(step)]
+        if hasattr(self, "clause_query"):
+            queries += [queries[0] + q for q in self.clause_query[step].unbind(1)]
+        labelled = clause.sum(1) > 0
+        if not bool(labelled.any()):
+            return torch.zeros((), device=lang.device)
+        inside = torch.stack(
+            [(clause_weights(lang_mask, keys, q) * clause).sum(1) for q in queries], 1
+        )
+        return -torch.log(inside[labelled].clamp(min=1e-6)).mean()
 
     def _film_input(self, lang: Tensor, lang_mask: Tensor, step: Tensor | None) -> Tensor:
         """[B, lang_dim]: the instruction as FiLM reads it (``film_pool``)."""
@@ -536,5 +552,10 @@ class VLA(nn.Module):
             out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
             out["count"] = F.cross_entropy(count, batch["count"])
             total = total + self.cfg.aux_coef * (out["done"] + out["refuse"] + out["count"])
+            if "clause" in batch and hasattr(self, "film_query"):
+                out["clause"] = self.clause_loss(
+                    batch["lang"], batch["lang_mask"], batch["query"], batch["clause"]
+                )
+                total = total + self.cfg.aux_coef * out["clause"]
         out["loss"] = total
         return out

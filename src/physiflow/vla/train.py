@@ -25,7 +25,7 @@ from physiflow.utils.fit import (
 )
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
-from physiflow.vla.language import MINILM_DIM, MiniLM, WordEmbedding, words
+from physiflow.vla.language import MINILM_DIM, ClauseFinder, MiniLM, WordEmbedding, words
 from physiflow.vla.model import VLA, VLAConfig
 from physiflow.vla.tokenizer import ActionTokenizer
 
@@ -50,6 +50,13 @@ class VLATrainConfig(FitConfig):
     their initial values. Its data normalisation is recomputed from --dataset."""
     model: VLAConfig = field(default_factory=VLAConfig)
     """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
+    clause_labels: bool = False
+    """Train the poolings that read the step's clause (FiLM's, and ``--clause-tokens``') to
+    put their attention inside it: a loss on their attention, each clause located by matching
+    the dataset's single-step instructions (the parts its multi-step ones were composed
+    from). Training labels only; nothing reads them at run time. Needs MiniLM. Measured
+    without it: the poolings put 7-20 % of their weight on the other clause, which the
+    training compositions do not penalise (a colour's hand is the same in both clauses)."""
     steps_schedule: tuple[int, ...] = (0,)
     """Multi-step data: the training step at which episodes of 1, 2, 3 instruction steps
     enter the mix (``0 2000 4000``: single steps alone first); episodes of more steps than
@@ -58,6 +65,8 @@ class VLATrainConfig(FitConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         check_steps_schedule(self.steps_schedule)
+        if self.clause_labels and self.language != "minilm":
+            raise UserError("--clause-labels needs --language minilm (its tokens are labelled)")
 
     @staticmethod
     def from_dict(d: dict) -> VLATrainConfig:
@@ -322,6 +331,10 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     tokenizer = ActionTokenizer(torch.full((1,), -1.0), torch.full((1,), 1.0))  # unit range
 
     data.check_schedule(cfg.steps_schedule)
+    finder = None
+    if cfg.clause_labels and data.multistep:
+        single = {data.tasks[i] for i in data.frames[data.count[data.frames] == 1]}
+        finder = ClauseFinder(lambda t: language.tokenizer([t])["input_ids"][0], single)
 
     def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
         rng = np.random.default_rng([cfg.seed, run.rank, step])
@@ -329,6 +342,8 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
         b = data.batch(idx, rng)
         if word_emb is None:
             b["lang"], b["lang_mask"] = language(b["texts"])
+        if finder is not None:
+            b["clause"] = finder.masks(b["texts"], b["query"], b["count"] + 1, b["lang"].shape[1])
         b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}
         tokens = (
             tokenizer.encode(b["actions"].cpu()).reshape(len(idx), -1).to(run.device)

@@ -100,8 +100,9 @@ class VLAConfig:
     prefix (what System 1 and the done and refuse heads read) then holds the step's clause
     and nothing of the others. Measured with all tokens in the prefix: a colour x hand pair
     never seen together was done in 19 of 20 single-step scenes and in 0.37 of two-step
-    ones, where the other clause names the colour's usual hand. Each pooling's query starts
-    at FiLM's, and they part in training (they sit at different positions)."""
+    ones, where the other clause names the colour's usual hand; with four poolings, 0.46,
+    and every other suite as good or better. Each pooling's query starts at FiLM's, and they
+    part in training (they sit at different positions)."""
 
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):

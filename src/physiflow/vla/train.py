@@ -54,9 +54,10 @@ class VLATrainConfig(FitConfig):
     """Train the poolings that read the step's clause (FiLM's, and ``--clause-tokens``') to
     put their attention inside it: a loss on their attention, each clause located by matching
     the dataset's single-step instructions (the parts its multi-step ones were composed
-    from). Training labels only; nothing reads them at run time. Needs MiniLM. Measured
-    without it: the poolings put 7-20 % of their weight on the other clause, which the
-    training compositions do not penalise (a colour's hand is the same in both clauses)."""
+    from). Training labels only; nothing reads them at run time. Needs MiniLM. Measured on
+    ``checkpoints/psi0-vla-clause`` trained on with it for 36 min: the attention inside the
+    clause went from 0.49 to 1.00, held-out compositions from 0.46 to 0.31 and phrasings
+    never seen from 0.88 to 0.57; off by default."""
     steps_schedule: tuple[int, ...] = (0,)
     """Multi-step data: the training step at which episodes of 1, 2, 3 instruction steps
     enter the mix (``0 2000 4000``: single steps alone first); episodes of more steps than

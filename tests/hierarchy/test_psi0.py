@@ -58,7 +58,7 @@ def test_an_impossible_later_clause_is_refused_from_its_own_steps_prefix():
     )  # fmt: skip
     model = VLA(cfg).eval()
 
-    def heads(h, keep, state, step):
+    def heads(h, keep, state, step, lang=None, lang_mask=None):
         refuse = torch.tensor([10.0 if int(step[0]) == 1 else -10.0])
         return torch.tensor([-10.0]), refuse, torch.tensor([[0.0, 10.0]])  # two steps
 

@@ -333,7 +333,12 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
 
     data.check_schedule(cfg.steps_schedule)
     finder = None
-    if cfg.clause_labels and data.multistep:
+    if cfg.clause_labels and not data.multistep:
+        raise UserError(
+            f"--clause-labels needs multi-step demonstrations (physiflow hierarchy record); "
+            f"{cfg.dataset} has no instruction steps"
+        )
+    if cfg.clause_labels:
         single = {data.tasks[i] for i in data.frames[data.count[data.frames] == 1]}
         finder = ClauseFinder(lambda t: language.tokenizer([t])["input_ids"][0], single)
 

@@ -47,6 +47,9 @@ class _Upper:
     def state(self, obs):
         return torch.zeros(1, self.model.cfg.state_dim)
 
+    def clauses(self, text):
+        return None  # the model reads the whole instruction
+
 
 def test_an_impossible_later_clause_is_refused_from_its_own_steps_prefix():
     """The refuse head answers "impossible" only on the second step's prefix: System 2 asks
@@ -68,3 +71,39 @@ def test_an_impossible_later_clause_is_refused_from_its_own_steps_prefix():
     for t in (0.0, 0.2):
         *_, refused = system2({**obs, "t": t})
     assert refused is not None and system2.step == 0
+
+
+def test_a_split_instruction_is_read_clause_by_clause_and_its_clauses_are_its_steps():
+    """With a clause tagger (``split_clauses``), each step's prefix reads that step's clause
+    alone, the refusal is asked of the later clause's own words, and the instruction has as
+    many steps as clauses whatever the count head says."""
+    torch.manual_seed(0)
+    cfg = VLAConfig(
+        state_dim=3, action_dim=2, chunk=6, image_size=16, width=16, heads=2, depth=1,
+        vit_depth=1, lang_dim=8, state_in="expert", max_steps=2,
+    )  # fmt: skip
+    model = VLA(cfg).eval()
+    read = []
+
+    class Split(_Upper):
+        def clauses(self, text):
+            return ["touch red", "raise arm"]
+
+        def lang(self, text):
+            read.append(text)
+            return super().lang(text)
+
+    def heads(h, keep, state, step, lang=None, lang_mask=None):
+        return torch.tensor([10.0]), torch.tensor([-10.0]), torch.tensor([[10.0, 0.0]])  # 1?
+
+    model.heads = heads
+    system2 = Psi0System2(Split(model), dt=0.02)
+    obs = {"image": np.zeros((16, 16, 3), np.uint8), "instruction": "touch red, then raise arm"}
+    finished = []
+    for t in (0.0, 0.1, 0.2, 0.3, 0.4, 0.5):
+        _, step, done, refused = system2({**obs, "t": t})
+        assert refused is None
+        finished.append((step, done))
+    assert read[:2] == ["touch red", "raise arm"]  # step 0's prefix, then the later refusal
+    assert finished == [(0, False), (0, False), (1, False), (1, False), (1, False), (1, True)]
+    assert read[-1] == "raise arm" and system2.last["steps"] == 2

@@ -205,7 +205,7 @@ def _tiny_batch(refuse: list[float], **extra) -> dict:
 
 def test_physiflow_film_starts_as_the_identity_and_reads_the_steps_clause():
     """``--film``: System 2's patch embeddings scaled and shifted from the step's clause
-    (``vla.blocks.clause_pool``). At initialisation the condition is the model's without
+    (``vla.blocks.attention_pool``). At initialisation the condition is the model's without
     FiLM; once FiLM's weights move, the condition depends on the step's clause."""
     from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
 

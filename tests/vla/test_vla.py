@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from torch.nn import functional as F
 
 from physiflow.errors import UserError
 from physiflow.vla.flow import euler, interpolate, sample_tau, velocity_target
@@ -389,3 +390,78 @@ def test_clause_labels_find_each_steps_clause_and_the_loss_is_the_mass_outside_i
     clause = torch.tensor([[0.0, 1.0, 1.0, 0.0, 0.0], [0.0] * 5])  # the second row: unknown
     loss = m.clause_loss(lang, mask, torch.tensor([0, 1]), clause)
     assert abs(float(loss.detach()) - math.log(2.0)) < 1e-6
+
+
+def test_the_clause_tagger_splits_an_instruction_into_its_steps_clauses():
+    """``ClauseFinder.split``: the tagger's labels (each clause token its step, every other
+    real token "none", padding and unfound instructions ignored) and the clause a sample
+    reads; ``clause_positions`` / ``split_instruction``: the tagger's answer decoded, steps
+    after an empty one dropped, the whole text where it finds no clause."""
+    from physiflow.vla.language import ClauseFinder, split_instruction
+
+    words = ["first", "then", "touch", "red", "blue", "left", "right", "raise", "arm", ","]
+    vocab = {w: i + 2 for i, w in enumerate(words)}
+    names = {i: w for w, i in vocab.items()}
+
+    def tokenize(text):
+        return [0, *(vocab[w] for w in text.replace(",", " ,").split()), 1]
+
+    def decode(ids):
+        return " ".join(names[i] for i in ids)
+
+    finder = ClauseFinder(tokenize, ["touch red left", "raise left arm"], none=2)
+    text = "first touch red left , then raise left arm"
+    texts, tags = finder.split(
+        [text, text, "touch red left", "touch blue"],
+        torch.tensor([0, 1, 0, 0]),
+        torch.tensor([2, 2, 1, 2]),
+        12,
+        decode,
+    )
+    assert texts == ["touch red left", "raise left arm", "touch red left", "touch blue"]
+    assert tags[0].tolist() == [2, 2, 0, 0, 0, 2, 2, 1, 1, 1, 2] + [-100]
+    assert tags[2].tolist() == [2, 0, 0, 0, 2] + [-100] * 7  # a single step: all of it
+    assert (tags[3] == -100).all()  # clauses not found: no labels, the whole text read
+
+    m = _tiny_split_vla(16, split_clauses=True).eval()
+    labels = torch.tensor([2, 2, 0, 0, 0, 2, 2, 1, 1, 1, 2])
+    m.tag_logits = lambda lang, mask: F.one_hot(labels, 3).float()[None]
+    lang, mask = torch.zeros(1, 11, 8), torch.ones(1, 11, dtype=torch.bool)
+    assert m.clause_positions(lang, mask) == [[2, 3, 4], [7, 8, 9]]
+    mask[0, 7:] = False  # padding is never a clause
+    assert m.clause_positions(lang, mask) == [[2, 3, 4]]
+
+    class Tokenizer:
+        def __call__(self, texts, truncation=True):
+            return {"input_ids": [tokenize(texts[0])]}
+
+        def decode(self, ids):
+            return decode(ids)
+
+    class Language:  # MiniLM's interface
+        tokenizer = Tokenizer()
+
+        def __call__(self, texts):
+            return torch.zeros(1, len(tokenize(texts[0])), 8), torch.ones(1, 11, dtype=torch.bool)
+
+    assert split_instruction(Language(), m, text) == ["touch red left", "raise left arm"]
+    labels = torch.full((11,), 2)
+    assert split_instruction(Language(), m, text) == [text]  # no clause found: one step
+
+
+def test_the_done_heads_attention_pooling_starts_as_the_mean():
+    """``done_pool="attend"``: the done head reads the prefix through an attention pooling
+    queried by the state and the step; its query starts at zero, so at first it answers what
+    the mean-pooled head answers, and a query pointed at one token reads that token."""
+    m = _tiny_split_vla(16, done_pool="attend").eval()
+    torch.manual_seed(1)
+    h, keep = torch.randn(1, 5, 16), torch.tensor([[True] * 4 + [False]])
+    state, step = torch.randn(1, 3), torch.tensor([1])
+    with torch.no_grad():
+        own = torch.cat([m.state_mlp(state), m.step_embed(step)], -1)
+        mean = m.done_head(torch.cat([h[:, :4].mean(1), own], -1))[:, 0]
+        torch.testing.assert_close(m.heads(h, keep, state, step)[0], mean)
+        keys = m.done_key(h)[0]
+        m.done_query[2].bias.copy_(1e3 * keys[2] / keys[2].norm())
+        picked = m.done_head(torch.cat([h[:, 2], own], -1))[:, 0]
+        torch.testing.assert_close(m.heads(h, keep, state, step)[0], picked, atol=1e-4, rtol=0)

@@ -112,14 +112,28 @@ class UpperModel:
         self.mean, self.std = np.asarray(meta["state_mean"]), np.asarray(meta["state_std"])
         self.language = loaded.language  # MiniLM: a few seconds to load, after the caller's checks
         self._lang: dict[str, tuple] = {}
+        self._clauses: dict[str, list[str] | None] = {}
 
     def state(self, obs: dict) -> torch.Tensor:
         return torch.from_numpy(((obs["state"] - self.mean) / self.std)[None]).float()
 
     def lang(self, text: str):
         if text not in self._lang:
-            self._lang = {text: self.language([text])}
+            if len(self._lang) >= 8:  # the current instruction and its clauses
+                self._lang.clear()
+            self._lang[text] = self.language([text])
         return self._lang[text]
+
+    def clauses(self, text: str) -> list[str] | None:
+        """The instruction's clauses, one per step, where the model splits it
+        (``VLAConfig.split_clauses``); None where it reads the whole instruction."""
+        if not hasattr(self.model, "tag_out"):
+            return None
+        if text not in self._clauses:
+            from physiflow.vla.language import split_instruction
+
+            self._clauses = {text: split_instruction(self.language, self.model, text)}
+        return self._clauses[text]
 
     def to_targets(self, chunk: torch.Tensor) -> np.ndarray:
         return (chunk[0].numpy() + 1.0) / 2.0 * (self.q99 - self.q01) + self.q01
@@ -219,27 +233,38 @@ class Psi0System2:
     def __call__(self, obs: dict) -> tuple:
         m, d = self.vla.model, self.decider
         image = torch.from_numpy(obs["image"]).permute(2, 0, 1)[None].float() / 255.0
-        lang, mask = self.vla.lang(obs["instruction"])
+        clauses = self.vla.clauses(obs["instruction"])
+
+        def lang_at(k: int):
+            """The words step k's prefix reads: the whole instruction, or its k-th clause."""
+            if clauses is None:
+                return self.vla.lang(obs["instruction"])
+            return self.vla.lang(clauses[min(k, len(clauses) - 1)])
+
+        lang, mask = lang_at(d.step)
         kvs, keep, h = m.encode(image, lang, mask, None, torch.tensor([d.step]))
         state = self.vla.state(obs)
         done, refuse, count = m.heads(h, keep, state, torch.tensor([d.step]), lang, mask)
         p_done, p_refuse = float(torch.sigmoid(done)), float(torch.sigmoid(refuse))
-        steps = int(count.argmax()) + 1
+        # As many steps as clauses where the model splits the instruction.
+        steps = int(count.argmax()) + 1 if clauses is None else min(len(clauses), m.cfg.max_steps)
         if d.deciding_refusal and m._step_in_prefix:
-            p_refuse = max(p_refuse, self._refuse_later_steps(image, lang, mask, state, steps))
+            p_refuse = max(p_refuse, self._refuse_later_steps(image, lang_at, state, steps))
         self.last = {"p_done": p_done, "p_refuse": p_refuse, "steps": steps}
         before = d.step
         d.update(obs["t"], p_done, p_refuse, steps)
         if d.refused is not None:
             return self._conditioning(kvs, keep), d.step, False, d.refused
         if d.step != before and m._step_in_prefix:  # System 1 needs the new step's prefix
+            lang, mask = lang_at(d.step)
             kvs, keep, _ = m.encode(image, lang, mask, None, torch.tensor([d.step]))
         return self._conditioning(kvs, keep), d.step, d.finished, None
 
-    def _refuse_later_steps(self, image, lang, mask, state, steps: int) -> float:
+    def _refuse_later_steps(self, image, lang_at, state, steps: int) -> float:
         m = self.vla.model
 
         def refuse_at(k: int) -> torch.Tensor:
+            lang, mask = lang_at(k)
             _, keep, h = m.encode(image, lang, mask, None, torch.tensor([k]))
             return m.heads(h, keep, state, torch.tensor([k]))[1]
 

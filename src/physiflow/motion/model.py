@@ -45,7 +45,7 @@ from physiflow.errors import UserError
 from physiflow.motion.cvae import SemanticCVAE
 from physiflow.motion.latent_flow import LatentFlow, LatentFlowConfig
 from physiflow.motion.siglip import SigLIP, ViT
-from physiflow.vla.blocks import Block, clause_pool, sinusoidal
+from physiflow.vla.blocks import Block, attention_pool, sinusoidal
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,7 @@ class PhysiFlowConfig:
     queries 0.39 (docs/results/assemblies.md)."""
     film: bool = False
     """Condition the ViT's patch embeddings on the clause of the step being carried out
-    (FiLM through ``vla.blocks.clause_pool``, as Psi_0's VLA does), so that "is this patch the
+    (FiLM through ``vla.blocks.attention_pool``, as Psi_0's VLA does), so that "is this patch the
     named ball?" is asked of every patch from the first layer on. Starts as the identity, so a
     SigLIP-trained ViT starts as it was trained."""
     posterior_depth: int = 1
@@ -182,7 +182,7 @@ class PhysiFlowModel(nn.Module):
         b, k = image.shape[0], self.cfg.latent_tokens
         film = None
         if self.cfg.film:
-            clause = clause_pool(lang, lang_mask, self.film_key(lang), self.film_query(step))
+            clause = attention_pool(lang, lang_mask, self.film_key(lang), self.film_query(step))
             film = self.film(clause).chunk(2, dim=-1)
         parts = [
             self.siglip.vit.tokens(image, film) + self.modality.weight[IMAGE],

@@ -25,16 +25,17 @@ def masked_mean(x: Tensor, keep: Tensor) -> Tensor:
     return (x * m).sum(1) / m.sum(1).clamp(min=1.0)
 
 
-def clause_pool(lang: Tensor, lang_mask: Tensor, keys: Tensor, query: Tensor) -> Tensor:
-    """[B, lang_dim]: an attention pooling of the instruction's token features ``lang``
-    [B, L, lang_dim] (``lang_mask`` [B, L]), scored by ``keys`` [B, L, W] against ``query``
-    [B, W] (the step being carried out), so that a model reads the clause of that step; a zero
-    query is the mean over real tokens."""
-    return (clause_weights(lang_mask, keys, query)[..., None] * lang).sum(1)
+def attention_pool(x: Tensor, mask: Tensor, keys: Tensor, query: Tensor) -> Tensor:
+    """[B, D]: an attention pooling of the tokens ``x`` [B, L, D] (``mask`` [B, L]), scored by
+    ``keys`` [B, L, W] against ``query`` [B, W]: the instruction's token features queried by
+    the step being carried out, so that a model reads the clause of that step, or the prefix
+    queried by the state (the done head's ``attend``); a zero query is the mean over real
+    tokens."""
+    return (clause_weights(mask, keys, query)[..., None] * x).sum(1)
 
 
 def clause_weights(lang_mask: Tensor, keys: Tensor, query: Tensor) -> Tensor:
-    """[B, L]: ``clause_pool``'s attention over the tokens (zero on padding)."""
+    """[B, L]: ``attention_pool``'s attention over the tokens (zero on padding)."""
     scores = (keys * query[:, None]).sum(-1) / math.sqrt(keys.shape[-1])
     scores = scores.masked_fill(~lang_mask.bool(), float("-inf"))
     return torch.softmax(scores, dim=-1)

@@ -79,15 +79,18 @@ class WordEmbedding(nn.Module):
 
 class ClauseFinder:
     """Where each step's clause lies among an instruction's tokens: training labels for the
-    poolings that read the step's clause (``VLATrainConfig.clause_labels``), never read at run
-    time. A clause is found by matching the token ids of known clauses, the instructions of
-    the dataset's single-step demonstrations, which are the parts its multi-step instructions
-    were composed from; at each position the longest match, left to right. An instruction
-    whose matches are not one per step gets no labels."""
+    poolings that read the step's clause (``VLATrainConfig.clause_labels``) and for the
+    clause tagger (``VLAConfig.split_clauses``), never read at run time. A clause is found by
+    matching the token ids of known clauses, the instructions of the dataset's single-step
+    demonstrations, which are the parts its multi-step instructions were composed from; at
+    each position the longest match, left to right. An instruction whose matches are not one
+    per step gets no labels."""
 
-    def __init__(self, tokenize, clauses):
+    def __init__(self, tokenize, clauses, none: int = 0):
         self.tokenize = tokenize
         """text -> token ids, [CLS] and [SEP] included (MiniLM's tokenizer)."""
+        self.none = none
+        """``split``'s label of a token in no clause (the model's ``max_steps``)."""
         known = {tuple(tokenize(c)[1:-1]) for c in clauses}
         self.by_first: dict[int, list[tuple[int, ...]]] = {}
         for ids in sorted(known, key=len, reverse=True):
@@ -113,6 +116,40 @@ class ClauseFinder:
             self.cache[key] = found if len(found) == steps else None
         return self.cache[key]
 
+    def clause_spans(self, text: str, steps: int) -> list[tuple[int, int]] | None:
+        """``spans``, and for a single-step instruction the whole of it ([CLS] and [SEP] left
+        out)."""
+        if steps == 1:
+            return [(1, len(self.tokenize(text)) - 1)]
+        return self.spans(text, steps)
+
+    def split(self, texts: list[str], query: Tensor, steps: Tensor, length: int, decode):
+        """For the tagger and the model that reads one clause (``VLAConfig.split_clauses``):
+        each row's clause of step ``query[b]`` as text (``decode``: token ids -> text; the
+        whole instruction where its clauses were not found), and the tagger's labels [B,
+        length] for the whole instruction: the step of each clause token, ``max_steps`` on
+        every other real token, -100 (ignored) on padding and where the clauses were not
+        found."""
+        tags = torch.full((len(texts), length), -100, dtype=torch.long)
+        out = []
+        for b, (text, k, n) in enumerate(zip(texts, query.tolist(), steps.tolist(), strict=True)):
+            key = ("split", text, n)
+            if key not in self.cache:
+                spans = self.clause_spans(text, n)
+                ids = list(self.tokenize(text))
+                row = torch.full((length,), -100, dtype=torch.long)
+                clauses = None
+                if spans is not None:
+                    row[: min(len(ids), length)] = self.none
+                    for j, (start, end) in enumerate(spans):
+                        row[start : min(end, length)] = j
+                    clauses = [decode(ids[start:end]) for start, end in spans]
+                self.cache[key] = (row, clauses)
+            row, clauses = self.cache[key]
+            tags[b] = row
+            out.append(text if clauses is None else clauses[min(k, len(clauses) - 1)])
+        return out, tags
+
     def masks(self, texts: list[str], step: Tensor, steps: Tensor, length: int) -> Tensor:
         """[B, length]: 1 on the tokens of step ``step[b]``'s clause of ``texts[b]`` (an
         instruction of ``steps[b]`` steps); a row of zeros for single-step instructions and
@@ -124,3 +161,15 @@ class ClauseFinder:
                 start, end = spans[k]
                 out[b, start : min(end, length)] = 1.0
         return out
+
+
+def split_instruction(language: MiniLM, model, text: str) -> list[str]:
+    """The clauses of ``text``, one per step, as the model's tagger finds them
+    (``VLAConfig.split_clauses``), each decoded from its tokens; the whole text as one clause
+    where the tagger finds none."""
+    lang, mask = language([text])
+    ids = language.tokenizer([text], truncation=True)["input_ids"][0][: lang.shape[1]]
+    with torch.no_grad():
+        positions = model.clause_positions(lang, mask)
+    clauses = [language.tokenizer.decode([ids[i] for i in pos]) for pos in positions]
+    return [c for c in clauses if c.strip()] or [text]

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from physiflow.errors import UserError
-from physiflow.vla.blocks import Block, clause_pool, clause_weights, masked_mean, sinusoidal
+from physiflow.vla.blocks import Block, attention_pool, clause_weights, masked_mean, sinusoidal
 from physiflow.vla.flow import euler, guided_euler, interpolate, sample_tau, velocity_target
 
 IMAGE, LANGUAGE, STATE, ACTION = range(4)
@@ -104,6 +104,23 @@ class VLAConfig:
     and every other suite as good or better. Each pooling's query starts at FiLM's, and they
     part in training (they sit at different positions)."""
 
+    split_clauses: bool = False
+    """Multi-step models: System 2 splits the instruction into its steps' clauses with a
+    learned token tagger (which step each token belongs to, or none; trained on the
+    dataset's multi-step instructions, whose clauses are located by matching its single-step
+    ones) and the model reads the active step's clause alone, embedded on its own by the
+    language model, as a single-step instruction is; the number of clauses is the number of
+    steps. The language model's token features are contextual: a clause's tokens embedded
+    inside the whole instruction carry the other clause's words, which no pooling of them
+    can remove (measured with the clause poolings' attention trained to 1.00 inside the
+    clause: held-out compositions 0.31)."""
+
+    done_pool: Literal["mean", "attend"] = "mean"
+    """What the done head reads of the prefix: its ``mean``, or an attention pooling of it
+    (``attend``) whose query is computed from the state and the step, so that the head can
+    look where the named palm is in the image (the state holds both palms in the head
+    camera's frame) rather than at the whole scene at once."""
+
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):
             raise UserError(f"--head must be flow, tokens or both, got {self.head!r}")
@@ -137,6 +154,10 @@ class VLAConfig:
             raise UserError(f"--clause-tokens must be >= 0, got {self.clause_tokens}")
         if self.clause_tokens and not (self.film and self.film_pool == "step"):
             raise UserError("--clause-tokens needs FiLM queried by the step (--film-pool step)")
+        if self.done_pool not in ("mean", "attend"):
+            raise UserError(f"--done-pool must be mean or attend, got {self.done_pool!r}")
+        if self.split_clauses and self.step_in != "prefix":
+            raise UserError("--split-clauses needs the step in the prefix (--step-in prefix)")
 
     @property
     def num_patches(self) -> int:
@@ -184,6 +205,16 @@ class VLA(nn.Module):
             self.done_head = nn.Sequential(nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, 1))
             self.refuse_head = nn.Sequential(nn.Linear(w, w), nn.GELU(), nn.Linear(w, 1))
             self.count_head = nn.Linear(w, c.max_steps)
+            if c.done_pool == "attend":
+                self.done_query = nn.Sequential(nn.Linear(2 * w, w), nn.GELU(), nn.Linear(w, w))
+                self.done_key = nn.Linear(w, w, bias=False)
+                nn.init.zeros_(self.done_query[2].weight)  # starts as the mean
+                nn.init.zeros_(self.done_query[2].bias)
+            if c.split_clauses:
+                # Which step each instruction token belongs to (max_steps: none of them).
+                self.tag_in = nn.Linear(c.lang_dim, w)
+                self.tag_block = Block(w, c.heads)
+                self.tag_out = nn.Linear(w, c.max_steps + 1)
 
     # -- prefix ---------------------------------------------------------------------------
     def encode_prefix(self, image: Tensor, lang: Tensor, lang_mask: Tensor, state: Tensor):
@@ -249,7 +280,7 @@ class VLA(nn.Module):
         keys = self.film_key(lang)
         queries = self.film_query(step)[:, None] + self.clause_query[step]  # [B, n, W]
         pooled = torch.stack(
-            [clause_pool(lang, lang_mask, keys, queries[:, j]) for j in range(queries.shape[1])],
+            [attention_pool(lang, lang_mask, keys, queries[:, j]) for j in range(queries.shape[1])],
             1,
         )
         keep = torch.ones(pooled.shape[:2], dtype=torch.bool, device=lang.device)
@@ -275,7 +306,7 @@ class VLA(nn.Module):
         """[B, lang_dim]: the instruction as FiLM reads it (``film_pool``)."""
         if not hasattr(self, "film_query"):
             return masked_mean(lang, lang_mask)
-        return clause_pool(lang, lang_mask, self.film_key(lang), self.film_query(step))
+        return attention_pool(lang, lang_mask, self.film_key(lang), self.film_query(step))
 
     # -- System 2's heads (multi-step instructions) ----------------------------------------
     @staticmethod
@@ -296,11 +327,38 @@ class VLA(nn.Module):
         instruction has (from the prefix, and with ``clause_tokens`` from the whole
         instruction ``lang`` [B, L, lang_dim] too: the prefix holds one clause)."""
         pooled = self._pool(h, keep)
-        done = self.done_head(torch.cat([pooled, self.state_mlp(state), self.step_embed(step)], -1))
+        own = torch.cat([self.state_mlp(state), self.step_embed(step)], -1)
+        seen = pooled
+        if hasattr(self, "done_query"):
+            seen = attention_pool(h, keep, self.done_key(h), self.done_query(own))
+        done = self.done_head(torch.cat([seen, own], -1))
         count = self.count_head(pooled)
         if lang is not None and hasattr(self, "count_lang"):
             count = count + self.count_lang(masked_mean(lang, lang_mask))
         return done[:, 0], self.refuse_head(pooled)[:, 0], count
+
+    def tag_logits(self, lang: Tensor, lang_mask: Tensor) -> Tensor:
+        """[B, L, max_steps + 1]: for each token of the whole instruction, the step whose
+        clause it belongs to, or none (the last class: [CLS], [SEP], joiners)."""
+        x = self.tag_in(lang)
+        x = x + sinusoidal(torch.arange(x.shape[1], device=x.device), self.cfg.width)
+        keep = lang_mask.bool()
+        x, _ = self.tag_block(x, None if bool(keep.all()) else keep[:, None, None, :])
+        return self.tag_out(x)
+
+    def clause_positions(self, lang: Tensor, lang_mask: Tensor) -> list[list[int]]:
+        """One instruction's (``lang`` [1, L, lang_dim]) clauses, as the token positions the
+        tagger gives each step, in order; steps after the first with no token are dropped
+        (an instruction has as many steps as clauses)."""
+        labels = self.tag_logits(lang, lang_mask)[0].argmax(-1)
+        labels = labels.masked_fill(~lang_mask[0].bool(), self.cfg.max_steps).tolist()
+        out = []
+        for k in range(self.cfg.max_steps):
+            pos = [i for i, lab in enumerate(labels) if lab == k]
+            if not pos:
+                break
+            out.append(pos)
+        return out
 
     @property
     def _step_in_prefix(self) -> bool:
@@ -551,8 +609,19 @@ class VLA(nn.Module):
             )
             out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
             out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
-            out["count"] = F.cross_entropy(count, batch["count"])
-            total = total + self.cfg.aux_coef * (out["done"] + out["refuse"] + out["count"])
+            total = total + self.cfg.aux_coef * (out["done"] + out["refuse"])
+            if hasattr(self, "tag_out"):
+                # The clauses are counted by the tagger; the prefix holds one clause.
+                tags = batch["tags"]
+                if bool((tags >= 0).any()):
+                    logits = self.tag_logits(batch["tag_lang"], batch["tag_mask"])
+                    out["tags"] = F.cross_entropy(
+                        logits.flatten(0, 1), tags.flatten(), ignore_index=-100
+                    )
+                    total = total + self.cfg.aux_coef * out["tags"]
+            else:
+                out["count"] = F.cross_entropy(count, batch["count"])
+                total = total + self.cfg.aux_coef * out["count"]
             if "clause" in batch and hasattr(self, "film_query"):
                 out["clause"] = self.clause_loss(
                     batch["lang"], batch["lang_mask"], batch["query"], batch["clause"]

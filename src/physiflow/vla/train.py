@@ -68,6 +68,13 @@ class VLATrainConfig(FitConfig):
         check_steps_schedule(self.steps_schedule)
         if self.clause_labels and self.language != "minilm":
             raise UserError("--clause-labels needs --language minilm (its tokens are labelled)")
+        if self.model.split_clauses and self.language != "minilm":
+            raise UserError("--split-clauses needs --language minilm (its tokens are tagged)")
+        if self.model.split_clauses and self.clause_labels:
+            raise UserError(
+                "--split-clauses and --clause-labels do not combine: with the instruction split, "
+                "the model reads one clause and there is no other to attend to"
+            )
 
     @staticmethod
     def from_dict(d: dict) -> VLATrainConfig:
@@ -333,22 +340,34 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
 
     data.check_schedule(cfg.steps_schedule)
     finder = None
-    if cfg.clause_labels and not data.multistep:
-        raise UserError(
-            f"--clause-labels needs multi-step demonstrations (physiflow hierarchy record); "
-            f"{cfg.dataset} has no instruction steps"
-        )
-    if cfg.clause_labels:
+    split = cfg.model.split_clauses
+    for flag, on in (("--clause-labels", cfg.clause_labels), ("--split-clauses", split)):
+        if on and not data.multistep:
+            raise UserError(
+                f"{flag} needs multi-step demonstrations (physiflow hierarchy record); "
+                f"{cfg.dataset} has no instruction steps"
+            )
+    if cfg.clause_labels or split:
         single = {data.tasks[i] for i in data.frames[data.count[data.frames] == 1]}
-        finder = ClauseFinder(lambda t: language.tokenizer([t])["input_ids"][0], single)
+        finder = ClauseFinder(
+            lambda t: language.tokenizer([t])["input_ids"][0], single, model.cfg.max_steps
+        )
 
     def inputs(step: int, idx: np.ndarray, generator: torch.Generator) -> tuple:
         rng = np.random.default_rng([cfg.seed, run.rank, step])
         idx = data.admit(idx, admitted_steps(cfg.steps_schedule, step), rng)
         b = data.batch(idx, rng)
+        if split:
+            # The tagger learns the whole instruction's clauses; the model reads one of them.
+            full = b["texts"]
+            b["texts"], tags = finder.split(
+                full, b["query"], b["count"] + 1, model.cfg.max_tokens, language.tokenizer.decode
+            )
+            b["tag_lang"], b["tag_mask"] = language(full)
+            b["tags"] = tags[:, : b["tag_lang"].shape[1]]
         if word_emb is None:
             b["lang"], b["lang_mask"] = language(b["texts"])
-        if finder is not None:
+        if cfg.clause_labels:
             b["clause"] = finder.masks(b["texts"], b["query"], b["count"] + 1, b["lang"].shape[1])
         b = {k: v.to(run.device) if torch.is_tensor(v) else v for k, v in b.items()}
         tokens = (

@@ -465,3 +465,21 @@ def test_the_done_heads_attention_pooling_starts_as_the_mean():
         m.done_query[2].bias.copy_(1e3 * keys[2] / keys[2].norm())
         picked = m.done_head(torch.cat([h[:, 2], own], -1))[:, 0]
         torch.testing.assert_close(m.heads(h, keep, state, step)[0], picked, atol=1e-4, rtol=0)
+
+
+def test_the_done_head_does_not_read_the_skipped_state_dimensions():
+    """``done_state_skip``: the done head's answer does not move with the skipped
+    dimensions (the arm velocities) and does with the others; a range outside the state is a
+    one-line error."""
+    m = _tiny_split_vla(16, done_state_skip=(1, 2)).eval()
+    h, keep, step = torch.randn(1, 5, 16), torch.ones(1, 5, dtype=torch.bool), torch.tensor([0])
+    state = torch.randn(1, 3)
+    with torch.no_grad():
+        base = m.heads(h, keep, state, step)[0]
+        moved = state.clone()
+        moved[0, 1] += 5.0
+        torch.testing.assert_close(m.heads(h, keep, moved, step)[0], base)
+        moved[0, 0] += 5.0
+        assert not torch.allclose(m.heads(h, keep, moved, step)[0], base)
+    with pytest.raises(UserError, match="done-state-skip"):
+        _tiny_split_vla(16, done_state_skip=(2, 9))

@@ -121,6 +121,13 @@ class VLAConfig:
     look where the named palm is in the image (the state holds both palms in the head
     camera's frame) rather than at the whole scene at once."""
 
+    done_state_skip: tuple[int, int] = (0, 0)
+    """State dimensions [start, end) the done head does not read (zeroed, the state's mean).
+    ``--done-state-skip 14 28``: the arm velocities of g1-reach's state (14 joint offsets,
+    their 14 velocities, both palms). Whether a step is done is a matter of where the palm
+    is, not of how it moves; in the demonstrations an arm stops only at its goal, so a
+    stopped arm is an answer that holds there and nowhere else."""
+
     def __post_init__(self) -> None:
         if self.head not in ("flow", "tokens", "both"):
             raise UserError(f"--head must be flow, tokens or both, got {self.head!r}")
@@ -154,6 +161,12 @@ class VLAConfig:
             raise UserError(f"--clause-tokens must be >= 0, got {self.clause_tokens}")
         if self.clause_tokens and not (self.film and self.film_pool == "step"):
             raise UserError("--clause-tokens needs FiLM queried by the step (--film-pool step)")
+        start, end = self.done_state_skip
+        if not (0 <= start <= end and (self.state_dim == 0 or end <= self.state_dim)):
+            raise UserError(
+                f"--done-state-skip must be two indices 0 <= start <= end <= the state's "
+                f"{self.state_dim} dimensions, got {self.done_state_skip}"
+            )
         if self.done_pool not in ("mean", "attend"):
             raise UserError(f"--done-pool must be mean or attend, got {self.done_pool!r}")
         if self.split_clauses and self.step_in != "prefix":
@@ -327,6 +340,10 @@ class VLA(nn.Module):
         instruction has (from the prefix, and with ``clause_tokens`` from the whole
         instruction ``lang`` [B, L, lang_dim] too: the prefix holds one clause)."""
         pooled = self._pool(h, keep)
+        start, end = self.cfg.done_state_skip
+        if end > start:
+            state = state.clone()
+            state[:, start:end] = 0.0
         own = torch.cat([self.state_mlp(state), self.step_embed(step)], -1)
         seen = pooled
         if hasattr(self, "done_query"):

@@ -150,8 +150,10 @@ class Served:
         return self.process.poll() is None
 
     def kill(self) -> None:
+        """SIGKILL, without waiting for the process to go: the control loop kills System 2
+        mid-episode, and waiting there for the kernel to tear down a process that holds a
+        model would spend System 0's time on it. ``close`` reaps it."""
         self.process.kill()
-        self.process.wait()
 
     def close(self) -> None:
         if self.alive():
@@ -160,6 +162,7 @@ class Served:
                 self.process.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 self.kill()
+        self.process.wait()
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,16 @@ ROOT = HERE.parent
 RESULTS = HERE / "results" / "triple_system"
 ASSEMBLIES = ("psi0", "physiflow")
 TRAINING = {
-    "psi0": [ROOT / "training" / "psi0-vla"],
+    "psi0": [
+        ROOT / "training" / name
+        for name in (
+            "psi0-vla-wide-base",
+            "psi0-vla-wide",
+            "psi0-vla-clause",
+            "psi0-vla-split",
+            "psi0-vla-done-head",
+        )
+    ],
     "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow-goal"],
 }
 """The runs that trained each assembly's System 2 and System 1."""

@@ -483,3 +483,83 @@ def test_the_done_head_does_not_read_the_skipped_state_dimensions():
         assert not torch.allclose(m.heads(h, keep, moved, step)[0], base)
     with pytest.raises(UserError, match="done-state-skip"):
         _tiny_split_vla(16, done_state_skip=(2, 9))
+
+
+def test_the_refuse_loss_over_clauses_is_on_the_largest_clause_answer():
+    """``refuse_over_clauses``: every other clause of an impossible multi-step instruction is
+    gathered (``other_clauses``; feasible and single-step rows get none), and that row's
+    refuse loss is on the largest of its clauses' logits, each clause's prefix computed for
+    its own step; every other row's loss is unchanged. Without ``--split-clauses`` the flag
+    is a one-line error."""
+    from physiflow.vla.language import ClauseFinder
+    from physiflow.vla.train import VLATrainConfig, other_clauses
+
+    words = ["then", "touch", "red", "blue", "kick", ","]
+    vocab = {w: i + 2 for i, w in enumerate(words)}
+    names = {i: w for w, i in vocab.items()}
+
+    def tokenize(text):
+        return [0, *(vocab[w] for w in text.replace(",", " ,").split()), 1]
+
+    class Tokenizer:
+        def decode(self, ids):
+            return " ".join(names[i] for i in ids)
+
+    seen = []
+
+    class Language:  # MiniLM's interface: one feature row per clause, recorded
+        tokenizer = Tokenizer()
+
+        def __call__(self, texts):
+            seen.extend(texts)
+            return torch.randn(len(texts), 4, 8), torch.ones(len(texts), 4, dtype=torch.bool)
+
+    finder = ClauseFinder(tokenize, ["touch red", "kick blue"], none=2)
+    texts = ["touch red , then kick blue", "touch red , then kick blue", "kick blue"]
+    b = {
+        "refuse": torch.tensor([1.0, 0.0, 1.0]),
+        "query": torch.tensor([0, 0, 0]),
+        "count": torch.tensor([1, 1, 0]),
+    }
+    others = other_clauses(finder, texts, b, 12, Language())
+    assert seen == ["kick blue"]  # row 0's second clause; row 1 is feasible, row 2 one step
+    assert others["others_row"].tolist() == [0] and others["others_step"].tolist() == [1]
+    assert other_clauses(finder, texts[1:2], {k: v[1:2] for k, v in b.items()}, 12, None) == {}
+
+    m = _tiny_split_vla(16).eval()
+    batch = {k: torch.cat([v, v]) for k, v in _batch_like(m).items()}
+    batch.update(
+        actions=torch.randn(2, 6, 2),
+        step=torch.tensor([0, 0]),
+        query=torch.tensor([0, 0]),
+        done=torch.tensor([0.0, 0.0]),
+        refuse=torch.tensor([1.0, 0.0]),
+        count=torch.tensor([1, 1]),
+    )
+    with torch.no_grad():
+        plain = m.loss(batch)["refuse"]
+        _, keep, h = m.encode(
+            batch["image"], batch["lang"], batch["lang_mask"], None, batch["query"]
+        )
+        own = m.refuse_head(m._pool(h, keep))[:, 0]
+        torch.testing.assert_close(plain, F.binary_cross_entropy_with_logits(own, batch["refuse"]))
+        for seed in range(50):  # another clause whose answer is above the row's own
+            lang = torch.randn(1, 3, 8, generator=torch.Generator().manual_seed(seed)) * 3
+            mask = torch.ones(1, 3, dtype=torch.bool)
+            _, keep1, h1 = m.encode(batch["image"][:1], lang, mask, None, torch.tensor([1]))
+            other = m.refuse_head(m._pool(h1, keep1))[0, 0]
+            if other > own[0] + 1e-3:
+                break
+        assert other > own[0] + 1e-3
+        extra = {
+            "others_row": torch.tensor([0]),
+            "others_step": torch.tensor([1]),
+            "others_lang": lang,
+            "others_mask": mask,
+        }
+        expected = F.binary_cross_entropy_with_logits(torch.stack([other, own[1]]), batch["refuse"])
+        raised = m.loss(dict(batch, **extra))["refuse"]
+        torch.testing.assert_close(raised, expected)
+        assert raised < plain  # the impossible row's answer went up toward its label
+    with pytest.raises(UserError, match="--refuse-over-clauses needs --split-clauses"):
+        VLATrainConfig(refuse_over_clauses=True)

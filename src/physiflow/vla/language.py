@@ -133,22 +133,30 @@ class ClauseFinder:
         tags = torch.full((len(texts), length), -100, dtype=torch.long)
         out = []
         for b, (text, k, n) in enumerate(zip(texts, query.tolist(), steps.tolist(), strict=True)):
-            key = ("split", text, n)
-            if key not in self.cache:
-                spans = self.clause_spans(text, n)
-                ids = list(self.tokenize(text))
-                row = torch.full((length,), -100, dtype=torch.long)
-                clauses = None
-                if spans is not None:
-                    row[: min(len(ids), length)] = self.none
-                    for j, (start, end) in enumerate(spans):
-                        row[start : min(end, length)] = j
-                    clauses = [decode(ids[start:end]) for start, end in spans]
-                self.cache[key] = (row, clauses)
-            row, clauses = self.cache[key]
+            row, clauses = self._split(text, n, length, decode)
             tags[b] = row
             out.append(text if clauses is None else clauses[min(k, len(clauses) - 1)])
         return out, tags
+
+    def clauses(self, text: str, steps: int, length: int, decode) -> list[str] | None:
+        """The clauses of ``text`` (an instruction of ``steps`` steps) as text, one per step,
+        or None where they were not found."""
+        return self._split(text, steps, length, decode)[1]
+
+    def _split(self, text: str, steps: int, length: int, decode):
+        key = ("split", text, steps, length)
+        if key not in self.cache:
+            spans = self.clause_spans(text, steps)
+            ids = list(self.tokenize(text))
+            row = torch.full((length,), -100, dtype=torch.long)
+            clauses = None
+            if spans is not None:
+                row[: min(len(ids), length)] = self.none
+                for j, (start, end) in enumerate(spans):
+                    row[start : min(end, length)] = j
+                clauses = [decode(ids[start:end]) for start, end in spans]
+            self.cache[key] = (row, clauses)
+        return self.cache[key]
 
     def masks(self, texts: list[str], step: Tensor, steps: Tensor, length: int) -> Tensor:
         """[B, length]: 1 on the tokens of step ``step[b]``'s clause of ``texts[b]`` (an

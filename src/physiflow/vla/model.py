@@ -354,6 +354,21 @@ class VLA(nn.Module):
             count = count + self.count_lang(masked_mean(lang, lang_mask))
         return done[:, 0], self.refuse_head(pooled)[:, 0], count
 
+    def _refuse_over_clauses(self, batch: dict[str, Tensor], refuse: Tensor) -> Tensor:
+        """The refuse logits [B] with each row that has other clauses (``others_row``) raised
+        to the largest of its clauses' logits, each clause's prefix computed for its own step
+        (``others_step``) from the row's image."""
+        rows = batch["others_row"]
+        _, keep, h = self.encode(
+            batch["image"][rows],
+            batch["others_lang"],
+            batch["others_mask"],
+            batch["state"][rows],
+            batch["others_step"],
+        )
+        others = self.refuse_head(self._pool(h, keep))[:, 0]
+        return refuse.scatter_reduce(0, rows, others, reduce="amax", include_self=True)
+
     def tag_logits(self, lang: Tensor, lang_mask: Tensor) -> Tensor:
         """[B, L, max_steps + 1]: for each token of the whole instruction, the step whose
         clause it belongs to, or none (the last class: [CLS], [SEP], joiners)."""
@@ -625,6 +640,8 @@ class VLA(nn.Module):
                 h, keep, batch["state"], batch["query"], batch["lang"], batch["lang_mask"]
             )
             out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
+            if "others_row" in batch:
+                refuse = self._refuse_over_clauses(batch, refuse)
             out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
             total = total + self.cfg.aux_coef * (out["done"] + out["refuse"])
             if hasattr(self, "tag_out"):

@@ -58,6 +58,13 @@ class VLATrainConfig(FitConfig):
     ``checkpoints/psi0-vla-clause`` trained on with it for 36 min: the attention inside the
     clause went from 0.49 to 1.00, held-out compositions from 0.46 to 0.31 and phrasings
     never seen from 0.88 to 0.57; off by default."""
+    refuse_over_clauses: bool = False
+    """With ``--split-clauses``: train the refuse head on the largest of its answers for the
+    instruction's clauses (each clause read with its step, as System 2 reads them when it
+    decides), not on each clause alone. "Cannot be carried out" is recorded per
+    instruction, so read clause by clause the feasible clause of an instruction with an
+    impossible one is labelled impossible; the largest answer is what System 2 refuses on
+    (a multiple-instance loss: one clause impossible is enough, which one is not told)."""
     steps_schedule: tuple[int, ...] = (0,)
     """Multi-step data: the training step at which episodes of 1, 2, 3 instruction steps
     enter the mix (``0 2000 4000``: single steps alone first); episodes of more steps than
@@ -70,6 +77,11 @@ class VLATrainConfig(FitConfig):
             raise UserError("--clause-labels needs --language minilm (its tokens are labelled)")
         if self.model.split_clauses and self.language != "minilm":
             raise UserError("--split-clauses needs --language minilm (its tokens are tagged)")
+        if self.refuse_over_clauses and not self.model.split_clauses:
+            raise UserError(
+                "--refuse-over-clauses needs --split-clauses (without it the model reads the "
+                "whole instruction, every clause at once)"
+            )
         if self.model.split_clauses and self.clause_labels:
             raise UserError(
                 "--split-clauses and --clause-labels do not combine: with the instruction split, "
@@ -241,6 +253,36 @@ class VLAData:
         return np.clip((a - self.q01) / (self.q99 - self.q01) * 2.0 - 1.0, -1.5, 1.5)
 
 
+def other_clauses(finder: ClauseFinder, texts: list[str], b: dict, length: int, language):
+    """For the refuse head's loss over an instruction's clauses
+    (``VLATrainConfig.refuse_over_clauses``): every clause of each impossible multi-step
+    instruction other than the one its row reads, as ``others_row`` (the row it belongs to),
+    ``others_step`` (its step) and its MiniLM features ``others_lang`` / ``others_mask``;
+    empty where the batch has none."""
+    rows, steps, clauses = [], [], []
+    answers = zip(
+        texts, b["refuse"].tolist(), b["query"].tolist(), (b["count"] + 1).tolist(), strict=True
+    )
+    for i, (text, refuse, query, count) in enumerate(answers):
+        if refuse < 0.5 or count < 2:
+            continue
+        found = finder.clauses(text, count, length, language.tokenizer.decode)
+        if found is None:
+            continue
+        for k, clause in enumerate(found):
+            if k != query:
+                rows.append(i), steps.append(k), clauses.append(clause)
+    if not rows:
+        return {}
+    lang, mask = language(clauses)
+    return {
+        "others_row": torch.tensor(rows),
+        "others_step": torch.tensor(steps),
+        "others_lang": lang,
+        "others_mask": mask,
+    }
+
+
 def build(
     cfg: VLATrainConfig,
     state_dim: int,
@@ -365,6 +407,8 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
             )
             b["tag_lang"], b["tag_mask"] = language(full)
             b["tags"] = tags[:, : b["tag_lang"].shape[1]]
+            if cfg.refuse_over_clauses:
+                b.update(other_clauses(finder, full, b, model.cfg.max_tokens, language))
         if word_emb is None:
             b["lang"], b["lang_mask"] = language(b["texts"])
         if cfg.clause_labels:

@@ -35,6 +35,7 @@ TRAINING = {
             "psi0-vla-clause",
             "psi0-vla-split",
             "psi0-vla-done-head",
+            "psi0-vla-refuse",
         )
     ],
     "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow-goal"],

@@ -144,7 +144,7 @@ def real(a) -> dict:
     from physiflow.hierarchy.real import RealArgs, run_real
 
     upper = {"assembly": a.assembly, "vla": a.vla, "physiflow": a.physiflow}
-    result = run_real(RealArgs(**upper, minutes=a.minutes, seed=SEED, mode=a.mode))
+    result = run_real(RealArgs(**upper, minutes=a.minutes, seed=a.seed, mode=a.mode))
     print(json.dumps(result), flush=True)
     virtual = _eval("virtual, same episodes", episodes=result["episodes"], mode=a.mode)
     # Simulated seconds per wall-clock second of the whole evaluation, worker start-up included.
@@ -155,7 +155,7 @@ def real(a) -> dict:
     half = 1.96 * np.sqrt(max(p * (1 - p), 1e-9) / max(n, 1))
     result["virtual_95ci"] = [round(max(0.0, p - half), 3), round(min(1.0, p + half), 3)]
     crash = run_real(
-        RealArgs(**upper, minutes=0.5, seed=SEED + 500, mode=a.mode, steps=2, crash2=1.0)
+        RealArgs(**upper, minutes=0.5, seed=a.seed + 500, mode=a.mode, steps=2, crash2=1.0)
     )
     print(json.dumps(crash), flush=True)
     result["system2_process_killed"] = crash
@@ -216,16 +216,26 @@ def main() -> None:
     p.add_argument(
         "--workers", type=int, default=0, help="evaluation processes (default: one per core)"
     )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=SEED,
+        help=f"the first scene's seed (default {SEED}; another gives other held-out scenes, "
+        "results *_seedN, e.g. to confirm a checkpoint chosen on the default ones)",
+    )
     a = p.parse_args()
     global SCRIPTED
     SCRIPTED = a.scripted
-    COMMON.update(vla=a.vla, workers=a.workers, assembly=a.assembly, physiflow=a.physiflow)
+    COMMON.update(
+        vla=a.vla, workers=a.workers, assembly=a.assembly, physiflow=a.physiflow, seed=a.seed
+    )
     result = SECTIONS[a.section](a)
     if a.section != "plot":
         RESULTS.mkdir(parents=True, exist_ok=True)
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
         name = a.section + ("_scripted" if a.scripted else "")
         name += "_physiflow" if a.assembly == "physiflow" else ""
+        name += f"_seed{a.seed}" if a.seed != SEED else ""
         (RESULTS / f"{name}.json").write_text(
             json.dumps({**meta, **result}, indent=2, default=str) + "\n"
         )

@@ -51,15 +51,20 @@ class _Upper:
         return None  # the model reads the whole instruction
 
 
-def test_an_impossible_later_clause_is_refused_from_its_own_steps_prefix():
-    """The refuse head answers "impossible" only on the second step's prefix: System 2 asks
-    it there too while it decides, and refuses while the robot is still on step one."""
+def _two_step_vla() -> VLA:
+    """A tiny Psi0-split VLA with two-step heads, seeded."""
     torch.manual_seed(0)
     cfg = VLAConfig(
         state_dim=3, action_dim=2, chunk=6, image_size=16, width=16, heads=2, depth=1,
         vit_depth=1, lang_dim=8, state_in="expert", max_steps=2,
     )  # fmt: skip
-    model = VLA(cfg).eval()
+    return VLA(cfg).eval()
+
+
+def test_an_impossible_later_clause_is_refused_from_its_own_steps_prefix():
+    """The refuse head answers "impossible" only on the second step's prefix: System 2 asks
+    it there too while it decides, and refuses while the robot is still on step one."""
+    model = _two_step_vla()
 
     def heads(h, keep, state, step, lang=None, lang_mask=None):
         refuse = torch.tensor([10.0 if int(step[0]) == 1 else -10.0])
@@ -77,12 +82,7 @@ def test_a_split_instruction_is_read_clause_by_clause_and_its_clauses_are_its_st
     """With a clause tagger (``split_clauses``), each step's prefix reads that step's clause
     alone, the refusal is asked of the later clause's own words, and the instruction has as
     many steps as clauses whatever the count head says."""
-    torch.manual_seed(0)
-    cfg = VLAConfig(
-        state_dim=3, action_dim=2, chunk=6, image_size=16, width=16, heads=2, depth=1,
-        vit_depth=1, lang_dim=8, state_in="expert", max_steps=2,
-    )  # fmt: skip
-    model = VLA(cfg).eval()
+    model = _two_step_vla()
     read = []
 
     class Split(_Upper):

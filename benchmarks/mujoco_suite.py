@@ -105,10 +105,14 @@ class Clock:
 # -- learners -------------------------------------------------------------------------------
 
 
-def run_physiflow(task: str, seed: int, steps: int) -> dict:
+def run_physiflow(task: str, seed: int, steps: int, ppo: dict | None = None) -> dict:
+    """physiflow's default for the task; ``ppo`` replaces fields of its PPO config (for
+    ``benchmarks/ppo_variants.py``)."""
     name, reason = choose_preset("auto", task)
+    base = preset(name, task)
     cfg = dataclasses.replace(
-        preset(name, task),
+        base,
+        ppo=dataclasses.replace(base.ppo, **(ppo or {})),
         seed=seed,
         total_steps=steps,
         progress=False,

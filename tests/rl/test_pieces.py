@@ -78,6 +78,28 @@ def test_asymmetric_critic_reads_privileged_obs():
     assert model.critic[0].in_features == 8 and model.actor[0].in_features == 3
 
 
+def test_the_critic_can_be_wider_than_the_actor(tmp_path):
+    """--critic-hidden-sizes builds the critic alone wider, survives the checkpoint's spec
+    and config, and is an error with a shared trunk."""
+    from physiflow.rl.config import ConfigError, PPOConfig, TrainConfig, from_dict, to_dict
+
+    spec = ModelSpec(
+        obs_shapes={"policy": (3,)},
+        action_space=ActionSpace("continuous", shape=(2,)),
+        hidden_sizes=(16, 16),
+        critic_hidden_sizes=(32, 32),
+    )
+    model = ActorCritic(spec)
+    widths = lambda mlp: [m.out_features for m in mlp if isinstance(m, torch.nn.Linear)]  # noqa: E731
+    assert widths(model.actor) == [16, 16, 2] and widths(model.critic) == [32, 32, 1]
+    assert ModelSpec.from_dict(spec.to_dict()) == spec
+    cfg = TrainConfig(ppo=PPOConfig(critic_hidden_sizes=(256, 256)))
+    assert from_dict(to_dict(cfg)).ppo.critic_hidden_sizes == (256, 256)
+    assert from_dict(to_dict(TrainConfig())).ppo.critic_hidden_sizes is None
+    with pytest.raises(ConfigError, match="--layout separate"):
+        PPOConfig(layout="shared", critic_hidden_sizes=(32,))
+
+
 def _train_steps(net, opt, steps, seed, bias_waits=0):
     gen = torch.Generator().manual_seed(seed)
     for t in range(steps):
@@ -244,6 +266,7 @@ def test_running_norm_inverse_undoes_forward():
         ("continuous", "separate", "tanh", {"bounds": "clip", "entropy_coef": 0.01}),
         ("continuous", "shared", "elu", {"bounds": "clip", "clip_value": True}),
         ("continuous", "separate", "tanh", {"bounds": "tanh"}),
+        ("continuous", "separate", "tanh", {"bounds": "clip", "critic_hidden": (24, 20)}),
     ],
 )
 def test_analytic_gradients_match_autograd(kind, layout, activation, options):
@@ -257,6 +280,7 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
     warming_up = options.pop("warming_up", False)
     asymmetric = options.pop("asymmetric", False) and layout == "separate"
     bounds = options.pop("bounds", "env")
+    critic_hidden = options.pop("critic_hidden", None)
     torch.manual_seed(0)
     discrete = kind == "discrete"
     shapes = {"policy": (5,), "privileged": (3,)}
@@ -271,6 +295,7 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
         critic_obs=("policy", "privileged") if asymmetric else ("policy",),
         layout=layout,
         hidden_sizes=(16, 8),
+        critic_hidden_sizes=critic_hidden,
         activation=activation,
         init_log_std=-0.3,
     )

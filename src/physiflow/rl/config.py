@@ -85,6 +85,9 @@ class PPOConfig:
     layout: Literal["separate", "shared"] = "separate"
     """``shared``: the text's one-trunk network; ``separate``: actor and critic MLPs."""
     hidden_sizes: tuple[int, ...] = (64, 64)
+    critic_hidden_sizes: tuple[int, ...] | None = None
+    """The critic's hidden layers when they differ from the actor's (``separate`` layout;
+    None: the same as --hidden-sizes)."""
     activation: Literal["tanh", "relu", "elu"] = "tanh"
     init_log_std: float = 0.0
     """Initial log-std of the Gaussian policy (continuous actions)."""
@@ -141,6 +144,15 @@ class PPOConfig:
         )
         _check(self.desired_kl > 0.0, f"--desired-kl must be > 0, got {self.desired_kl}")
         _check(len(self.hidden_sizes) >= 1, "--hidden-sizes needs at least one layer")
+        if self.critic_hidden_sizes is not None:
+            _check(
+                len(self.critic_hidden_sizes) >= 1,
+                "--critic-hidden-sizes needs at least one layer",
+            )
+            _check(
+                self.layout == "separate",
+                "--critic-hidden-sizes needs --layout separate (a shared trunk has one width)",
+            )
         if self.init_std is not None:
             _check(self.init_std > 0, f"--init-std must be > 0, got {self.init_std}")
         if self.max_grad_norm is not None:
@@ -252,8 +264,8 @@ def to_dict(cfg: TrainConfig) -> dict:
 def from_dict(d: dict) -> TrainConfig:
     d = dict(d)
     ppo = dict(d.pop("ppo"))
-    for key in ("hidden_sizes", "critic_obs", "actor_obs"):
-        if key in ppo:
+    for key in ("hidden_sizes", "critic_hidden_sizes", "critic_obs", "actor_obs"):
+        if ppo.get(key) is not None:
             ppo[key] = tuple(ppo[key])
     if "normalize_advantages" in ppo:
         # Configs from before advantage_norm took "none": a switch and a mode. There,

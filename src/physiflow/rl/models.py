@@ -33,6 +33,8 @@ class ModelSpec:
     critic_obs: tuple[str, ...] = ("policy",)
     layout: str = "separate"
     hidden_sizes: tuple[int, ...] = (64, 64)
+    critic_hidden_sizes: tuple[int, ...] | None = None
+    """The critic's hidden layers, where they differ from the actor's (``separate`` only)."""
     activation: str = "tanh"
     init_log_std: float | tuple[float, ...] = 0.0
     """Initial log-std of the Gaussian: one value for every action dimension, or one each."""
@@ -49,6 +51,8 @@ class ModelSpec:
             raise ValueError(f"layout must be 'separate' or 'shared', got {self.layout!r}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}")
+        if self.layout == "shared" and self.critic_hidden_sizes is not None:
+            raise ValueError("a shared trunk has one set of hidden sizes for both heads")
         if self.layout == "shared" and self.actor_obs != self.critic_obs:
             raise ValueError("a shared trunk needs the same observation groups for both heads")
         for group in (*self.actor_obs, *self.critic_obs):
@@ -92,6 +96,9 @@ class ModelSpec:
             actor_obs=tuple(d.pop("actor_obs")),
             critic_obs=tuple(d.pop("critic_obs")),
             hidden_sizes=tuple(d.pop("hidden_sizes")),
+            critic_hidden_sizes=None
+            if (c := d.pop("critic_hidden_sizes", None)) is None
+            else tuple(c),
             **d,
         )
 
@@ -156,7 +163,8 @@ class ActorCritic(nn.Module):
         else:
             self.trunk = None
             self.actor = MLP(actor_in, spec.hidden_sizes, act_dim, spec.activation, 0.01)
-            self.critic = MLP(critic_in, spec.hidden_sizes, 1, spec.activation, 1.0)
+            critic_hidden = spec.critic_hidden_sizes or spec.hidden_sizes
+            self.critic = MLP(critic_in, critic_hidden, 1, spec.activation, 1.0)
         if not self.discrete:
             self.log_std = nn.Parameter(
                 torch.full((act_dim,), spec.init_log_std)

@@ -50,6 +50,7 @@ def build_model(cfg: TrainConfig, spec) -> ActorCritic:
         critic_obs=actor_obs if p.layout == "shared" else p.critic_obs,
         layout=p.layout,
         hidden_sizes=p.hidden_sizes,
+        critic_hidden_sizes=p.critic_hidden_sizes,
         activation=p.activation,
         init_log_std=initial_log_std(p, spec.action_space),
         normalize_obs=p.normalize_obs,

@@ -15,6 +15,7 @@ seeds are 0-2):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -22,6 +23,8 @@ from pathlib import Path
 
 import torch
 from mujoco_suite import TASKS, _write_atomic, run_physiflow
+
+from physiflow.rl.config import PPOConfig
 
 OUT = Path(__file__).parent / "results" / "ppo_variants"
 
@@ -59,6 +62,8 @@ def main() -> None:
         field, sep, value = item.partition("=")
         if not sep:
             parser.error(f"--set {item!r}: expected field=value")
+        if field not in {f.name for f in dataclasses.fields(PPOConfig)}:
+            parser.error(f"--set {item!r}: {field!r} is not a PPOConfig field")
         ppo[field] = json.loads(value)
         if isinstance(ppo[field], list):
             ppo[field] = tuple(ppo[field])

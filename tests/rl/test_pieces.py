@@ -78,7 +78,7 @@ def test_asymmetric_critic_reads_privileged_obs():
     assert model.critic[0].in_features == 8 and model.actor[0].in_features == 3
 
 
-def test_the_critic_can_be_wider_than_the_actor(tmp_path):
+def test_the_critic_can_be_wider_than_the_actor():
     """--critic-hidden-sizes builds the critic alone wider, survives the checkpoint's spec
     and config, and is an error with a shared trunk."""
     from physiflow.rl.config import ConfigError, PPOConfig, TrainConfig, from_dict, to_dict
@@ -90,7 +90,10 @@ def test_the_critic_can_be_wider_than_the_actor(tmp_path):
         critic_hidden_sizes=(32, 32),
     )
     model = ActorCritic(spec)
-    widths = lambda mlp: [m.out_features for m in mlp if isinstance(m, torch.nn.Linear)]  # noqa: E731
+
+    def widths(mlp):
+        return [m.out_features for m in mlp if isinstance(m, torch.nn.Linear)]
+
     assert widths(model.actor) == [16, 16, 2] and widths(model.critic) == [32, 32, 1]
     assert ModelSpec.from_dict(spec.to_dict()) == spec
     cfg = TrainConfig(ppo=PPOConfig(critic_hidden_sizes=(256, 256)))

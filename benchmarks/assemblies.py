@@ -4,8 +4,8 @@
 faults and System 0 for both; each section's JSON in ``results/triple_system/``, PhysiFlow's
 suffixed ``_physiflow``); ``table`` reads what exists into ``results/assemblies.json`` and
 prints the comparison: success, falls, completion time, each system's latency and its compute
-per second of robot time, chunk-boundary jump, and what each assembly's upper systems cost to
-train (from their runs' ``summary.json``).
+per second of robot time, chunk-boundary jump, the arm targets' mean squared jerk, and what
+each assembly's upper systems cost to train (from their runs' ``summary.json``).
 
     python benchmarks/assemblies.py run single twostep stalls delays
     python benchmarks/assemblies.py table
@@ -38,7 +38,7 @@ TRAINING = {
             "psi0-vla-refuse",
         )
     ],
-    "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow-goal"],
+    "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow-film"],
 }
 """The runs that trained each assembly's System 2 and System 1."""
 ROWS = {
@@ -77,6 +77,7 @@ def _row(r: dict) -> dict:
         "falls": r["falls"],
         "mean_length_s": r["mean_length_s"],
         "chunk_jump_rad": r.get("chunk_jump_rad"),
+        "arm_jerk_rad2_s6": r.get("arm_jerk_rad2_s6"),
         **{f"{name}_p50_ms": v["p50_ms"] for name, v in lat.items()},
         **compute,
     }

@@ -99,13 +99,10 @@ class Recorder:
         return step
 
     def mean_squared_jerk(self, dt: float) -> float:
-        values = []
-        for batch in self.episodes:
-            for seq in batch:
-                if len(seq) >= 4:
-                    jerk = np.diff(np.stack(seq), n=3, axis=0) / dt**3
-                    values.append(float((jerk**2).mean()))
-        return float(np.mean(values))
+        from physiflow.hierarchy.execution import mean_squared_jerk
+
+        values = [mean_squared_jerk(np.stack(seq), dt) for b in self.episodes for seq in b if seq]
+        return float(np.mean([v for v in values if v is not None]))
 
 
 def evaluate_run(run: Path, episodes: int) -> dict:

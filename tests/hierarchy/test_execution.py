@@ -71,3 +71,22 @@ def test_past_the_newest_chunk_every_mode_holds_then_eases_to_the_safe_pose():
 def test_unknown_mode_is_a_one_line_error():
     with pytest.raises(UserError, match="execution mode must be one of sync, latest"):
         Executor("fastest", np.zeros(1), 0)
+
+
+def test_mean_squared_jerk_of_a_cubic_is_its_constant_third_derivative_squared():
+    from physiflow.hierarchy.execution import mean_squared_jerk
+
+    dt = 0.5
+    t = dt * np.arange(6)
+    # x = t^3 has x''' = 6 everywhere, and the third finite difference of a cubic is exact:
+    # 6 dt^3 / dt^3 = 6, squared 36; the second dimension, 2 t^3 - t, gives 12^2 = 144.
+    rows = np.stack([t**3, 2 * t**3 - t], axis=1)
+    assert mean_squared_jerk(rows, dt) == pytest.approx((36 + 144) / 2)
+    assert mean_squared_jerk(rows[:3], dt) is None
+
+
+def test_the_executor_keeps_every_step_it_played():
+    ex = Executor("latest", np.zeros(1), lookahead=0)
+    for k in range(5):
+        play(ex, DT * k, ramp(0.0, 0.0) if k == 0 else None)
+    assert len(ex.executed) == 5

@@ -16,7 +16,7 @@ import numpy as np
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.hierarchy.clock import Timing
-from physiflow.hierarchy.execution import MODES, Executor
+from physiflow.hierarchy.execution import MODES, Executor, mean_squared_jerk
 from physiflow.hierarchy.physiflow import physiflow_systems
 from physiflow.hierarchy.psi0 import (
     ScriptedSystem1,
@@ -150,6 +150,8 @@ class Outcome:
     jumps: list[float]
     dt: float
     """The control step (s)."""
+    jerk: float | None = None
+    """Mean squared jerk of the arm targets System 0 was given (rad^2/s^6)."""
 
 
 class Assembly:
@@ -198,6 +200,7 @@ class Assembly:
             {k: list(getattr(self, k).seconds) for k in ("system2", "system1", "system0")},
             list(self.executor.jumps),
             self.env.spec.control_dt,
+            mean_squared_jerk(np.array(self.executor.executed), self.env.spec.control_dt),
         )
 
     def run(self, seed: int, on_step=None, instruction: str | None = None) -> Episode:
@@ -402,6 +405,7 @@ def summarize(outcomes: list[Outcome]) -> dict:
     refused = np.array([e.refused is not None for e in results])
     fell = np.array([e.fell for e in results])
     jumps = [j for o in outcomes for j in o.jumps]
+    jerks = [o.jerk for o in outcomes if o.jerk is not None]
     out = {
         "episodes": len(results),
         "success_rate": float(np.mean(success[ok])) if ok.any() else None,
@@ -409,6 +413,7 @@ def summarize(outcomes: list[Outcome]) -> dict:
         "fall_rate": float(fell.mean()),
         "mean_length_s": float(np.mean([o.episode.steps * o.dt for o in outcomes])),
         "chunk_jump_rad": float(np.mean(jumps)) if jumps else None,
+        "arm_jerk_rad2_s6": float(np.mean(jerks)) if jerks else None,
         "latency": {
             k: percentiles([x for o in outcomes for x in o.seconds[k]])
             for k in ("system2", "system1", "system0")

@@ -29,6 +29,16 @@ from physiflow.hierarchy.safety import Staleness, upper_body_targets
 MODES = ("sync", "latest", "ensemble", "rtc")
 
 
+def mean_squared_jerk(rows: np.ndarray, dt: float) -> float | None:
+    """Motion smoothness of targets executed every ``dt`` s, rows [T, dim]: the mean over
+    steps and dimensions of the squared third finite difference divided by dt^3 (jerk,
+    e.g. rad/s^3, squared); None for fewer than four rows."""
+    rows = np.asarray(rows, dtype=np.float64)
+    if len(rows) < 4:
+        return None
+    return float(((np.diff(rows, n=3, axis=0) / dt**3) ** 2).mean())
+
+
 @dataclass
 class Guide:
     """What a real-time-chunking request hands System 1: ``targets`` [n, dim], the rest of
@@ -77,6 +87,8 @@ class Executor:
         self.last: np.ndarray | None = None  # the targets of the last step
         self.jumps: list[float] = []
         """At each step where a new chunk took over: the largest change of a target (rad)."""
+        self.executed: list[np.ndarray] = []
+        """The targets of each step, as played (for ``mean_squared_jerk``)."""
 
     # -- what the runtime tells it ----------------------------------------------------------
     def requested(self, t: float) -> Guide | None:
@@ -115,6 +127,7 @@ class Executor:
         if new and self.last is not None and len(self.chunks) and self.hold is None:
             self.jumps.append(float(np.abs(out[0] - self.last[0]).max()))
         self.last = out
+        self.executed.append(out[0].copy())
         return out
 
     def _targets(self, t: float) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The triple-system hierarchy on the free-standing G1 (Psi_0's assembly, or PhysiFlow's with
 ``--assembly physiflow``): every number of ``docs/results/hierarchy.md``, one section at a
-time, each into ``benchmarks/results/triple_system/<section>[_physiflow].json``; ``plot``
+time, each into ``benchmarks/results/triple_system/<section>[_physiflow or _TAG].json``; ``plot``
 draws the figures from them; ``benchmarks/assemblies.py`` sets the two side by side.
 
 Sections (all under the virtual clock unless named ``real``):
@@ -223,6 +223,11 @@ def main() -> None:
         help=f"the first scene's seed (default {SEED}; another gives other held-out scenes, "
         "results *_seedN, e.g. to confirm a checkpoint chosen on the default ones)",
     )
+    p.add_argument(
+        "--tag",
+        help="the results file's suffix instead of the assembly's, for a checkpoint other than "
+        "the shipped one (e.g. --physiflow training/physiflow-goal --tag physiflow-goal)",
+    )
     a = p.parse_args()
     global SCRIPTED
     SCRIPTED = a.scripted
@@ -234,7 +239,10 @@ def main() -> None:
         RESULTS.mkdir(parents=True, exist_ok=True)
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
         name = a.section + ("_scripted" if a.scripted else "")
-        name += "_physiflow" if a.assembly == "physiflow" else ""
+        if a.tag:
+            name += f"_{a.tag}"
+        elif a.assembly == "physiflow":
+            name += "_physiflow"
         name += f"_seed{a.seed}" if a.seed != SEED else ""
         (RESULTS / f"{name}.json").write_text(
             json.dumps({**meta, **result}, indent=2, default=str) + "\n"

@@ -227,6 +227,34 @@ def test_physiflow_film_starts_as_the_identity_and_reads_the_steps_clause():
     assert not torch.allclose(at[0], at[1], atol=1e-4)  # a different step reads another clause
 
 
+def test_physiflow_refuse_over_steps_answers_with_the_largest_of_the_steps():
+    """``refuse_over_steps``: an impossible two-step instruction's refuse logit is the larger
+    of the head's answers with step 0 and with step 1 queried (FiLM reads another clause for
+    each); a feasible instruction's is its own step's, as without the option."""
+    from torch.nn import functional as F
+
+    from physiflow.motion.model import PhysiFlowConfig, PhysiFlowModel
+
+    torch.manual_seed(0)
+    m = PhysiFlowModel(PhysiFlowConfig(**TINY, film=True, goal=0.0, refuse_over_steps=True))
+    for p in (m.film.weight, m.film_query.weight):  # FiLM trained: the steps read differently
+        torch.nn.init.normal_(p, std=0.5)
+    batch = _tiny_batch(refuse=[1.0, 0.0])  # row 0 impossible at step 0, row 1 feasible
+
+    def logit(i: int, k: int) -> torch.Tensor:
+        one = {key: batch[key][i : i + 1] for key in ("image", "lang", "lang_mask", "state")}
+        c = m.condition(
+            one["image"], one["lang"], one["lang_mask"], one["state"], torch.tensor([k])
+        )
+        return m.heads(c, one["state"], torch.tensor([k]))[1]
+
+    with torch.no_grad():
+        assert abs(float(logit(0, 0) - logit(0, 1))) > 1e-3
+        want = torch.cat([torch.maximum(logit(0, 0), logit(0, 1)), logit(1, 1)])
+        got = m.loss(batch, beta=0.1, generator=torch.Generator().manual_seed(3))["refuse"]
+    torch.testing.assert_close(got, F.binary_cross_entropy_with_logits(want, batch["refuse"]))
+
+
 def test_physiflow_loss_adds_system1s_flow_on_the_priors_mean():
     """``prior_flow``: the objective gains System 1's flow loss with z = the prior's mean (what
     it reads at run time), weighted; 0 is the plain CVAE objective, and the deterministic

@@ -104,6 +104,37 @@ def test_siglip_then_physiflow_train_kill_and_resume(tmp_path, dataset):
         latent_gap(tmp_path / "sig", dataset)
 
 
+def test_physiflow_init_starts_from_a_runs_weights(tmp_path, dataset, capsys):
+    """``--init RUN``: a new run (here with ``--refuse-over-steps`` and a fresh schedule) starts
+    from RUN's weights; one step at a negligible lr moves nothing. With --vit, or from a run of
+    another kind, a one-line error and no run."""
+    common = ["--dataset", str(dataset), *TINY, "--steps-schedule", "0", "1"]
+    assert _run("physiflow", *common, "--out", str(tmp_path / "base"), "--steps", "2") == 0
+    tuned_args = ["--init", str(tmp_path / "base"), "--lr", "1e-12", "--refuse-over-steps"]
+    assert _run("physiflow", *common, "--out", str(tmp_path / "tuned"), "--steps", "1",
+                *tuned_args) == 0  # fmt: skip
+    base = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "base" / "checkpoints"))
+    tuned = ckpt.load_checkpoint(ckpt.latest_checkpoint(tmp_path / "tuned" / "checkpoints"))
+    assert tuned.meta["physiflow_config"]["refuse_over_steps"] is True
+    for key, value in base.model.items():
+        torch.testing.assert_close(tuned.model[key], value, atol=1e-8, rtol=0)
+    capsys.readouterr()
+    for bad, message in (
+        (["--vit", str(tmp_path / "base")], "--init and --vit do not combine"),
+        ([], "expected a physiflow checkpoint"),
+    ):
+        source = tmp_path / "base" if bad else tmp_path / "sig"
+        if not bad:  # a SigLIP run
+            assert _run("siglip", "--dataset", str(dataset), "--out", str(source),
+                        "--steps", "1", *TINY) == 0  # fmt: skip
+            capsys.readouterr()
+        out = tmp_path / f"bad{len(bad)}"
+        code = _run("physiflow", *common, "--out", str(out), "--init", str(source), *bad)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0], err
+        assert not out.exists()
+
+
 def test_the_goal_label_is_the_last_target_of_the_step(dataset):
     """``VLAData``'s goal: the action at the last frame of the sample's step segment (the
     second step of a two-step episode has its own), in the unit range."""

@@ -97,6 +97,12 @@ class PhysiFlowConfig:
     to 4.5 cm of the ball and then away to 25 cm. At 1, 70 min: 0.55 of 100 held-out
     single-step scenes against 0.39 without (docs/results/assemblies.md). 0: no readout (the
     plain CVAE; checkpoints from before the readout load as 0)."""
+    refuse_over_steps: bool = False
+    """Train the refuse head on the largest of its answers over an impossible multi-step
+    instruction's steps, each read with its own step (the clause FiLM picks), rather than on
+    the step the sample is at: an instruction is refused when one of its steps cannot be
+    carried out, which is how System 2 asks at run time (``refusal_of_later_steps``). Without
+    it the head must say "refuse" while reading a step that can be carried out."""
     aux_coef: float = 1.0
 
     def __post_init__(self) -> None:
@@ -210,6 +216,30 @@ class PhysiFlowModel(nn.Module):
         done = self.done_head(torch.cat([c, self.state_mlp(state), self.step_embed(query)], -1))
         return done[:, 0], self.refuse_head(c)[:, 0], self.count_head(c)
 
+    def refuse_over_steps(self, batch: dict[str, Tensor], refuse: Tensor) -> Tensor:
+        """The refuse logits [B] with each impossible row of a multi-step instruction raised
+        to the largest of its steps' logits, every other step's condition computed from the
+        row's image, instruction and state with that step
+        (``PhysiFlowConfig.refuse_over_steps``)."""
+        steps = (batch["count"] + 1).tolist()
+        impossible = (batch["refuse"] > 0.5).tolist()
+        pairs = [
+            (i, k)
+            for i, (n, own) in enumerate(zip(steps, batch["step"].tolist(), strict=True))
+            if impossible[i] and n > 1
+            for k in range(n)
+            if k != own
+        ]
+        if not pairs:
+            return refuse
+        rows, other = torch.tensor(pairs, device=refuse.device).T
+        c = self.condition(
+            batch["image"][rows], batch["lang"][rows], batch["lang_mask"][rows],
+            batch["state"][rows], other,
+        )  # fmt: skip
+        others = self.heads(c, batch["state"][rows], other)[1]
+        return refuse.scatter_reduce(0, rows, others, reduce="amax", include_self=True)
+
     def intent(self, c: Tensor) -> Tensor:
         """z [B, K, latent] at run time: the prior's mean."""
         return self.cvae.prior(c)[0]
@@ -241,6 +271,8 @@ class PhysiFlowModel(nn.Module):
         out["flow"] = flow(z)
         out["kl"] = (kl * weight).sum() / norm
         done, refuse, count = self.heads(c, batch["state"], batch["query"])
+        if self.cfg.refuse_over_steps:
+            refuse = self.refuse_over_steps(batch, refuse)
         out["done"] = F.binary_cross_entropy_with_logits(done, batch["done"])
         out["refuse"] = F.binary_cross_entropy_with_logits(refuse, batch["refuse"])
         out["count"] = F.cross_entropy(count, batch["count"])

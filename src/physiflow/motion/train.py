@@ -28,7 +28,7 @@ from physiflow.utils.loaders import resolve_checkpoint
 from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
 from physiflow.vla.language import MiniLM
-from physiflow.vla.train import VLAData
+from physiflow.vla.train import VLAData, warm_start
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,17 @@ class PhysiFlowTrainConfig(FitConfig):
     vit: Path | None = None
     """A ``physiflow train siglip`` run whose towers start System 2's; None: the ViT trains
     from scratch, end to end (the ablation)."""
+    init: Path | None = None
+    """Start from this PhysiFlow run's (or checkpoint's) weights with a fresh optimiser and
+    schedule, the same architecture flags; tensors a newer option adds keep their initial
+    values. Its ViT comes with it, so it does not combine with --vit."""
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     model: PhysiFlowConfig = field(default_factory=PhysiFlowConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.init is not None and self.vit is not None:
+            raise UserError("--init and --vit do not combine: the --init run holds its own ViT")
 
 
 def _resolve(cfg, cls):
@@ -171,6 +180,9 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
         ckpt.load_into(
             model.siglip, {k[7:]: v for k, v in c.model.items() if k[:7] == "siglip."}, c.path
         )
+    own = resume and ckpt.latest_checkpoint(Path(cfg.out) / "checkpoints") is not None
+    if cfg.init is not None and not own:  # before the run directory: a bad --init, no run
+        warm_start({"model": model}, cfg.init, "physiflow")
     run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
               device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
     try:

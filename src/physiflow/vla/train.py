@@ -308,15 +308,18 @@ def build(
     return model, words_module
 
 
-def warm_start(modules: dict[str, nn.Module], source: Path) -> None:
-    """Each of ``modules``' tensors from the VLA at ``source`` (``VLATrainConfig.init``) where
-    it has them; a one-line error for another kind of checkpoint or a tensor of another
-    shape (another architecture, or another vocabulary of learned words)."""
+def warm_start(modules: dict[str, nn.Module], source: Path, kind: str = "vla") -> None:
+    """Each of ``modules``' tensors from the ``kind`` checkpoint at ``source``
+    (``VLATrainConfig.init``, ``PhysiFlowTrainConfig.init``) where it has them; a one-line
+    error for another kind of checkpoint or a tensor of another shape (another architecture,
+    or another vocabulary of learned words)."""
     from physiflow.utils.loaders import resolve_checkpoint
 
     c = ckpt.load_checkpoint(resolve_checkpoint(source))
-    if c.meta.get("kind") != "vla":
-        raise UserError(f"--init {source}: expected a VLA checkpoint, got {c.meta.get('kind')!r}")
+    if c.meta.get("kind") != kind:
+        raise UserError(
+            f"--init {source}: expected a {kind} checkpoint, got {c.meta.get('kind')!r}"
+        )
     fresh = 0
     for name, module in modules.items():
         n = len(name) + 1

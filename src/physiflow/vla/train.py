@@ -317,9 +317,9 @@ def warm_start(modules: dict[str, nn.Module], source: Path, kind: str = "vla") -
 
     c = ckpt.load_checkpoint(resolve_checkpoint(source))
     if c.meta.get("kind") != kind:
-        name = "VLA" if kind == "vla" else kind
+        label = "VLA" if kind == "vla" else kind
         raise UserError(
-            f"--init {source}: expected a {name} checkpoint, got {c.meta.get('kind')!r}"
+            f"--init {source}: expected a {label} checkpoint, got {c.meta.get('kind')!r}"
         )
     fresh = 0
     for name, module in modules.items():

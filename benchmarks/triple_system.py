@@ -23,6 +23,9 @@ Sections (all under the virtual clock unless named ``real``):
 
     python benchmarks/triple_system.py single
     python benchmarks/triple_system.py plot
+
+Each condition of a section is kept in ``<section>.partial.json`` as it finishes; an
+interrupted section, run again with the same settings, continues from there.
 """
 
 from __future__ import annotations
@@ -46,9 +49,30 @@ SEED = 20_000  # held-out scenes: demonstrations were recorded from seed 1
 SCRIPTED = False
 COMMON: dict = {}
 """Set from the command line: the VLA checkpoint and the number of worker processes."""
+PARTIAL: dict = {}
+"""The finished conditions of the section being run, by label, and the file that keeps them
+(``<section>.partial.json``), so that an interrupted section continues where it stopped."""
+
+# What a condition's result depends on; a partial file made with other values is refused.
+RESUME_KEYS = (
+    "section",
+    "episodes",
+    "stall_episodes",
+    "delay_episodes",
+    "mode",
+    "scripted",
+    "vla",
+    "assembly",
+    "physiflow",
+    "seed",
+)
 
 
 def _eval(label: str, **kw) -> dict:
+    rows = PARTIAL.get("rows")
+    if rows is not None and label in rows:
+        print(f"kept from {PARTIAL['path'].name}: {label}", flush=True)
+        return rows[label]
     kw = {**COMMON, **kw}
     if SCRIPTED:
         kw["vla"] = None
@@ -59,7 +83,31 @@ def _eval(label: str, **kw) -> dict:
     result["sim_s"] = round(result["mean_length_s"] * result["episodes"], 1)
     result["label"] = label
     print(json.dumps(result), flush=True)
+    if rows is not None:
+        rows[label] = result
+        _write(PARTIAL["path"], {"args": PARTIAL["args"], "rows": rows})
     return result
+
+
+def _write(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+    tmp.replace(path)
+
+
+def _resume(path: Path, args: dict) -> None:
+    """Load the conditions an interrupted run of the same section and settings finished."""
+    PARTIAL.update(path=path, args=args, rows={})
+    if not path.exists():
+        return
+    kept = json.loads(path.read_text())
+    if kept["args"] != args:
+        diff = {k: (kept["args"].get(k), v) for k, v in args.items() if kept["args"].get(k) != v}
+        raise SystemExit(
+            f"{path} was made with other settings {diff} (kept, new): run with the same "
+            "settings to continue it, or delete it to start over"
+        )
+    PARTIAL["rows"] = kept["rows"]
 
 
 def single(a) -> dict:
@@ -234,19 +282,21 @@ def main() -> None:
     COMMON.update(
         vla=a.vla, workers=a.workers, assembly=a.assembly, physiflow=a.physiflow, seed=a.seed
     )
+    name = a.section + ("_scripted" if a.scripted else "")
+    if a.tag:
+        name += f"_{a.tag}"
+    elif a.assembly == "physiflow":
+        name += "_physiflow"
+    name += f"_seed{a.seed}" if a.seed != SEED else ""
+    partial = RESULTS / f"{name}.partial.json"
+    if a.section not in ("plot", "real"):
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        _resume(partial, {k: str(v) for k, v in vars(a).items() if k in RESUME_KEYS})
     result = SECTIONS[a.section](a)
     if a.section != "plot":
-        RESULTS.mkdir(parents=True, exist_ok=True)
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
-        name = a.section + ("_scripted" if a.scripted else "")
-        if a.tag:
-            name += f"_{a.tag}"
-        elif a.assembly == "physiflow":
-            name += "_physiflow"
-        name += f"_seed{a.seed}" if a.seed != SEED else ""
-        (RESULTS / f"{name}.json").write_text(
-            json.dumps({**meta, **result}, indent=2, default=str) + "\n"
-        )
+        _write(RESULTS / f"{name}.json", {**meta, **result})
+        partial.unlink(missing_ok=True)
 
 
 if __name__ == "__main__":

@@ -270,6 +270,8 @@ def test_running_norm_inverse_undoes_forward():
         ("continuous", "shared", "elu", {"bounds": "clip", "clip_value": True}),
         ("continuous", "separate", "tanh", {"bounds": "tanh"}),
         ("continuous", "separate", "tanh", {"bounds": "clip", "critic_hidden": (24, 20)}),
+        ("continuous", "separate", "tanh", {"bounds": "clip", "bound_coef": 0.5}),
+        ("continuous", "shared", "elu", {"bounds": "env", "box": True, "bound_coef": 2.0}),
     ],
 )
 def test_analytic_gradients_match_autograd(kind, layout, activation, options):
@@ -284,11 +286,12 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
     asymmetric = options.pop("asymmetric", False) and layout == "separate"
     bounds = options.pop("bounds", "env")
     critic_hidden = options.pop("critic_hidden", None)
+    with_box = options.pop("box", False) or bounds != "env"
     torch.manual_seed(0)
     discrete = kind == "discrete"
     shapes = {"policy": (5,), "privileged": (3,)}
     # a box small enough that about half the samples of the clipped policy land on a bound
-    box = {"low": (-0.5, -1.0), "high": (0.5, 0.8)} if bounds != "env" else {}
+    box = {"low": (-0.5, -1.0), "high": (0.5, 0.8)} if with_box else {}
     spec = ModelSpec(
         obs_shapes=shapes,
         action_space=ActionSpace("discrete", n=3)
@@ -303,6 +306,10 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
         init_log_std=-0.3,
     )
     model = ActorCritic(spec)
+    if options.get("bound_coef"):  # means spread well beyond the box, and some inside it
+        with torch.no_grad():
+            last = model.actor if layout == "shared" else model.actor[-1]
+            last.weight.mul_(40.0)
     cfg = PPOConfig(
         num_envs=1,
         num_steps=32,
@@ -353,6 +360,43 @@ def test_analytic_gradients_match_autograd(kind, layout, activation, options):
         torch.testing.assert_close(our_out[1][name], value, msg=name)
     if warming_up:  # the actor waits: autograd leaves it without gradients, and so must we
         assert all(p.grad is None for p in model.actor.parameters())
+    if options.get("bound_coef"):
+        assert 0.0 < float(our_out[1]["bounds"]) < float("inf")
+
+
+def test_bound_loss_by_hand():
+    """Box centre 0 and half-range (1, 2): means (1.5, 0.2) and (-3, 2.5) lie 0.5 and
+    (2, 0.25) half-ranges outside, so the loss is (0.25 + 4.0625) / 2 = 2.15625 and its
+    derivative 2 e sign(mu) / (h n): (0.5, 0) and (-2, 0.125)."""
+    from physiflow.rl import analytic
+    from physiflow.rl.ppo import LossInputs, mean_out_of_bounds
+
+    mean = torch.tensor([[1.5, 0.2], [-3.0, 2.5]], requires_grad=True)
+    center, half = torch.zeros(2), torch.tensor([1.0, 2.0])
+    x = LossInputs(None, mean, None, None, None, None, 0.2, None)
+    loss = mean_out_of_bounds(x, center, half)
+    loss.backward()
+    assert loss.item() == pytest.approx(2.15625)
+    expected = torch.tensor([[0.5, 0.0], [-2.0, 0.125]])
+    torch.testing.assert_close(mean.grad, expected)
+    detached = LossInputs(None, mean.detach(), None, None, None, None, 0.2, None)
+    value, grads = analytic.out_of_bounds(detached, center, half)
+    assert value.item() == pytest.approx(2.15625)
+    torch.testing.assert_close(grads["actor_out"], expected)
+
+
+def test_bound_loss_refused_without_a_clipped_box():
+    from physiflow.errors import UserError
+    from physiflow.rl.config import PPOConfig
+    from physiflow.rl.ppo import PPO
+
+    spec = ModelSpec(
+        obs_shapes={"policy": (3,)},
+        action_space=ActionSpace("continuous", shape=(2,), low=(-1, -1), high=(1, 1)),
+        action_bounds="tanh",
+    )
+    with pytest.raises(UserError, match="--bound-coef needs .* got --action-bounds tanh"):
+        PPO(ActorCritic(spec), PPOConfig(bound_coef=0.1), None, 1, torch.Generator())
 
 
 def test_running_norm_follows_every_change_of_its_statistics():

@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 Grads = dict[str, Tensor]
 """A term's derivative with respect to the model's outputs, by the name of the output in
-``LossInputs``: ``log_probs``, ``entropy``, ``values``."""
+``LossInputs``: ``log_probs``, ``entropy``, ``values``, ``actor_out`` (the Gaussian's mean)."""
 
 KNOWN_LAYERS = (nn.Linear, nn.Tanh, nn.ReLU, nn.ELU)
 
@@ -78,6 +78,16 @@ def mean_entropy(x: LossInputs) -> tuple[Tensor, Grads]:
     """(mean H, dH/dH_t = 1/n)."""
     n = x.entropy.numel()
     return x.entropy.mean(), {"entropy": torch.full_like(x.entropy, 1.0 / n)}
+
+
+def out_of_bounds(x: LossInputs, center: Tensor, half: Tensor) -> tuple[Tensor, Grads]:
+    """(mean_n sum_i e_i^2 with e = max(|mu - c| / h - 1, 0), its derivative in the mean
+    2 e sign(mu - c) / (h n))."""
+    offset = x.actor_out - center
+    excess = torch.relu(offset.abs() / half - 1.0)
+    n = offset.shape[0]
+    loss = (excess * excess).sum(-1).mean()
+    return loss, {"actor_out": 2.0 * excess * torch.sign(offset) / (half * n)}
 
 
 def output_grads(
@@ -217,17 +227,19 @@ class ClosedForm:
 
         term_values, grads = output_grads(terms, active, x)
 
-        g_out = None
+        g_out = grads.get("actor_out")
         if "log_probs" in grads or "entropy" in grads:
             g_log_prob = grads.get("log_probs", torch.zeros_like(log_probs))
             g_entropy = grads.get("entropy")
             if model.discrete:
                 g_out = _categorical_backward(log_p, p, mb.actions, g_log_prob, g_entropy)
+                # (no discrete term has an actor_out gradient: --bound-coef needs a box)
             else:
                 bounds = (model.act_low, model.act_high) if model.clip else None
-                g_out, model.log_std.grad = _gaussian_backward(
+                g_mean, model.log_std.grad = _gaussian_backward(
                     out, model.log_std, mb.actions, g_log_prob, g_entropy, bounds
                 )
+                g_out = g_mean if g_out is None else g_out + g_mean
         shared = model.trunk is not None
         g_trunk = None
         if g_out is not None:

@@ -113,6 +113,12 @@ class PPOConfig:
     critic_warmup_iterations: int = 0
     """Updates that train only the critic (used with --init-actor, so that the first policy
     updates do not destroy a cloned skill on the advice of an untrained critic)."""
+    bound_coef: float = 0.0
+    """Weight of a penalty on the Gaussian's mean outside the action box, the mean over
+    samples of sum_i max(|mu_i - c_i| / h_i - 1, 0)^2 with the box's centre c and half-range
+    h (rl_games' bounds loss; Makoviychuk et al. 2021). Without it nothing stops a mean beyond
+    a bound from drifting further, where every sample lands on the bound and that dimension's
+    gradient vanishes. 0 disables it; needs a bounded action box."""
     symmetry_coef: float = 0.0
     """Weight of a mirror loss on the actor, ||mu(M_s s) - M_a mu(s)||^2, with the env's
     left-right reflections M_s, M_a (Mittal et al. 2024, "Symmetry Considerations for Learning
@@ -135,6 +141,7 @@ class PPOConfig:
         _check(self.value_coef >= 0.0, f"--value-coef must be >= 0, got {self.value_coef}")
         _check(self.entropy_coef >= 0.0, f"--entropy-coef must be >= 0, got {self.entropy_coef}")
         _check(self.symmetry_coef >= 0.0, f"--symmetry-coef must be >= 0, got {self.symmetry_coef}")
+        _check(self.bound_coef >= 0.0, f"--bound-coef must be >= 0, got {self.bound_coef}")
         # The mirror loss rebuilds raw observations with the normaliser's statistics at update
         # time; per-step statistics normalised each stored observation differently.
         _check(

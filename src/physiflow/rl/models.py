@@ -13,6 +13,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -174,7 +175,9 @@ class ActorCritic(nn.Module):
         self.bounds = spec.action_bounds
         self.squash = self.bounds == "tanh"
         self.clip = self.bounds == "clip"
-        if self.bounds != "env":  # the box (not saved: the spec has it)
+        a = spec.action_space
+        finite = not self.discrete and bool(np.isfinite([*a.low, *a.high]).all())
+        if self.bounds != "env" or finite:  # the box (not saved: the spec has it)
             low = torch.tensor(spec.action_space.low, dtype=torch.float32)
             high = torch.tensor(spec.action_space.high, dtype=torch.float32)
             self.register_buffer("act_low", low, persistent=False)

@@ -76,6 +76,13 @@ def mean_entropy(x: LossInputs) -> Tensor:
     return x.entropy.mean()
 
 
+def mean_out_of_bounds(x: LossInputs, center: Tensor, half: Tensor) -> Tensor:
+    """sum_i max(|mu_i - c_i| / h_i - 1, 0)^2, averaged over samples: how far the Gaussian's
+    mean lies outside the action box, in half-ranges."""
+    excess = torch.relu((x.actor_out - center).abs() / half - 1.0)
+    return (excess * excess).sum(-1).mean()
+
+
 def mirror_loss(model: ActorCritic, obs: dict[str, Tensor], mirror: Mirror) -> Tensor:
     """||mu(M_s s) - M_a mu(s)||^2, averaged over samples and action dimensions, for
     normalised observations ``obs``; gradients flow through both actor passes."""
@@ -101,6 +108,24 @@ def ppo_loss_terms(
             return mirror_loss(model, x.batch.obs, mirror)
 
         terms.append(LossTerm("symmetry", cfg.symmetry_coef, symmetry))
+    if cfg.bound_coef > 0:
+        if model.discrete or model.squash or not hasattr(model, "act_half"):
+            what = "discrete actions" if model.discrete else "an unbounded box"
+            if not model.discrete and model.squash:
+                what = "--action-bounds tanh, whose mean is squashed into the box"
+            raise UserError(
+                f"--bound-coef needs a continuous action box with finite bounds, clipped "
+                f"(--action-bounds clip or env); got {what}"
+            )
+        center, half = model.act_center, model.act_half
+
+        def bounds(x: LossInputs) -> Tensor:
+            return mean_out_of_bounds(x, center, half)
+
+        def bounds_closed_form(x: LossInputs) -> tuple[Tensor, analytic.Grads]:
+            return analytic.out_of_bounds(x, center, half)
+
+        terms.append(LossTerm("bounds", cfg.bound_coef, bounds, closed_form=bounds_closed_form))
     return terms
 
 

@@ -39,6 +39,11 @@ class ActionSpace:
         """Size of the policy's output: the number of logits or the action dimension."""
         return self.n if self.kind == "discrete" else int(np.prod(self.shape))
 
+    @property
+    def bounded(self) -> bool:
+        """A continuous box whose every bound is finite."""
+        return self.kind == "continuous" and bool(np.isfinite([*self.low, *self.high]).all())
+
 
 @dataclass(frozen=True)
 class Reflection:

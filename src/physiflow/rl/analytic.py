@@ -233,7 +233,6 @@ class ClosedForm:
             g_entropy = grads.get("entropy")
             if model.discrete:
                 g_out = _categorical_backward(log_p, p, mb.actions, g_log_prob, g_entropy)
-                # (no discrete term has an actor_out gradient: --bound-coef needs a box)
             else:
                 bounds = (model.act_low, model.act_high) if model.clip else None
                 g_mean, model.log_std.grad = _gaussian_backward(

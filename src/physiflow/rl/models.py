@@ -13,7 +13,6 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -63,14 +62,11 @@ class ModelSpec:
             raise ValueError(
                 f"action_bounds must be 'env', 'clip' or 'tanh', got {self.action_bounds!r}"
             )
-        if self.action_bounds != "env":
-            a = self.action_space
-            bounded = a.kind == "continuous" and all(math.isfinite(v) for v in (*a.low, *a.high))
-            if not bounded:
-                raise ValueError(
-                    f"action_bounds {self.action_bounds!r} needs a continuous action box "
-                    "with finite bounds"
-                )
+        if self.action_bounds != "env" and not self.action_space.bounded:
+            raise ValueError(
+                f"action_bounds {self.action_bounds!r} needs a continuous action box "
+                "with finite bounds"
+            )
         if isinstance(self.init_log_std, tuple) and len(self.init_log_std) != self.action_space.dim:
             raise ValueError(
                 f"init_log_std has {len(self.init_log_std)} values for "
@@ -175,9 +171,7 @@ class ActorCritic(nn.Module):
         self.bounds = spec.action_bounds
         self.squash = self.bounds == "tanh"
         self.clip = self.bounds == "clip"
-        a = spec.action_space
-        finite = not self.discrete and bool(np.isfinite([*a.low, *a.high]).all())
-        if self.bounds != "env" or finite:  # the box (not saved: the spec has it)
+        if spec.action_space.bounded:  # the box (not saved: the spec has it)
             low = torch.tensor(spec.action_space.low, dtype=torch.float32)
             high = torch.tensor(spec.action_space.high, dtype=torch.float32)
             self.register_buffer("act_low", low, persistent=False)

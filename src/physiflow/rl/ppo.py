@@ -109,12 +109,12 @@ def ppo_loss_terms(
 
         terms.append(LossTerm("symmetry", cfg.symmetry_coef, symmetry))
     if cfg.bound_coef > 0:
-        if model.discrete or model.squash or not hasattr(model, "act_half"):
-            what = "discrete actions" if model.discrete else "an unbounded box"
-            if not model.discrete and model.squash:
-                what = "--action-bounds tanh, whose mean is squashed into the box"
+        if not model.spec.action_space.bounded or model.squash:
+            what = "--action-bounds tanh, whose mean is squashed into the box"
+            if not model.squash:
+                what = "discrete actions" if model.discrete else "an unbounded box"
             raise UserError(
-                f"--bound-coef needs a continuous action box with finite bounds, clipped "
+                "--bound-coef needs a continuous action box with finite bounds, clipped "
                 f"(--action-bounds clip or env); got {what}"
             )
         center, half = model.act_center, model.act_half

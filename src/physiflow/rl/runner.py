@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 def build_model(cfg: TrainConfig, spec) -> ActorCritic:
     p = cfg.ppo
     actor_obs = p.actor_obs
-    if p.action_bounds != "env" and not _bounded(spec.action_space):
+    if p.action_bounds != "env" and not spec.action_space.bounded:
         raise UserError(
             f"--action-bounds {p.action_bounds} needs a continuous action box with finite "
             "bounds; "
@@ -57,10 +57,6 @@ def build_model(cfg: TrainConfig, spec) -> ActorCritic:
         action_bounds=p.action_bounds,
     )
     return ActorCritic(model_spec)
-
-
-def _bounded(space) -> bool:
-    return space.kind == "continuous" and bool(np.isfinite([*space.low, *space.high]).all())
 
 
 def initial_log_std(p, space) -> float | tuple[float, ...]:

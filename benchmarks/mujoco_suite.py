@@ -46,6 +46,7 @@ from physiflow.rl.runner import PPORunner
 from physiflow.utils.logging import read_metrics
 
 TASKS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5")
+STEPS = 1_000_000
 EVAL_EPISODES = 10
 EVAL_EVERY = 100_000
 HERE = Path(__file__).parent
@@ -358,8 +359,11 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _run_file(task: str, learner: str, seed: int) -> Path:
-    return RUNS / f"{task}.{learner}.seed{seed}.json"
+def _run_file(task: str, learner: str, seed: int, steps: int) -> Path:
+    """One finished run's file; runs of another length than the suite's 1M steps (``--steps``)
+    have their own, so that a short run never replaces a full one."""
+    length = "" if steps == STEPS else f".{steps}steps"
+    return RUNS / f"{task}.{learner}.seed{seed}{length}.json"
 
 
 def _key(task: str, learner: str, steps: int, presets: dict) -> dict:
@@ -380,21 +384,22 @@ def _matches(d: dict, key: dict) -> bool:
 
 def _finished(task: str, learner: str, seed: int, key: dict) -> bool:
     try:
-        d = json.loads(_run_file(task, learner, seed).read_text())
+        d = json.loads(_run_file(task, learner, seed, key["steps"]).read_text())
     except (OSError, json.JSONDecodeError):
         return False
     return _matches(d, key)
 
 
-def _claim_file(task: str, seed: int) -> Path:
-    return RUNS / f"{task}.seed{seed}.running"
+def _claim_file(task: str, seed: int, steps: int) -> Path:
+    length = "" if steps == STEPS else f".{steps}steps"
+    return RUNS / f"{task}.seed{seed}{length}.running"
 
 
-def _claim(task: str, seed: int) -> bool:
+def _claim(task: str, seed: int, steps: int) -> bool:
     """Take a task and seed for this process, unless another live process has it (a
     ``.running`` file holding its pid; a dead process's claim is taken over)."""
     RUNS.mkdir(parents=True, exist_ok=True)
-    claim = _claim_file(task, seed)
+    claim = _claim_file(task, seed, steps)
     for _ in range(2):
         try:
             fd = os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
@@ -414,8 +419,8 @@ def _claim(task: str, seed: int) -> bool:
     return False
 
 
-def _release(task: str, seed: int) -> None:
-    _claim_file(task, seed).unlink(missing_ok=True)
+def _release(task: str, seed: int, steps: int) -> None:
+    _claim_file(task, seed, steps).unlink(missing_ok=True)
 
 
 def _load_runs(steps: int, presets: dict) -> tuple[dict, dict]:
@@ -448,7 +453,7 @@ def _load_runs(steps: int, presets: dict) -> tuple[dict, dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--steps", type=int, default=STEPS)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--zoo", action="store_true", help="also run SB3 with rl-zoo's settings")
     parser.add_argument("--core", type=int, default=0, help="the CPU core to pin this process to")
@@ -475,7 +480,7 @@ def main() -> None:
                     if not (n == "sb3-zoo" and task not in ZOO)
                     and not _finished(task, n, seed, _key(task, n, args.steps, presets))
                 ]
-                if not todo or not _claim(task, seed):
+                if not todo or not _claim(task, seed, args.steps):
                     continue
                 try:
                     for learner in todo:
@@ -483,13 +488,12 @@ def main() -> None:
                         key = _key(task, learner, args.steps, presets)
                         record = {**key, "task": task, "learner": learner}
                         record["random"] = randoms[task]
-                        _write_atomic(
-                            _run_file(task, learner, seed), json.dumps({**record, "run": r})
-                        )
+                        path = _run_file(task, learner, seed, args.steps)
+                        _write_atomic(path, json.dumps({**record, "run": r}))
                         brief = {k: v for k, v in r.items() if k not in ("curve", "evals")}
                         print(task, learner, json.dumps(brief), flush=True)
                 finally:
-                    _release(task, seed)
+                    _release(task, seed, args.steps)
     summary = summarize(runs, randoms)
     if not args.report:  # what other processes finished meanwhile
         runs, randoms = _load_runs(args.steps, presets)
@@ -510,9 +514,11 @@ def main() -> None:
         "torch": torch.__version__,
         "python": sys.version.split()[0],
     }
-    target = RESULT if complete else RESULT.with_name("mujoco_suite.report.json")
+    # A shorter suite (--steps) has its own result file and plots, beside the 1M-step ones.
+    length = "" if args.steps == STEPS else f"_{args.steps}steps"
+    target = RESULT.with_name(f"mujoco_suite{length}{'' if complete else '.report'}.json")
     _write_atomic(target, json.dumps(out, indent=1))
-    plot(runs, summary, DOCS / "mujoco_suite.png", DOCS / "mujoco_suite_iqm.png")
+    plot(runs, summary, DOCS / f"mujoco_suite{length}.png", DOCS / f"mujoco_suite{length}_iqm.png")
     print(json.dumps(summary, indent=1))
 
 

@@ -372,13 +372,26 @@ def _key(task: str, learner: str, steps: int, presets: dict) -> dict:
     SB3's runs stand)."""
     key: dict = {"steps": steps}
     if learner == "physiflow":
-        key["physiflow_preset"] = presets[task]
+        key["physiflow_preset"] = _effective(presets[task], steps)
     return json.loads(json.dumps(key))
 
 
+def _effective(p: dict | None, steps: int) -> dict | None:
+    """A preset as a run of ``steps`` steps sees it: an lr annealing horizon no longer than the
+    run anneals over the run, as no horizon does (files from before the field lack it)."""
+    if p is None:
+        return None
+    p = json.loads(json.dumps(p))
+    if (p.get("ppo", {}).get("lr_anneal_steps") or 0) <= steps:
+        p.get("ppo", {}).pop("lr_anneal_steps", None)
+    return p
+
+
 def _matches(d: dict, key: dict) -> bool:
-    if "physiflow_preset" in key and "physiflow_preset" not in d:  # older files: every task's
-        d = {**d, "physiflow_preset": d.get("physiflow_presets", {}).get(d.get("task"))}
+    if "physiflow_preset" in key:
+        if "physiflow_preset" not in d:  # older files: every task's
+            d = {**d, "physiflow_preset": d.get("physiflow_presets", {}).get(d.get("task"))}
+        d = {**d, "physiflow_preset": _effective(d["physiflow_preset"], key["steps"])}
     return all(d.get(k) == v for k, v in key.items())
 
 

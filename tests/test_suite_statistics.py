@@ -45,3 +45,16 @@ def test_scores_are_normalised_to_random_and_sb3():
     assert row["physiflow_at_least_sb3"] and row["wall_ratio"] == 1.0
     # physiflow's normalised scores are 2, 1, 1.5: their IQM over three runs is the middle one
     assert summary["aggregate_iqm"]["physiflow"]["iqm"] == pytest.approx(1.5)
+
+
+def test_a_run_counts_against_the_preset_it_effectively_ran():
+    """An lr annealing horizon no longer than the run is the run's own: files made before the
+    field existed still count, a longer horizon (a different schedule) does not."""
+    old = {"ppo": {"lr": 3e-4}}
+    d = {"steps": 1_000_000, "task": "Hopper-v5", "physiflow_preset": old}
+    for horizon, counts in ((1_000_000, True), (None, True), (2_000_000, False)):
+        now = {"ppo": {"lr": 3e-4, "lr_anneal_steps": horizon}}
+        key = suite._key("Hopper-v5", "physiflow", 1_000_000, {"Hopper-v5": now})
+        assert suite._matches(d, key) is counts
+    short = suite._key("Hopper-v5", "physiflow", 300_000, {"Hopper-v5": now})
+    assert not suite._matches({**d, "steps": 300_000}, short)

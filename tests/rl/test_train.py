@@ -127,6 +127,18 @@ def test_resume_with_a_new_lr_uses_it(tmp, schedule):
         assert any(abs(rows[4]["lr"] - 2e-4 * 1.5**k) < 1e-12 for k in range(-2, 3))
 
 
+@pytest.mark.parametrize("anneal_steps, horizon", [(None, 4), (1024, 8), (256, 4)])
+def test_linear_lr_anneals_over_the_run_or_lr_anneal_steps_if_longer(tmp, anneal_steps, horizon):
+    """4 updates of 128 steps: the rate falls by lr / horizon per update, horizon in updates
+    being max(total steps, --lr-anneal-steps) / 128."""
+    flags = ["--total-steps", "512", "--lr", "1e-3", "--log-interval", "1"]
+    if anneal_steps is not None:
+        flags += ["--lr-anneal-steps", str(anneal_steps)]
+    assert _train(tmp / "run", *flags) == 0
+    lrs = [r["lr"] for r in read_metrics(tmp / "run" / "metrics.jsonl")]
+    assert lrs == pytest.approx([1e-3 * (1 - i / horizon) for i in range(4)])
+
+
 def test_sigkill_midway_then_resume_reaches_the_same_step(tmp):
     run = tmp / "killed"
     flags = ["train", "ppo", "--preset", "debug", "--total-steps", "40000", "--save-interval", "3"]

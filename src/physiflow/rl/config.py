@@ -62,6 +62,12 @@ class PPOConfig:
     lr_schedule: Literal["constant", "linear", "kl"] = "linear"
     """``linear`` anneals lr (and clip_eps when anneal_clip) to 0; ``kl`` adapts lr to keep
     the approximate KL near desired_kl."""
+    lr_anneal_steps: int | None = None
+    """Env steps over which the ``linear`` schedule anneals: the rate reaches 0 at the larger of
+    this and --total-steps; None: at --total-steps. The continuous default sets 1M, so that a
+    shorter run learns at the rates the first steps of a 1M-step run have, instead of annealing
+    faster the shorter it is (Hopper, 300k steps, seeds 0-2: 3288 / 3177 / 2122 against 1420 /
+    2159 / 1375 annealed over the 300k)."""
     anneal_clip: bool = False
     """Anneal clip_eps linearly to 0 together with a linear lr schedule."""
     desired_kl: float = 0.01
@@ -137,6 +143,10 @@ class PPOConfig:
         )
         _check(self.clip_eps > 0.0, f"--clip-eps must be > 0, got {self.clip_eps}")
         _check(self.lr > 0.0, f"--lr must be > 0, got {self.lr}")
+        _check(
+            self.lr_anneal_steps is None or self.lr_anneal_steps >= 1,
+            f"--lr-anneal-steps must be >= 1, got {self.lr_anneal_steps}",
+        )
         _check(self.epochs >= 1, f"--epochs must be >= 1, got {self.epochs}")
         _check(self.value_coef >= 0.0, f"--value-coef must be >= 0, got {self.value_coef}")
         _check(self.entropy_coef >= 0.0, f"--entropy-coef must be >= 0, got {self.entropy_coef}")
@@ -332,10 +342,11 @@ def _continuous() -> TrainConfig:
     # "What matters in on-policy RL", https://arxiv.org/abs/2006.05990; Huang et al. 2022,
     # "The 37 implementation details of PPO"): 2048 transitions per update (from 8 envs: one
     # network call per 8 env steps), 10 epochs of 64-sample minibatches, lr 3e-4 annealed to
-    # 0, advantages normalised per minibatch, gamma 0.99, GAE lambda 0.95, observations
-    # normalised after every step and rewards scaled (SB3's VecNormalize), separate 64x64 tanh
-    # networks, orthogonal initialisation with a 100x smaller last policy layer, a
-    # state-independent log-std, no value clipping (it hurt in Andrychowicz et al.'s study).
+    # 0 over 1M steps (or the run, if longer), advantages normalised per minibatch, gamma
+    # 0.99, GAE lambda 0.95, observations normalised after every step and rewards scaled
+    # (SB3's VecNormalize), separate 64x64 tanh networks, orthogonal initialisation with a
+    # 100x smaller last policy layer, a state-independent log-std, no value clipping (it hurt
+    # in Andrychowicz et al.'s study).
     # Measured here (300k steps, Hopper seeds 0-2, HalfCheetah 0-1, Walker2d 0; docs/results/
     # ppo.md): an initial std of each dimension's half-range (1 on Hopper, 0.4 on Humanoid),
     # and the policy clipping its actions with PPO scoring the clipped action (sum of the six
@@ -355,6 +366,7 @@ def _continuous() -> TrainConfig:
             gae_lambda=0.95,
             lr=3e-4,
             lr_schedule="linear",
+            lr_anneal_steps=1_000_000,
             epochs=10,
             minibatch_size=64,
             clip_eps=0.2,

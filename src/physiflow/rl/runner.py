@@ -152,9 +152,10 @@ class PPORunner:
                     f"--symmetry-coef: {cfg.env} has no mirror for actor groups {missing}; "
                     f"mirrored groups are {sorted(mirror.obs)}"
                 )
-        self.algo = PPO(
-            self.model, p, self.storage, self.num_iterations, self.generator, mirror=mirror
-        )
+        # The linear schedule's length in updates: the run's, or --lr-anneal-steps' if longer.
+        anneal = max(cfg.total_steps, p.lr_anneal_steps or 0)
+        num_updates = max(1, math.ceil(anneal / self.steps_per_iter))
+        self.algo = PPO(self.model, p, self.storage, num_updates, self.generator, mirror=mirror)
         self.algo.world = self.world
         for norm in self.model.obs_norm.values():
             norm.world = self.world

@@ -93,3 +93,34 @@ def test_bench_env_runs(capsys):
         main(["bench", "env", "--env", "CartPole-v1", "--num-envs", "4", "--seconds", "0.1"]) == 0
     )
     assert json.loads(capsys.readouterr().out)["control_steps_per_s"] > 0
+
+
+def test_a_resumed_dataset_run_keeps_its_own_length_unless_given_one():
+    """--resume without --steps or --minutes continues to the run's own end (its cosine
+    schedule keeps its length); with either, the new ones apply."""
+    from pathlib import Path
+
+    from physiflow.utils.fit import UNLIMITED, FitConfig, resumed
+
+    saved = FitConfig(steps=21_911)
+    assert FitConfig().steps == 4000 and FitConfig(minutes=5.0).steps == UNLIMITED
+    again = resumed(FitConfig(resume=Path("r")), saved)
+    assert (again.steps, again.minutes) == (21_911, None)
+    assert resumed(FitConfig(resume=Path("r"), steps=30), saved).steps == 30
+    timed = resumed(FitConfig(resume=Path("r"), minutes=5.0), saved)
+    assert (timed.steps, timed.minutes) == (UNLIMITED, 5.0)
+    by_time = resumed(FitConfig(resume=Path("r")), FitConfig(minutes=70.0))
+    assert (by_time.steps, by_time.minutes) == (UNLIMITED, 70.0)
+
+
+def test_a_resumed_bc_run_keeps_its_own_epochs_unless_given_them(tmp_path):
+    from physiflow.il.train_bc import BCConfig, resumed
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = BCConfig(dataset=tmp_path, env="g1-stand", out=run, epochs=100)
+    (run / "config.json").write_text(json.dumps({**cfg.__dict__, "dataset": str(tmp_path),
+                                                 "out": str(run), "resume": None}))  # fmt: skip
+    assert BCConfig().epochs == 30
+    assert resumed(BCConfig(resume=run)).epochs == 100
+    assert resumed(BCConfig(resume=run, epochs=7)).epochs == 7

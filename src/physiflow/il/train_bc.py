@@ -37,7 +37,8 @@ class BCConfig:
     resume: Path | None = None
     """Continue the run in this directory from its latest checkpoint (an epoch boundary)."""
     seed: int = 0
-    epochs: int = 30
+    epochs: int | None = None
+    """Passes over the dataset: 30 for a new run; on --resume, the run's own unless given."""
     batch_size: int = 256
     """Samples per gradient step, summed over ranks under torchrun."""
     lr: float = 1e-3
@@ -56,7 +57,9 @@ class BCConfig:
 
     def __post_init__(self) -> None:
         check_step_size(self.lr, self.weight_decay)
-        if self.epochs < 1 or self.batch_size < 1 or self.chunk < 1:
+        if self.epochs is None and self.resume is None:
+            object.__setattr__(self, "epochs", 30)
+        if (self.epochs is not None and self.epochs < 1) or self.batch_size < 1 or self.chunk < 1:
             raise UserError("--epochs, --batch-size and --chunk must be >= 1")
 
 
@@ -72,7 +75,7 @@ class _Objective(nn.Module):
 
 
 def resumed(cfg: BCConfig) -> BCConfig:
-    """``--resume RUN``: the run's saved config, with this invocation's ``--epochs``."""
+    """``--resume RUN``: the run's saved config, with this invocation's ``--epochs`` if given."""
     if cfg.resume is None:
         return cfg
     saved = saved_config(cfg.resume)
@@ -81,7 +84,9 @@ def resumed(cfg: BCConfig) -> BCConfig:
     for key in ("dataset", "out", "resume"):
         d[key] = None if d.get(key) is None else Path(d[key])
     d["hidden_sizes"] = tuple(d["hidden_sizes"])
-    d.update(epochs=cfg.epochs, resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
+    if cfg.epochs is not None:
+        d["epochs"] = cfg.epochs
+    d.update(resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
     return BCConfig(**d)
 
 

@@ -86,11 +86,13 @@ class FitConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.steps is None:
+        # A resumed run keeps its own --steps and --minutes unless new ones are given
+        # (``resumed``); a new run's default is 4000 steps, or none with --minutes.
+        if self.steps is None and (self.resume is None or self.minutes is not None):
             object.__setattr__(self, "steps", 4000 if self.minutes is None else UNLIMITED)
         check_step_size(self.lr, self.weight_decay)
         for name in ("steps", "batch_size", "save_every", "log_every"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise UserError(
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
                 )
@@ -101,12 +103,14 @@ class FitConfig:
 
 
 def resumed(cfg, saved):
-    """A run's ``saved`` config continued under ``cfg``: its --steps, --minutes and progress
+    """A run's ``saved`` config continued under ``cfg``: its --steps and --minutes where it
+    gives either (else the run's own, so that the schedule keeps its length), its progress
     bar, in its own directory."""
+    given = cfg.steps is not None or cfg.minutes is not None
     return dataclasses.replace(
         saved,
-        steps=cfg.steps,
-        minutes=cfg.minutes,
+        steps=cfg.steps if given else saved.steps,
+        minutes=cfg.minutes if given else saved.minutes,
         progress=cfg.progress,
         resume=cfg.resume,
         out=cfg.resume,

@@ -352,6 +352,23 @@ def plot(runs: dict, summary: dict, curves_png: Path, aggregate_png: Path) -> No
 # -- driver ---------------------------------------------------------------------------------
 
 
+def _versions() -> dict[str, str]:
+    """What a run's numbers depend on besides the code: the same seed lands elsewhere under
+    another MuJoCo (docs/results/ppo.md, the must-show command)."""
+    import gymnasium
+    import mujoco
+    import stable_baselines3
+
+    return {
+        "stable_baselines3": stable_baselines3.__version__,
+        "mujoco": mujoco.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "python": sys.version.split()[0],
+    }
+
+
 def _write_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -501,16 +518,18 @@ def main() -> None:
                         key = _key(task, learner, args.steps, presets)
                         record = {**key, "task": task, "learner": learner}
                         record["random"] = randoms[task]
+                        record["versions"] = _versions()
                         path = _run_file(task, learner, seed, args.steps)
                         _write_atomic(path, json.dumps({**record, "run": r}))
                         brief = {k: v for k, v in r.items() if k not in ("curve", "evals")}
                         print(task, learner, json.dumps(brief), flush=True)
                 finally:
                     _release(task, seed, args.steps)
-    summary = summarize(runs, randoms)
-    if not args.report:  # what other processes finished meanwhile
-        runs, randoms = _load_runs(args.steps, presets)
+    if not args.report:  # this process's runs and what other processes finished meanwhile
+        runs, found = _load_runs(args.steps, presets)
+        randoms = {**randoms, **found}
     runs = {t: runs[t] for t in TASKS if t in runs}
+    summary = summarize(runs, randoms)
     complete = all(
         len(runs.get(t, {}).get(n, [])) >= args.seeds
         for t in TASKS
@@ -523,9 +542,7 @@ def main() -> None:
         **summary,
         "random": randoms,
         "runs": runs,
-        "numpy": np.__version__,
-        "torch": torch.__version__,
-        "python": sys.version.split()[0],
+        **_versions(),
     }
     # A shorter suite (--steps) has its own result file and plots, beside the 1M-step ones.
     length = "" if args.steps == STEPS else f"_{args.steps}steps"

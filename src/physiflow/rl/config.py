@@ -63,11 +63,11 @@ class PPOConfig:
     """``linear`` anneals lr (and clip_eps when anneal_clip) to 0; ``kl`` adapts lr to keep
     the approximate KL near desired_kl."""
     lr_anneal_steps: int | None = None
-    """Env steps over which the ``linear`` schedule anneals: the rate reaches 0 at the larger of
-    this and --total-steps; None: at --total-steps. The continuous default sets 1M, so that a
-    shorter run learns at the rates the first steps of a 1M-step run have, instead of annealing
-    faster the shorter it is (Hopper, 300k steps, seeds 0-2: 3288 / 3177 / 2122 against 1420 /
-    2159 / 1375 annealed over the 300k)."""
+    """Env steps over which the ``linear`` schedule anneals: the rate (and clip_eps with
+    anneal_clip) reaches 0 at the larger of this and --total-steps; None: at --total-steps.
+    The continuous default sets 1M, so that a shorter run learns at the rates the first steps
+    of a 1M-step run have, instead of annealing faster the shorter it is (Hopper, 300k steps,
+    seeds 0-2: 3288 / 3177 / 2122 against 1420 / 2159 / 1375 annealed over the 300k)."""
     anneal_clip: bool = False
     """Anneal clip_eps linearly to 0 together with a linear lr schedule."""
     desired_kl: float = 0.01

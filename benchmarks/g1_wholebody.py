@@ -16,10 +16,12 @@ then measured here:
 Sections: ``table`` (every policy on the same 20 s episodes of the full command ranges, with
 pushes of 30-100 N, domain randomisation, random arm motions, gestures and reaches;
 evaluation seeds 10,000 + 100,000 k, never used in training), ``walk-reach`` (velocity
-commands up to 0.5 m/s, every episode reaching), ``curves`` (docs/g1_wholebody.png) and
-``video`` (docs/g1-wholebody.mp4). ``g1-walk`` and ``g1-balance`` read their own columns of
-the same observation (``G1WholeBody.policy_view``); they were trained at 500 Hz physics and
-run here at the task's 1 kHz. Results: ``results/g1_wholebody.json``.
+commands up to 0.5 m/s, every episode reaching), ``causes`` (what makes each policy fall:
+the same episodes with one disturbance taken away at a time, and standing still),
+``curves`` (docs/g1_wholebody.png) and ``video`` (docs/g1-wholebody.mp4). ``g1-walk`` and
+``g1-balance`` read their own columns of the same observation (``G1WholeBody.policy_view``);
+they were trained at 500 Hz physics and run here at the task's 1 kHz. Results:
+``results/g1_wholebody.json``.
 """
 
 from __future__ import annotations
@@ -61,6 +63,19 @@ METRICS = (
     "height_error_m",
     "arm_tracking_error_rad",
 )
+STILL = ("zero_command_prob=1", "neutral_torso_prob=1", "reach_prob=0")
+"""Standing still, upright at standing height, the arms in random motions and gestures: the
+episodes of ``g1-balance``'s task, on which that policy is the reference."""
+CAUSES = {
+    "as trained": (),
+    "no pushes": ("push.enabled=false",),
+    "no randomisation": ("randomization.enabled=false",),
+    "no reaching, no gestures": ("reach_prob=0", "gesture_prob=0"),
+    "standing still": STILL,
+    "standing still, no pushes": (*STILL, "push.enabled=false"),
+}
+"""``causes``: at the curriculum's first level (the commands the teacher trains on most), each
+condition takes one thing away; the no-fall rate that rises most names the main cause."""
 GOALS = {
     "no_fall": 0.97,
     "lin_vel_error": 0.15,
@@ -87,10 +102,15 @@ def actor_for(name: str, path: Path):
     return loaded.actor
 
 
-def measure(options: tuple[str, ...], episodes: int, seeds: int) -> dict:
-    """Every available policy on the same episodes (``seeds`` evaluation seeds)."""
+def measure(
+    options: tuple[str, ...], episodes: int, seeds: int, policies: tuple[str, ...] = ()
+) -> dict:
+    """Every available policy (or those named) on the same episodes (``seeds`` evaluation
+    seeds)."""
     out = {}
     for name, path in POLICIES.items():
+        if policies and name not in policies:
+            continue
         if not path.exists():
             out[name] = {"missing": str(path.relative_to(ROOT))}
             continue
@@ -158,7 +178,7 @@ def main() -> None:
         "--sections",
         nargs="+",
         default=["table", "walk-reach", "curves", "video"],
-        choices=["table", "walk-reach", "curves", "video"],
+        choices=["table", "walk-reach", "causes", "curves", "video"],
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -170,6 +190,13 @@ def main() -> None:
         result["table"] = measure(EVAL, args.episodes, args.seeds)
     if "walk-reach" in args.sections:
         result["walk_reach"] = measure(WALK_REACH, args.episodes, 1)
+    if "causes" in args.sections:
+        result["causes"] = {}
+        for label, opts in CAUSES.items():
+            print(f"-- {label}", flush=True)
+            result["causes"][label] = measure(
+                opts, args.episodes, 1, ("wholebody (teacher)", "g1-balance")
+            )
     if "curves" in args.sections:
         result["curves"] = curves(ROOT / "docs" / "g1_wholebody.png")
     if "video" in args.sections:
@@ -186,7 +213,8 @@ def main() -> None:
             result["video"] = {"policy": name, "path": str(mp4.relative_to(ROOT)), "frames": frames}
     RESULT.parent.mkdir(parents=True, exist_ok=True)
     RESULT.write_text(json.dumps(result, indent=1))
-    print(json.dumps({k: v for k, v in result.items() if k not in ("table", "walk_reach")}))
+    tables = ("table", "walk_reach", "causes")
+    print(json.dumps({k: v for k, v in result.items() if k not in tables}))
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ ROWS = {
         "system2_stall_2s",
         "system2_stall_10s",
         "system2_crash",
+        "none_first_20",
         "system1_stall_2s",
     ),
 }

@@ -25,7 +25,8 @@ Sections (all under the virtual clock unless named ``real``):
     python benchmarks/triple_system.py plot
 
 Each condition of a section is kept in ``<section>.partial.json`` as it finishes; an
-interrupted section, run again with the same settings, continues from there.
+interrupted section, run again with the same settings, continues from there. With
+``--only-missing``, a finished section runs only the conditions its result lacks.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ PARTIAL: dict = {}
 (``<section>.partial.json``), so that an interrupted section continues where it stopped."""
 
 # What a condition's result depends on; a partial file made with other values is refused.
+DEFAULTS = {"seed": SEED}
+"""Values of settings that results files made before the setting existed did not record."""
 RESUME_KEYS = (
     "section",
     "episodes",
@@ -71,7 +74,7 @@ RESUME_KEYS = (
 def _eval(label: str, **kw) -> dict:
     rows = PARTIAL.get("rows")
     if rows is not None and label in rows:
-        print(f"kept from {PARTIAL['path'].name}: {label}", flush=True)
+        print(f"kept from {PARTIAL['source']}: {label}", flush=True)
         return rows[label]
     kw = {**COMMON, **kw}
     if SCRIPTED:
@@ -95,10 +98,22 @@ def _write(path: Path, obj: dict) -> None:
     tmp.replace(path)
 
 
-def _resume(path: Path, args: dict) -> None:
-    """Load the conditions an interrupted run of the same section and settings finished."""
-    PARTIAL.update(path=path, args=args, rows={})
+def _resume(path: Path, args: dict, finished: Path | None) -> None:
+    """Load the conditions an interrupted run of the same section and settings finished, or,
+    with no interrupted run, those of the section's ``finished`` result if it was made with
+    the same settings (so that a condition added to a section runs alone)."""
+    PARTIAL.update(path=path, args=args, rows={}, source=path.name)
     if not path.exists():
+        if finished is not None and finished.exists():
+            done = json.loads(finished.read_text())
+            made = {k: str(done["args"].get(k, DEFAULTS.get(k))) for k in args}
+            if made == args:
+                PARTIAL["source"] = finished.name
+                PARTIAL["rows"] = {
+                    v["label"]: {k: x for k, x in v.items() if k != "delay_vs_no_fault_s"}
+                    for v in done.values()
+                    if isinstance(v, dict) and "label" in v
+                }
         return
     kept = json.loads(path.read_text())
     if kept["args"] != args:
@@ -148,14 +163,19 @@ def stalls(a) -> dict:
         )
     out["system2_crash"] = _eval("System 2 crash", episode_s=24.0, faults=Faults(crash2=0.5), **kw)
     kw1 = {**kw, "episodes": a.delay_episodes}
+    # System 1's stalls run on the first ``delay_episodes`` scenes: their delay is measured
+    # against those scenes without a fault, not against all of them.
+    out1 = {"none": _eval(f"no fault, first {kw1['episodes']}", episode_s=24.0, **kw1)}
     for s in (0.5, 1.0, 2.0):
-        out[f"system1_stall_{s:g}s"] = _eval(
+        out1[f"system1_stall_{s:g}s"] = _eval(
             f"System 1 stall {s:g} s", episode_s=24.0, faults=Faults(stall1=(0.5, s)), **kw1
         )
-    base = out["none"]["mean_length_s"]
-    for v in out.values():
-        v["delay_vs_no_fault_s"] = round(v["mean_length_s"] - base, 3)
-    return out
+    for rows in (out, out1):
+        base = rows["none"]["mean_length_s"]
+        for v in rows.values():
+            v["delay_vs_no_fault_s"] = round(v["mean_length_s"] - base, 3)
+    out[f"none_first_{kw1['episodes']}"] = out1.pop("none")
+    return {**out, **out1}
 
 
 def delays(a) -> dict:
@@ -276,6 +296,12 @@ def main() -> None:
         help="the results file's suffix instead of the assembly's, for a checkpoint other than "
         "the shipped one (e.g. --physiflow training/physiflow-goal --tag physiflow-goal)",
     )
+    p.add_argument(
+        "--only-missing",
+        action="store_true",
+        help="keep the conditions of the section's finished result (made with the same settings "
+        "and checkpoints) and run only those it lacks",
+    )
     a = p.parse_args()
     global SCRIPTED
     SCRIPTED = a.scripted
@@ -291,7 +317,8 @@ def main() -> None:
     partial = RESULTS / f"{name}.partial.json"
     if a.section not in ("plot", "real"):
         RESULTS.mkdir(parents=True, exist_ok=True)
-        _resume(partial, {k: str(v) for k, v in vars(a).items() if k in RESUME_KEYS})
+        args = {k: str(v) for k, v in vars(a).items() if k in RESUME_KEYS}
+        _resume(partial, args, RESULTS / f"{name}.json" if a.only_missing else None)
     result = SECTIONS[a.section](a)
     if a.section != "plot":
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}

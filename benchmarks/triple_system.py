@@ -102,13 +102,14 @@ def _resume(path: Path, args: dict, finished: Path | None) -> None:
     """Load the conditions an interrupted run of the same section and settings finished, or,
     with no interrupted run, those of the section's ``finished`` result if it was made with
     the same settings (so that a condition added to a section runs alone)."""
-    PARTIAL.update(path=path, args=args, rows={}, source=path.name)
+    PARTIAL.update(path=path, args=args, rows={}, source=path.name, kept_date=None)
     if not path.exists():
         if finished is not None and finished.exists():
             done = json.loads(finished.read_text())
             made = {k: str(done["args"].get(k, DEFAULTS.get(k))) for k in args}
             if made == args:
                 PARTIAL["source"] = finished.name
+                PARTIAL["kept_date"] = done.get("date")
                 PARTIAL["rows"] = {
                     v["label"]: {k: x for k, x in v.items() if k != "delay_vs_no_fault_s"}
                     for v in done.values()
@@ -236,9 +237,14 @@ def plot(a) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = RESULTS / ("delays_scripted.json" if a.scripted else "delays.json")
+    suffix = "_scripted" if a.scripted else ""
+    suffix += f"_{a.tag}" if a.tag else ("_physiflow" if a.assembly == "physiflow" else "")
+    path = RESULTS / f"delays{suffix}.json"
     if not path.exists():
-        raise SystemExit(f"{path} is missing: run `python benchmarks/triple_system.py delays`")
+        raise SystemExit(
+            f"{path} is missing: run `python benchmarks/triple_system.py delays` with the same "
+            "flags"
+        )
     res = json.loads(path.read_text())
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     ds = (0, 1, 2, 5, 10, 20)
@@ -250,7 +256,7 @@ def plot(a) -> dict:
     axes[1].set(xlabel="System 1 delay (control steps)", ylabel="chunk-boundary jump (rad)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    out = ROOT / "docs" / ("hierarchy_delays" + ("_scripted" if a.scripted else "") + ".png")
+    out = ROOT / "docs" / f"hierarchy_delays{suffix}.png"
     fig.savefig(out, dpi=120)
     return {"plot": str(out)}
 
@@ -322,6 +328,8 @@ def main() -> None:
     result = SECTIONS[a.section](a)
     if a.section != "plot":
         meta = {"args": vars(a), "date": time.strftime("%Y-%m-%d %H:%M")}
+        if PARTIAL.get("kept_date"):  # --only-missing: when the kept conditions ran
+            meta["kept_conditions_date"] = PARTIAL["kept_date"]
         _write(RESULTS / f"{name}.json", {**meta, **result})
         partial.unlink(missing_ok=True)
 

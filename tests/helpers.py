@@ -1,12 +1,22 @@
 """Helpers shared by test modules."""
 
+import socket
 import subprocess
 import sys
 
 
-def torchrun_two_ranks(*args: str, port: int, timeout: float = 300) -> list[dict]:
-    """``torchrun --nproc_per_node 2 physiflow ARGS`` (gloo on the CPU); asserts it succeeded
-    and that both ranks end with the same weights; returns the ranks' JSON summaries."""
+def free_port() -> int:
+    """A TCP port nothing listens on now (the OS picks it), so that test runs side by side
+    never share a rendezvous port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def torchrun_two_ranks(*args: str, timeout: float = 300) -> list[dict]:
+    """``torchrun --nproc_per_node 2 physiflow ARGS`` (gloo on the CPU, on a free port);
+    asserts it succeeded and that both ranks end with the same weights; returns the ranks'
+    JSON summaries."""
     import json
 
     proc = subprocess.run(
@@ -17,7 +27,7 @@ def torchrun_two_ranks(*args: str, port: int, timeout: float = 300) -> list[dict
             "--nproc_per_node",
             "2",
             "--master_port",
-            str(port),
+            str(free_port()),
             "-m",
             "physiflow",
             *args,

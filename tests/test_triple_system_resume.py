@@ -27,6 +27,7 @@ def test_only_missing_keeps_a_finished_result_made_with_the_same_settings(tmp_pa
     bench._resume(tmp_path / "stalls.partial.json", ARGS, finished)
     assert bench.PARTIAL["rows"] == {"no fault": {"success_rate": 0.9, "label": "no fault"}}
     assert bench.PARTIAL["source"] == "stalls.json"
+    assert bench.PARTIAL["kept_date"] == "then"  # recorded beside the new run's date
     older = {k: v for k, v in ARGS.items() if k != "seed"}  # made before --seed existed
     bench._resume(tmp_path / "stalls.partial.json", ARGS, _finished(tmp_path, older))
     assert list(bench.PARTIAL["rows"]) == ["no fault"]
@@ -38,4 +39,4 @@ def test_a_finished_result_with_other_settings_or_without_the_flag_is_not_kept(t
     bench._resume(tmp_path / "stalls.partial.json", {**ARGS, **change}, finished)
     assert bench.PARTIAL["rows"] == {}
     bench._resume(tmp_path / "stalls.partial.json", ARGS, None)  # no --only-missing
-    assert bench.PARTIAL["rows"] == {}
+    assert bench.PARTIAL["rows"] == {} and bench.PARTIAL["kept_date"] is None

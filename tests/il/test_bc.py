@@ -226,7 +226,7 @@ def test_two_ranks_with_torchrun_fit_like_one(tmp_path, pendulum_demos):
     one = tmp_path / "one"
     assert main([*args, "--out", str(one)]) == 0
     two = tmp_path / "two"
-    torchrun_two_ranks(*args, "--out", str(two), port=29521, timeout=240)
+    torchrun_two_ranks(*args, "--out", str(two), timeout=240)
     single = json.loads((one / "summary.json").read_text())
     double = json.loads((two / "summary.json").read_text())
     # each rank takes half of every batch, so both runs take the same number of steps

@@ -316,7 +316,7 @@ def test_seed_preset_is_the_texts_algorithm(tmp_path, monkeypatch):
 def test_two_ranks_with_torchrun_keep_identical_weights(tmp):
     out = tmp / "ddp"
     args = ["train", "ppo", "--preset", "debug", "--normalize-obs", "--out", str(out)]
-    summaries = torchrun_two_ranks(*args, port=29517, timeout=240)
+    summaries = torchrun_two_ranks(*args, timeout=240)
     assert summaries[0]["final_step"] == 2048  # steps of both ranks together
     assert ckpt.latest_checkpoint(out / "checkpoints").name == "2048"
 

@@ -157,7 +157,7 @@ def test_two_ranks_with_torchrun(tmp_path, demos):
 
     run = tmp_path / "ddp"
     args = ["train", "vla", "--dataset", str(demos), "--out", str(run), "--steps", "10"]
-    torchrun_two_ranks(*args, "--language", "learned", *TINY, port=29523)
+    torchrun_two_ranks(*args, "--language", "learned", *TINY)
     assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [5, 10]
     assert main(["train", "vla", "--resume", str(run), "--steps", "15"]) == 0
     assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [5, 10, 15]

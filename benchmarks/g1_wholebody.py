@@ -170,6 +170,11 @@ def curves(png: Path) -> dict:
     return {"png": str(png.relative_to(ROOT)), **drawn}
 
 
+def _where(path: Path) -> str:
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=100)
@@ -180,12 +185,25 @@ def main() -> None:
         default=["table", "walk-reach", "curves", "video"],
         choices=["table", "walk-reach", "causes", "curves", "video"],
     )
+    parser.add_argument(
+        "--teacher",
+        type=Path,
+        default=POLICIES["wholebody (teacher)"],
+        help="the teacher's run or checkpoint directory (a copy of one checkpoint keeps a run "
+        "that is still training from changing it between sections)",
+    )
     args = parser.parse_args()
+    POLICIES["wholebody (teacher)"] = args.teacher.resolve()
     torch.set_num_threads(1)
     result = json.loads(RESULT.read_text()) if RESULT.exists() else {}
-    result.update(
-        date=time.strftime("%Y-%m-%d %H:%M"), episodes=args.episodes, seeds=args.seeds, goals=GOALS
-    )
+    result["goals"] = GOALS
+    for section in args.sections:  # what each section's numbers were measured with
+        result.setdefault("measured", {})[section] = {
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+            "episodes": args.episodes,
+            "seeds": args.seeds if section == "table" else 1,
+            "teacher": _where(args.teacher),
+        }
     if "table" in args.sections:
         result["table"] = measure(EVAL, args.episodes, args.seeds)
     if "walk-reach" in args.sections:

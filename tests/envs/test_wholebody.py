@@ -1,5 +1,7 @@
 """g1-wholebody: commands, their measurement, the curriculum."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -74,6 +76,25 @@ def test_the_curriculum_widens_after_good_blocks_and_narrows_after_falls(env):
     e._block = [(False, False)] * 3 + [(True, True)]
     e._update_level()
     assert e.level == pytest.approx(0.4)
+    # (lasted, tracked well): half the block fell but tracked while it stood: the tracking
+    # gate promotes, the lasted-and-tracking gate (the first teacher's) holds
+    half = [(False, True)] * 2 + [(True, True)] * 2
+    e._block = list(half)
+    e._update_level()
+    assert e.level == pytest.approx(0.5)
+    strict = G1WholeBody(
+        num_envs=1,
+        seed=1,
+        config=WholeBodyConfig(curriculum=replace(c, gate="lasted_and_tracking")),
+    )
+    strict._block = list(half)
+    strict._update_level()
+    assert strict.level == pytest.approx(0.2)
+    for x in (strict, e):  # lasted, tracked badly: neither gate promotes
+        x._block = [(True, False)] * 4
+        x._update_level()
+    assert strict.level == pytest.approx(0.2) and e.level == pytest.approx(0.5)
+    e.level = 0.4
     state = e.state_dict()
     fresh = G1WholeBody(num_envs=1, seed=2, config=WholeBodyConfig(curriculum=c))
     fresh.load_state_dict(state)
@@ -84,7 +105,7 @@ def test_the_curriculum_widens_after_good_blocks_and_narrows_after_falls(env):
     e.elapsed[:] = 10
     e._score[:] = 10.0
     e._reset(np.array([0]))
-    assert e._block == [(False, False)]
+    assert e._block == [(False, True)]  # tracked while it stood
 
 
 def test_reward_terms_and_metrics_are_named(env):
@@ -125,6 +146,8 @@ def test_bad_command_ranges_are_one_line_errors():
         WholeBodyConfig(command_height=(0.3, 0.78))
     with pytest.raises(UserError, match="curriculum start"):
         WholeBodyConfig(curriculum=Curriculum(start=0.0))
+    with pytest.raises(UserError, match="curriculum.gate must be tracking"):
+        WholeBodyConfig(curriculum=Curriculum(gate="always"))
 
 
 def test_reaching_motions_go_out_hold_and_come_back(env):

@@ -14,8 +14,8 @@ and waist (15 DoF) at 50 Hz over the PD loop at 1 kHz and follows, at once,
   ahead.
 
 A command curriculum widens every command range together: the ranges are ``level`` times the
-configured ones, and ``level`` rises after a block of episodes that mostly did not fall and
-tracked well, and drops after one that mostly fell. Pushes and domain randomisation are
+configured ones, and ``level`` rises after a block of episodes that mostly tracked well, and
+drops after one that mostly fell. Pushes and domain randomisation are
 ``g1-stand``'s. Every reward term is logged by name.
 """
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -64,12 +65,20 @@ class Curriculum:
     episodes: int = 64
     """Finished episodes per decision."""
     promote: float = 0.9
-    """Raise the level when at least this fraction of a block lasted and tracked well."""
+    """Raise the level when at least this fraction of a block tracked well (``gate``)."""
     demote: float = 0.5
-    """Lower it when fewer than this fraction lasted."""
+    """Lower it when fewer than this fraction lasted (checked first)."""
     good_tracking: float = 0.6
     """An episode tracked well when its mean tracking reward (velocity, torso, height; each in
-    [0, 1]) reached this."""
+    [0, 1]) over the steps it ran reached this."""
+    gate: Literal["tracking", "lasted_and_tracking"] = "tracking"
+    """What a promotion asks of an episode: that it tracked well (``tracking``, as
+    legged_gym's command curriculum), or that it also lasted the whole episode
+    (``lasted_and_tracking``). The second held the first teacher at the first two levels for
+    6.9M steps: pushes, which do not depend on the commands, ended 27 % of its episodes there
+    (3 % without pushes), and the commands stayed so small that its velocity error, 0.123
+    m/s, was a standing policy's (0.126; ``benchmarks/g1_wholebody.py --sections causes``).
+    Falls still lower the level."""
 
 
 @dataclass(frozen=True)
@@ -113,6 +122,10 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
                 f"curriculum start and step must lie in (0, 1], got {c.start} and {c.step}"
             )
         check_positive("curriculum.episodes", c.episodes)
+        if c.gate not in ("tracking", "lasted_and_tracking"):
+            raise UserError(
+                f"curriculum.gate must be tracking or lasted_and_tracking, got {c.gate!r}"
+            )
         if not 0.0 <= self.reach_prob <= 1.0:
             raise UserError(f"reach_prob must lie in [0, 1], got {self.reach_prob}")
         check_range("reach_s", self.reach_s, 0.0, strict=True)
@@ -381,7 +394,7 @@ class G1WholeBody(G1Walk, G1Balance):
         if self.cfg.curriculum.enabled and lived.any():
             good = self._score[idx][lived] / steps[lived] >= self.cfg.curriculum.good_tracking
             lasted = steps[lived] >= self.cfg.max_steps
-            self._block += list(zip(lasted.tolist(), (lasted & good).tolist(), strict=True))
+            self._block += list(zip(lasted.tolist(), good.tolist(), strict=True))
             self._update_level()
         super()._reset(idx)
 
@@ -390,7 +403,14 @@ class G1WholeBody(G1Walk, G1Balance):
         while len(self._block) >= c.episodes:
             block, self._block = self._block[: c.episodes], self._block[c.episodes :]
             lasted = np.mean([b[0] for b in block])
-            good = np.mean([b[1] for b in block])
+            if c.gate == "tracking":
+                good = np.mean([b[1] for b in block])
+                if lasted < c.demote:
+                    self.level = max(c.start, self.level - c.step)
+                elif good >= c.promote:
+                    self.level = min(1.0, self.level + c.step)
+                continue
+            good = np.mean([b[0] and b[1] for b in block])
             if good >= c.promote:
                 self.level = min(1.0, self.level + c.step)
             elif lasted < c.demote:

@@ -444,6 +444,35 @@ def test_symmetry_loss_trains_on_g1_balance(tmp_path):
     assert row["loss/symmetry"] > 0.0
 
 
+def test_resume_on_g1_wholebody_keeps_the_level_and_counts_fresh_episodes(tmp_path):
+    """The env saves only its curriculum's level, so a resumed run starts fresh episodes: its
+    observation is the new episodes' and their tallies start at 0 (restoring the saved ones
+    counted episodes of over 20 s)."""
+    from physiflow.rl.config import preset
+
+    base = preset("g1-wholebody")
+    ppo = dataclasses.replace(base.ppo, num_envs=2, num_steps=8, minibatch_size=16, epochs=1)
+    cfg = dataclasses.replace(
+        base,
+        out=tmp_path,
+        total_steps=64,
+        save_interval=1,
+        progress=False,
+        tensorboard=False,
+        ppo=ppo,
+    )
+    first = PPORunner(cfg, tmp_path)
+    first.env.level = 0.45
+    first.train(callback=lambda runner: runner.iteration == 2)
+    assert first.ep_length.max() == 16  # no 20 s episode has ended
+    first.close()
+    resumed = PPORunner(cfg, tmp_path, resume=True)
+    assert resumed.env.level == pytest.approx(0.45)
+    assert resumed.ep_length.tolist() == [0, 0] and resumed.ep_return.tolist() == [0.0, 0.0]
+    assert resumed.env.elapsed.tolist() == [0, 0]
+    resumed.close()
+
+
 def test_task_options_are_recorded_in_the_run_config(tmp_path):
     from physiflow.rl.config import from_dict, to_dict
 

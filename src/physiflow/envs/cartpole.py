@@ -30,6 +30,10 @@ X_LIMIT = 2.4
 class CartPole:
     """N CartPole-v1 environments with same-step automatic reset."""
 
+    continues_episodes = True
+    """``load_state_dict`` continues the saved episodes exactly, so a resumed run keeps its
+    observation and its running episodes' return and length."""
+
     def __init__(self, num_envs: int = 1, seed: int = 0, max_episode_steps: int = 500):
         self.num_envs = num_envs
         self.max_episode_steps = max_episode_steps

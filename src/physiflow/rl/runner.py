@@ -396,9 +396,13 @@ class PPORunner:
             same_env = self.rank == 0 and hasattr(self.env, "load_state_dict")
             if extra.get("env_state") is not None and same_env:
                 self.env.load_state_dict(extra["env_state"])
-                self.obs = {g: t[f"obs.{g}"].to(self.device) for g in self.groups}
-                self.ep_return = t["ep_return"].numpy().copy()
-                self.ep_length = t["ep_length"].numpy().copy()
+                # Only an env that continues its episodes (CartPole) goes on from the saved
+                # observation and episode tallies; one whose state is a curriculum's level
+                # (g1-wholebody) starts fresh episodes, which must be counted from 0.
+                if getattr(self.env, "continues_episodes", False):
+                    self.obs = {g: t[f"obs.{g}"].to(self.device) for g in self.groups}
+                    self.ep_return = t["ep_return"].numpy().copy()
+                    self.ep_length = t["ep_length"].numpy().copy()
         except (KeyError, ValueError, RuntimeError) as e:
             raise UserError(f"checkpoint {path} does not match this run ({e})") from None
         # The KL schedule's step size is state and carries on, unless the resume names a new

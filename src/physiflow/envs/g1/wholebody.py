@@ -417,7 +417,8 @@ class G1WholeBody(G1Walk, G1Balance):
                 self.level = max(c.start, self.level - c.step)
 
     def state_dict(self) -> dict:
-        """The curriculum's level, saved with PPO's checkpoints so a resumed run keeps it."""
+        """The curriculum's level, saved with PPO's checkpoints so a resumed run keeps it (its
+        episodes start afresh: the physics is not saved)."""
         return {"level": self.level}
 
     def load_state_dict(self, state: dict) -> None:

@@ -41,9 +41,10 @@ from physiflow.utils.logging import read_metrics
 HERE = Path(__file__).parent
 ROOT = HERE.parent
 RESULT = HERE / "results" / "g1_wholebody.json"
+TEACHER_RUN = ROOT / "training" / "g1-wholebody-teacher"
 POLICIES = {
     "wholebody (student)": ROOT / "checkpoints" / "g1-wholebody",
-    "wholebody (teacher)": ROOT / "training" / "g1-wholebody-teacher",
+    "wholebody (teacher)": TEACHER_RUN,
     "g1-walk": ROOT / "training" / "g1-walk",
     "g1-balance": ROOT / "checkpoints" / "g1-balance",
 }
@@ -136,30 +137,45 @@ def measure(
 
 
 def curves(png: Path) -> dict:
-    """Teacher's episode return and no-fall share, student's DAgger loss and falls."""
+    """The teacher's episode return, no-fall share and curriculum level; the student's DAgger
+    loss."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    teacher = ROOT / "training" / "g1-wholebody-teacher" / "metrics.jsonl"
+    teacher = Path(POLICIES["wholebody (teacher)"])
+    teacher = (teacher if (teacher / "metrics.jsonl").exists() else TEACHER_RUN) / "metrics.jsonl"
     student = ROOT / "training" / "g1-wholebody-student" / "metrics.jsonl"
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
     drawn = {}
     if teacher.exists():
         rows = read_metrics(teacher)
-        steps = [r["step"] / 1e6 for r in rows]
+        steps = np.array([r["step"] / 1e6 for r in rows])
         axes[0].plot(steps, [r.get("episode_return_100", np.nan) for r in rows])
         axes[0].set(xlabel="teacher env steps (M)", ylabel="episode return (last 100)")
-        axes[1].plot(steps, [r.get("metrics/curriculum_level", np.nan) for r in rows])
-        axes[1].set(xlabel="teacher env steps (M)", ylabel="command curriculum level")
+        # Each update's share of ended episodes that did not fall, averaged over 20 updates
+        # (those in which some episode ended).
+        ended = np.array([r.get("success_rate") is not None for r in rows], dtype=float)
+        rate = np.array([r.get("success_rate") or 0.0 for r in rows])
+        window = np.ones(20)
+        count = np.maximum(np.convolve(ended, window, "same"), 1)
+        share = np.convolve(rate, window, "same") / count
+        axes[1].plot(steps, share)
+        axes[1].set(xlabel="teacher env steps (M)", ylabel="no fall (training, 20 updates)")
+        axes[1].set_ylim(0, 1.02)
+        axes[2].plot(steps, [r.get("metrics/curriculum_level", np.nan) for r in rows])
+        axes[2].set(xlabel="teacher env steps (M)", ylabel="command curriculum level")
         drawn["teacher_steps"] = rows[-1]["step"]
     if student.exists():
         rows = read_metrics(student)
         it = [r["iteration"] for r in rows]
-        axes[2].plot(it, [r["loss/distill"] for r in rows], label="DAgger loss")
-        axes[2].set(xlabel="DAgger iteration", ylabel="loss (normalised actions)")
+        axes[3].plot(it, [r["loss/distill"] for r in rows], label="DAgger loss")
+        axes[3].set(xlabel="DAgger iteration", ylabel="loss (normalised actions)")
         drawn["student_iterations"] = rows[-1]["iteration"]
+    else:
+        axes[3].text(0.5, 0.5, "no student yet", ha="center", va="center")
+        axes[3].set(xticks=[], yticks=[])
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.suptitle("g1-wholebody: the privileged teacher (PPO) and its student (DAgger)")

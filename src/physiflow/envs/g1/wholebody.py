@@ -67,7 +67,7 @@ class Curriculum:
     promote: float = 0.9
     """Raise the level when at least this fraction of a block tracked well (``gate``)."""
     demote: float = 0.5
-    """Lower it when fewer than this fraction lasted (checked first)."""
+    """Lower it when fewer than this fraction lasted (checked before a promotion)."""
     good_tracking: float = 0.6
     """An episode tracked well when its mean tracking reward (velocity, torso, height; each in
     [0, 1]) over the steps it ran reached this."""
@@ -403,18 +403,12 @@ class G1WholeBody(G1Walk, G1Balance):
         while len(self._block) >= c.episodes:
             block, self._block = self._block[: c.episodes], self._block[c.episodes :]
             lasted = np.mean([b[0] for b in block])
-            if c.gate == "tracking":
-                good = np.mean([b[1] for b in block])
-                if lasted < c.demote:
-                    self.level = max(c.start, self.level - c.step)
-                elif good >= c.promote:
-                    self.level = min(1.0, self.level + c.step)
-                continue
-            good = np.mean([b[0] and b[1] for b in block])
-            if good >= c.promote:
-                self.level = min(1.0, self.level + c.step)
-            elif lasted < c.demote:
+            strict = c.gate == "lasted_and_tracking"
+            good = np.mean([b[1] and (b[0] or not strict) for b in block])
+            if lasted < c.demote:
                 self.level = max(c.start, self.level - c.step)
+            elif good >= c.promote:
+                self.level = min(1.0, self.level + c.step)
 
     def state_dict(self) -> dict:
         """The curriculum's level, saved with PPO's checkpoints so a resumed run keeps it (its

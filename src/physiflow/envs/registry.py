@@ -87,6 +87,7 @@ def _register_builtin() -> None:
         ("g1-wholebody", "wholebody", "G1WholeBody", "WholeBodyConfig"),
         ("g1-reach", "reach", "G1Reach", "ReachConfig"),
         ("g1-reach-standing", "reach_standing", "G1ReachStanding", "ReachStandingConfig"),
+        ("g1-reach-wholebody", "reach_wholebody", "G1ReachWholeBody", "ReachWholeBodyConfig"),
     ):
         register(name, _g1_factory(module, cls, config))
 

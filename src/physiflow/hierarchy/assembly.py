@@ -28,6 +28,8 @@ from physiflow.hierarchy.psi0 import (
 from physiflow.hierarchy.runtime import Episode, Timings, run_episode
 from physiflow.hierarchy.safety import Staleness
 
+SCENES = ("g1-reach-standing", "g1-reach-wholebody")
+"""The hierarchy's robots and scenes (``AssemblyConfig.scene``)."""
 SCENE_OPTIONS = ("push.enabled=false",)
 """The default scene: no pushes (``--push`` switches g1-balance's pushes on)."""
 
@@ -72,6 +74,10 @@ class AssemblyConfig:
     dual: bool = False
     """Ablation (Helix-style dual system): no System 0; the legs and waist hold the home pose
     by PD alone."""
+    scene: str = "g1-reach-standing"
+    """The robot and scene: ``g1-reach-standing`` (System 0 a ``g1-balance``-style policy,
+    the balls within reach) or ``g1-reach-wholebody`` (a ``g1-wholebody`` policy, the table
+    out of reach: the upper systems must also send base velocity)."""
 
     def __post_init__(self) -> None:
         if self.timings is None and self.name in ASSEMBLY_TIMINGS:
@@ -80,6 +86,8 @@ class AssemblyConfig:
             raise UserError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.name not in ("psi0", "physiflow"):
             raise UserError(f"--name must be psi0 or physiflow, got {self.name!r}")
+        if self.scene not in SCENES:
+            raise UserError(f"--scene must be one of {', '.join(SCENES)}, got {self.scene!r}")
 
     @classmethod
     def from_args(cls, args, **kw) -> AssemblyConfig:
@@ -91,6 +99,7 @@ class AssemblyConfig:
             vla=args.vla,
             physiflow=args.physiflow,
             mode=args.mode,
+            **({"scene": args.scene} if getattr(args, "scene", None) else {}),
             **kw,
         )
 
@@ -173,7 +182,11 @@ class Assembly:
         else:
             s2, s1 = upper_systems(cfg.name, cfg.upper, dt, env=env)
         self.system2, self.system1 = Timed(s2), Timed(s1)
-        self.executor = Executor(cfg.mode, np.zeros(14), env.lookahead, cfg.staleness)
+        # What System 0 falls back to, as wide as System 1's rows: the scripted System 1
+        # also sends a whole-body System 0 its walk; the learned ones send arm targets.
+        scripted = cfg.name == "psi0" and cfg.vla is None
+        self.safe = env.safe_command()[: 14 + env.body_command_dim if scripted else 14]
+        self.executor = Executor(cfg.mode, self.safe, env.lookahead, cfg.staleness)
         if cfg.dual:
             zero = np.zeros((1, len(env.act_idx)))
             executor = self.executor
@@ -214,7 +227,7 @@ class Assembly:
         self.possible, self.instruction = bool(self.env.possible[0]), self.env.instructions[0]
         self.system2.reset()
         self.system1.reset(seed)  # its sampling noise too: an episode is a function of its seed
-        self.executor.__init__(self.cfg.mode, np.zeros(14), self.env.lookahead, self.cfg.staleness)
+        self.executor.__init__(self.cfg.mode, self.safe, self.env.lookahead, self.cfg.staleness)
         timings = self.cfg.timings
         if self.cfg.coupled:
             # System 0 waits for System 1: in simulated time the robot's loop stands still
@@ -292,10 +305,17 @@ def upper_options(cfg: AssemblyConfig) -> tuple[str, ...]:
     return tuple(json.loads(meta.read_text()).get("env_options", ()))
 
 
-def make_env(options=(), seed: int = 0, compositions=None, templates=None, connectors=None):
-    """A one-env ``g1-reach-standing`` for the hierarchy (external arm targets)."""
+def make_env(
+    options=(),
+    seed: int = 0,
+    compositions=None,
+    templates=None,
+    connectors=None,
+    scene: str = "g1-reach-standing",
+):
+    """A one-env hierarchy scene (``SCENES``; external arm targets)."""
     return make(
-        "g1-reach-standing",
+        scene,
         num_envs=1,
         seed=seed,
         options=tuple(options),
@@ -329,7 +349,7 @@ def _assembly(init: tuple) -> Assembly:
         cfg, options, seed, compositions, templates, connectors = init
         options = (*options, *upper_options(cfg))
         _WORKER["assembly"] = Assembly(
-            cfg, make_env(options, seed, compositions, templates, connectors)
+            cfg, make_env(options, seed, compositions, templates, connectors, cfg.scene)
         )
         _WORKER["init"] = init
     return _WORKER["assembly"]

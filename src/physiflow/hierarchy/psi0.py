@@ -89,11 +89,15 @@ class ScriptedSystem1:
             k = min(int(round((t - self.t0) / dt)), self.horizon - 1)
             start = self.poses[k]
         if plan.refused:  # hold still
-            return np.repeat(obs["command"][None], self.horizon, axis=0)
+            hold = np.concatenate([obs["command"], self.env.safe_command()[14:]])
+            return np.repeat(hold[None], self.horizon, axis=0)
         steps = self.env.steps[0]
         step = steps[min(plan.step, len(steps) - 1)]  # System 2's step, not the env's
         poses, targets = self.expert.plan(0, start, self.horizon, step)
         self.poses, self.t0 = poses, t
+        if self.env.body_command_dim:  # a whole-body System 0: the expert's walk as well
+            body = np.tile(self.env.approach(0, step), (self.horizon, 1))
+            return np.concatenate([targets, body], axis=1)
         return targets
 
 
@@ -338,7 +342,10 @@ def psi0_systems(checkpoint, dt: float, seed: int = 0):
 class System0:
     """The real-time controller: each control step it takes the arm targets for now and
     the look-ahead from the executor, writes them into the robot's commands and its own
-    observation, and acts with the legs-and-waist policy."""
+    observation, and acts with the legs-and-waist policy. Under a whole-body controller
+    (``g1-reach-wholebody``) a chunk's rows may go on past the 14 arm targets with the base
+    velocity, torso and height commands; rows of arm targets alone leave those at standing
+    still, upright."""
 
     def __init__(self, policy, env, executor: Executor):
         if getattr(policy, "kind", None) != "ppo":
@@ -351,6 +358,8 @@ class System0:
 
     def __call__(self, chunk: Chunk | None, t: float, obs: dict) -> np.ndarray:
         rows = self.executor.targets(chunk, t)
-        la = self.executor.lookahead
-        self.env.command_arms(rows[:1], rows[la : la + 1], obs)
+        la, env = self.executor.lookahead, self.env
+        env.command_arms(rows[:1, :14], rows[la : la + 1, :14], obs)
+        if rows.shape[1] > 14:
+            env.command_body(rows[0, 14:17], rows[0, 17:21], obs)
         return self.act(obs)

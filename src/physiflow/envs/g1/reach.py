@@ -113,6 +113,10 @@ class ReachScene:
     workspace_low: tuple[float, float] = (0.18, -0.14)
     workspace_high: tuple[float, float] = (0.32, 0.14)
     """Where ball centres lie on the table (x forward, y left, metres from the pelvis axis)."""
+    table_distance: float = 0.0
+    """How much farther forward the table and its workspace are, metres: 0 puts every ball
+    within arm's length of the standing robot; 0.3 or more (``g1-reach-wholebody``'s scenes)
+    puts them beyond it (the palms reach up to 0.46 m in front), so a touch needs a walk."""
     table_top: float = 0.90
     min_separation: float = 0.1
     success_radius: float = 0.05
@@ -162,7 +166,7 @@ class ReachScene:
             )
         for name in ("ball_radius", "success_radius", "image_size", "camera_fovy_deg"):
             check_positive(name, getattr(self, name))
-        for name in ("hold_s", "min_separation", "refuse_s"):
+        for name in ("hold_s", "min_separation", "refuse_s", "table_distance"):
             check_positive(name, getattr(self, name), allow_zero=True)
         if not 0.0 <= self.impossible_prob <= 1.0:
             raise UserError(f"impossible_prob must be in [0, 1], got {self.impossible_prob}")
@@ -262,7 +266,7 @@ class ReachTask:
         world.add_geom(  # the table top (visual only: the arms pass through it)
             type=mujoco.mjtGeom.mjGEOM_BOX,
             size=[0.16, 0.32, 0.01],
-            pos=[0.26, 0.0, cfg.table_top - 0.01],
+            pos=[0.26 + cfg.table_distance, 0.0, cfg.table_top - 0.01],
             rgba=[0.45, 0.38, 0.3, 1],
             contype=0,
             conaffinity=0,
@@ -317,7 +321,7 @@ class ReachTask:
         self.reached[idx] = -1
         self.active[idx] = 0
         colors = list(COLORS)
-        lo, hi = np.array(cfg.workspace_low), np.array(cfg.workspace_high)
+        lo, hi = self.workspace()
         multi = cfg.num_steps != (1, 1)
         for i in idx:
             # The instruction first: its steps (kind, hand and colour); then the scene around it.
@@ -420,7 +424,7 @@ class ReachTask:
             if self.ball_active[i, b]:
                 continue
             placed = [self.ball_pos[i, j] for j in np.flatnonzero(self.ball_active[i])]
-            lo, hi = np.array(self.cfg.workspace_low), np.array(self.cfg.workspace_high)
+            lo, hi = self.workspace()
             for _ in range(100):
                 p = np.append(self.rng.uniform(lo, hi), self.cfg.table_top + self.cfg.ball_radius)
                 if all(np.linalg.norm(p - q) > self.cfg.min_separation for q in placed):
@@ -431,6 +435,11 @@ class ReachTask:
         self.instructions[i] = " ".join(text.strip().split())
         self.active[i], self.reached[i] = 0, -1
         self._set_active(i)
+
+    def workspace(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) [2] of the ball centres' x and y on the table, world frame."""
+        shift = np.array([self.cfg.table_distance, 0.0])
+        return np.array(self.cfg.workspace_low) + shift, np.array(self.cfg.workspace_high) + shift
 
     def _set_active(self, i: int) -> None:
         self.kind[i], self.color[i], self.hand[i] = self.steps[i][self.active[i]]
@@ -848,7 +857,10 @@ class ReachExpert:
             goal = target + self.bias[i]
             jac = np.zeros((3, m.nv))
             pose = poses[0].copy()
-            for k in range(horizon):
+            # A scene whose ball is still out of reach (``g1-reach-wholebody``): walk first,
+            # both arms easing home.
+            reach = env.in_reach(i, step) if hasattr(env, "in_reach") else True
+            for k in range(horizon if reach else 0):
                 self._pose(env.sim.qpos[i], pose)
                 # Full speed far away, an exponential approach near the goal (no overshoot).
                 err = 0.3 * (goal - d.site_xpos[self.site[hand]])
@@ -868,6 +880,8 @@ class ReachExpert:
                 pose[self.cols[hand]] += dq
                 pose[self.cols[other]] *= 0.9
                 poses[k] = pose = np.clip(pose, self.low, self.high)
+            if not reach:
+                poses[:] = poses[0] * 0.9 ** np.arange(1, horizon + 1)[:, None]
         targets = np.empty_like(poses)
         d.qvel[:] = 0.0
         dofs = np.concatenate([self.dofs["left"], self.dofs["right"]])

@@ -32,10 +32,11 @@ from physiflow.errors import UserError
 
 
 @dataclass(frozen=True)
-class ReachStandingConfig(BalanceConfig, ReachScene):
-    sim_dt: float = 0.001
-    """1 kHz physics and PD, the text's System 0 loop."""
-    episode_s: float = 10.0
+class StandingReachScene(ReachScene):
+    """The reach scene on a free-standing robot: where the arm targets come from, and what
+    happens when an instruction is done. A config class puts this after its robot-side config
+    and calls ``check_standing_scene`` from its ``__post_init__``."""
+
     arm_source: Literal["external", "expert"] = "external"
     on_done: Literal["end", "next"] = "end"
     chunk: int = 50
@@ -51,8 +52,7 @@ class ReachStandingConfig(BalanceConfig, ReachScene):
     """The scripted expert's pull towards the default arm pose in the IK's null space: without
     it a touch right after raising the same arm folded the arm and never arrived."""
 
-    def __post_init__(self) -> None:
-        BalanceConfig.__post_init__(self)
+    def check_standing_scene(self) -> None:
         self.check_scene()
         if self.arm_source not in ("external", "expert"):
             raise UserError(f"arm_source must be external or expert, got {self.arm_source!r}")
@@ -70,16 +70,33 @@ class ReachStandingConfig(BalanceConfig, ReachScene):
             )
 
 
-class G1ReachStanding(ReachTask, G1Balance):
-    name = "g1-reach-standing"
-    config_type = ReachStandingConfig
-    cfg: ReachStandingConfig
+@dataclass(frozen=True)
+class ReachStandingConfig(BalanceConfig, StandingReachScene):
+    sim_dt: float = 0.001
+    """1 kHz physics and PD, the text's System 0 loop."""
+    episode_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        BalanceConfig.__post_init__(self)
+        self.check_standing_scene()
+
+
+class StandingReach(ReachTask):
+    """The reach task on a free-standing robot, mixed into a robot task whose policy is
+    System 0 (``G1ReachStanding``: ``g1-balance``; ``G1ReachWholeBody``: ``g1-wholebody``):
+    arm targets from above (``command_arms``) or the scripted expert, the instruction's
+    progress, and episodes that end or go on when an instruction is done."""
+
+    cfg: StandingReachScene
+    body_command_dim = 0
+    """Columns of System 0's command after the 14 arm targets (a whole-body controller's
+    base velocity, torso and height)."""
 
     def __init__(
         self,
         num_envs: int = 1,
         seed: int = 0,
-        config: ReachStandingConfig | None = None,
+        config=None,
         nthread: int | None = None,
         templates: dict[str, tuple[str, ...]] | None = None,
         compositions: set[tuple[str, str]] | None = None,
@@ -88,16 +105,11 @@ class G1ReachStanding(ReachTask, G1Balance):
         self._init_task(templates, compositions, connectors)
         super().__init__(num_envs, seed, config, nthread)
 
-    def _edit_scene(self, spec: mujoco.MjSpec) -> None:
-        self._add_scene(spec)
-
-    def _setup(self) -> None:
-        G1Stand._setup(self)
-        self._setup_task()
-        r, n, cfg = self.robot, self.num_envs, self.cfg
-        self.arm_default = r.default_joints[self.arm_act]
-        self.arm_low = r.joint_low[self.arm_act] - self.arm_default
-        self.arm_high = r.joint_high[self.arm_act] - self.arm_default
+    def _setup_arms(self) -> None:
+        """The arm-side state: targets (offsets from the default pose) now and ahead, the
+        scripted expert and its chunks."""
+        n, cfg = self.num_envs, self.cfg
+        self._arm_limits()
         self.lookahead = int(round(cfg.lookahead_s / cfg.ctrl_dt))
         self.arm_now = np.zeros((n, 14))
         """The arm targets (offsets from the default pose) applied in the next step."""
@@ -118,10 +130,24 @@ class G1ReachStanding(ReachTask, G1Balance):
         self.plan_start = np.zeros(n, dtype=np.int64)
         self.replan = np.zeros(n, dtype=bool)  # at the next step, whatever the chunk's age
         self.goals_done = np.zeros(n, dtype=np.int64)
-        self._reset_task(np.arange(n))
+
+    def _arm_limits(self) -> None:
+        r = self.robot
+        self.arm_default = r.default_joints[self.arm_act]
+        self.arm_low = r.joint_low[self.arm_act] - self.arm_default
+        self.arm_high = r.joint_high[self.arm_act] - self.arm_default
 
     def _spec_extras(self) -> dict[str, Any]:
         return {"image_shape": (self.cfg.image_size, self.cfg.image_size, 3)}
+
+    def safe_command(self) -> np.ndarray:
+        """System 0's command [14 + body_command_dim] when nothing is asked of it: the arms
+        at their default pose (and, for a whole-body controller, standing still upright)."""
+        return np.zeros(14)
+
+    def _arm_columns(self) -> slice:
+        """Where the arm targets now and ahead lie in the ``policy`` observation."""
+        return slice(-28, None)
 
     # -- the arms -----------------------------------------------------------------------------
     def command_arms(
@@ -142,7 +168,7 @@ class G1ReachStanding(ReachTask, G1Balance):
         )
         self.arm_now[:], self.arm_ahead[:] = now, ahead
         if obs is not None:
-            obs["policy"][:, -28:] = np.concatenate([now, ahead], 1)
+            obs["policy"][:, self._arm_columns()] = np.concatenate([now, ahead], 1)
 
     def _follow_expert(self, idx: np.ndarray) -> None:
         """The next step's targets of envs ``idx`` from the scripted expert (``expert_targets``):
@@ -177,9 +203,6 @@ class G1ReachStanding(ReachTask, G1Balance):
         targets = np.tile(self.robot.default_joints, (self.num_envs, 1))
         targets[:, self.arm_act] = self.arm_default + self.arm_now
         return targets
-
-    def _task_obs(self) -> np.ndarray:
-        return np.concatenate([self.arm_now, self.arm_ahead], axis=1)
 
     def _task_metrics(self) -> dict[str, np.ndarray]:
         q = self.sim.qpos[:, self.robot.qpos_adr[self.arm_act]] - self.arm_default
@@ -225,3 +248,22 @@ class G1ReachStanding(ReachTask, G1Balance):
         if self.expert is not None:
             self._follow_expert(np.arange(self.num_envs))
         return reward, terminated, info
+
+
+class G1ReachStanding(StandingReach, G1Balance):
+    name = "g1-reach-standing"
+    config_type = ReachStandingConfig
+    cfg: ReachStandingConfig
+
+    def _edit_scene(self, spec: mujoco.MjSpec) -> None:
+        self._add_scene(spec)
+
+    def _setup(self) -> None:
+        G1Stand._setup(self)  # (not g1-balance's references: the arms' targets come from above)
+        self._setup_task()
+        self._setup_arms()
+        self._reset_task(np.arange(self.num_envs))
+
+    def _task_obs(self) -> np.ndarray:
+        return np.concatenate([self.arm_now, self.arm_ahead], axis=1)
+

@@ -243,9 +243,9 @@ class G1WholeBody(G1Walk, G1Balance):
             low = np.array([getattr(cfg, f)[0] for f in fields])
             high = np.array([getattr(cfg, f)[1] for f in fields])
             clipped = np.clip(a, low, high)
-            out = [
+            out = [  # (beyond rounding: an average of commands at a range's end is not out)
                 j
-                for j in np.flatnonzero((clipped != a).any(0))
+                for j in np.flatnonzero((np.abs(clipped - a) > 1e-9).any(0))
                 if fields[j] not in self._clip_warned
             ]
             if out:

@@ -1,0 +1,93 @@
+"""g1-reach-wholebody: the reach scene under the whole-body System 0, the table out of reach."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physiflow.envs import make
+from physiflow.errors import UserError
+from physiflow.hierarchy.assembly import AssemblyConfig, evaluate
+
+TEACHER = Path("training/g1-wholebody-teacher")
+
+
+def env_with(*options, num_envs=1, seed=0):
+    return make("g1-reach-wholebody", num_envs=num_envs, seed=seed, options=options)
+
+
+def test_observation_is_wholebody_s_with_commands_from_above():
+    env = env_with()
+    obs = env.reset()
+    whole = make("g1-wholebody", num_envs=1, seed=0)
+    assert {k: v.shape for k, v in obs.items()} == {k: v.shape for k, v in whole.reset().items()}
+    # Nothing commanded: stand still, upright, at standing height.
+    assert np.allclose(env.command, 0.0) and np.allclose(env.torso_command, [0, 0, 0, 0.78])
+    now, ahead = np.full((1, 14), 0.1), np.full((1, 14), 0.2)
+    env.command_arms(now, ahead, obs)
+    env.command_body([0.3, 0.1, -0.2], [0.1, 0.2, 0.0, 0.7], obs)
+    # The columns written into obs are where the task's own observation puts them.
+    start = env.spec.obs_shapes["policy"][0] - env._task_obs_dim()
+    written = np.r_[start : start + 3, np.arange(-32, 0) + obs["policy"].shape[1]]
+    assert np.allclose(obs["policy"][0, written], env._task_obs()[0, written - start], atol=1e-6)
+    assert np.allclose(obs["policy"][0, -4:], [0.1, 0.2, 0.0, 0.7 - 0.78], atol=1e-6)
+    assert np.allclose(env._passive_targets()[0, env.arm_act], env.arm_default + 0.1)
+    env.step(np.zeros((1, 15)))  # kept across steps (not redrawn)
+    assert np.allclose(env.command[0], [0.3, 0.1, -0.2])
+    env.close()
+    whole.close()
+
+
+def test_body_commands_nan_refused_out_of_range_clipped():
+    env = env_with()
+    env.reset()
+    with pytest.raises(UserError, match="NaN"):
+        env.command_body([np.nan, 0.0, 0.0], [0.0, 0.0, 0.0, 0.78])
+    env.command_body([3.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.2])
+    assert env.command[0, 0] == 1.0 and env.torso_command[0, 3] == pytest.approx(0.58)
+    env.close()
+
+
+def test_balls_are_out_of_reach_and_the_expert_walks_then_stops():
+    env = env_with("task_weights=1,0,0", num_envs=8, seed=1)
+    env.reset()
+    x = env.ball_pos[..., 0][env.ball_active]
+    assert (x >= 0.18 + 0.4 - 1e-9).all()  # every ball 0.4 m farther than the standing scene's
+    for i in range(8):
+        step = env.steps[i][0]
+        assert env.approach(i)[0] > 0 and not env.in_reach(i, step)
+        # Arms home while walking: the expert's chunk does not go out yet.
+        poses, _ = env_expert(env).plan(i, np.zeros(14), 20, step)
+        assert np.abs(poses).max() == 0.0
+    # Put pelvis 0 where the named ball is stand_off_m in front: no more walking.
+    ball = env.step_target(0, env.steps[0][0])
+    env.sim.qpos[0, 0:2] = ball[:2] - [env.cfg.stand_off_m, 0.0]
+    assert env.approach(0)[0] == 0.0 and env.in_reach(0, env.steps[0][0])
+    env.close()
+
+
+def env_expert(env):
+    from physiflow.envs.g1.reach import ReachExpert
+
+    return ReachExpert(env, max_step_m=0.012)
+
+
+def test_the_standing_scene_keeps_its_table_by_default():
+    env = make("g1-reach-standing", num_envs=4, seed=0)
+    env.reset()
+    assert (env.ball_pos[..., 0][env.ball_active] <= 0.32).all()
+    env.close()
+
+
+@pytest.mark.skipif(not TEACHER.exists(), reason="needs the whole-body teacher's checkpoint")
+def test_scripted_upper_systems_walk_to_the_table_and_touch():
+    """The whole triple system on the walking scene: scripted System 2 / 1 (the expert's
+    walk and reach as chunk rows), the whole-body policy as System 0."""
+    cfg = AssemblyConfig(name="psi0", vla=None, system0=TEACHER, scene="g1-reach-wholebody")
+    r = evaluate(cfg, 2, seed=10000, progress=False, options=("task_weights=1,0,0",))
+    assert r["falls"] == 0 and r["success_rate"] == 1.0
+    # A touch needs the walk: the standing robot's System 0 does not get there.
+    standing = AssemblyConfig(name="psi0", vla=None, timings=cfg.timings)
+    far = ("task_weights=1,0,0", "table_distance=0.4", "episode_s=3")
+    r = evaluate(standing, 1, seed=10000, progress=False, options=far)
+    assert r["success_rate"] == 0.0 and r["falls"] == 0

@@ -14,6 +14,10 @@ Sections (all under the virtual clock unless named ``real``):
 - ``stalls``: System 2 stalls of 0.5, 1, 2, 5 and 10 s and a System 2 crash (50 two-step
   episodes each, pushes off), and System 1 stalls of 0.5, 1 and 2 s (20 each): falls,
   success and how much later the instruction was done than without the fault.
+- ``walk``: walk-to-reach, the table out of reach (``g1-reach-wholebody``): 100 touch
+  episodes with pushes off and on under the whole-body System 0 (``--wholebody``), 20 with
+  System 1 stalled 2 s while the robot walks, 20 two-touch episodes with System 2 stalled
+  10 s or crashed, and 100 under the standing scene's System 0.
 - ``delays``: success and chunk-boundary jump against System 1's delay d in {0, 1, 2, 5, 10,
   20} control steps for the four execution modes (20 single-step episodes each).
 - ``ablations``: the triple system, the dual system (no System 0) and the coupled loop under
@@ -55,7 +59,7 @@ PARTIAL: dict = {}
 (``<section>.partial.json``), so that an interrupted section continues where it stopped."""
 
 # What a condition's result depends on; a partial file made with other values is refused.
-DEFAULTS = {"seed": SEED}
+DEFAULTS = {"seed": SEED, "wholebody": "checkpoints/g1-wholebody"}
 """Values of settings that results files made before the setting existed did not record."""
 RESUME_KEYS = (
     "section",
@@ -68,6 +72,7 @@ RESUME_KEYS = (
     "assembly",
     "physiflow",
     "seed",
+    "wholebody",
 )
 
 
@@ -179,6 +184,51 @@ def stalls(a) -> dict:
     return {**out, **out1}
 
 
+def walk(a) -> dict:
+    """Walk-to-reach: the table 0.4 m beyond the palms' reach, touch instructions only ("walk
+    to the table and touch the red ball with your left hand" among the phrasings), System 0
+    the whole-body controller (``--wholebody``). Pushes off; pushes on, every 0.5-2 s (the
+    usual 3-6 s would mostly come after the episode is over); System 1 stalled while the
+    robot walks; System 2 stalled 10 s or crashed in two-touch episodes (where System 2
+    must move the step on); and the standing scene's System 0, which cannot walk, on the same
+    far tables."""
+    kw = {
+        "episodes": a.episodes,
+        "mode": a.mode,
+        "episode_s": 12.0,
+        "scene": "g1-reach-wholebody",
+        "system0": a.wholebody,
+        "option": ("task_weights=1,0,0",),
+    }
+    few = {**kw, "episodes": a.delay_episodes}
+    two = {**few, "steps": 2, "episode_s": 24.0}
+    out = {
+        "pushes_off": _eval("walk to reach, pushes off", **kw),
+        "pushes_on": _eval(
+            "walk to reach, pushes every 0.5-2 s",
+            push=True,
+            **{**kw, "option": (*kw["option"], "push.interval_s=0.5,2")},
+        ),
+        "system1_stall_2s": _eval(
+            "walk to reach, System 1 stall 2 s", faults=Faults(stall1=(0.5, 2.0)), **few
+        ),
+        "two_touches": _eval("walk to reach, two touches", **two),
+        "two_touches_system2_stall_10s": _eval(
+            "walk to reach, two touches, System 2 stall 10 s",
+            faults=Faults(stall2=(0.5, 10.0)),
+            **two,
+        ),
+        "two_touches_system2_crash": _eval(
+            "walk to reach, two touches, System 2 crash", faults=Faults(crash2=0.5), **two
+        ),
+    }
+    standing = {**kw, "scene": "g1-reach-standing"}
+    standing["option"] = (*kw["option"], "table_distance=0.4")
+    standing.pop("system0")
+    out["standing_system0"] = _eval("walk to reach, the standing System 0", **standing)
+    return out
+
+
 def delays(a) -> dict:
     out = {}
     for mode in ("sync", "latest", "ensemble", "rtc"):
@@ -262,7 +312,7 @@ def plot(a) -> dict:
 
 
 SECTIONS = {
-    f.__name__: f for f in (single, twostep, refusal, stalls, delays, ablations, real, plot)
+    f.__name__: f for f in (single, twostep, refusal, stalls, walk, delays, ablations, real, plot)
 }
 
 
@@ -287,6 +337,12 @@ def main() -> None:
         help="whose System 2 and System 1 (results of physiflow's: *_physiflow)",
     )
     p.add_argument("--physiflow", type=Path, default=Path("checkpoints/physiflow"))
+    p.add_argument(
+        "--wholebody",
+        type=Path,
+        default=Path("checkpoints/g1-wholebody"),
+        help="walk: the whole-body System 0 (a g1-wholebody checkpoint)",
+    )
     p.add_argument(
         "--workers", type=int, default=0, help="evaluation processes (default: one per core)"
     )

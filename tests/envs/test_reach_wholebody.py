@@ -91,3 +91,21 @@ def test_scripted_upper_systems_walk_to_the_table_and_touch():
     far = ("task_weights=1,0,0", "table_distance=0.4", "episode_s=3")
     r = evaluate(standing, 1, seed=10000, progress=False, options=far)
     assert r["success_rate"] == 0.0 and r["falls"] == 0
+
+
+def test_demonstrations_record_the_walk_with_the_arms():
+    from physiflow.hierarchy.demos import _frame, features
+
+    assert features("g1-reach-wholebody")["action"].shape == (21,)
+    assert features("g1-reach-standing")["action"].shape == (14,)
+    env = env_with("arm_source=expert", "expert_targets=plan", "task_weights=1,0,0")
+    env.reset()
+    action = _frame(env, None, None)["action"]
+    assert action.shape == (1, 21) and action[0, 14] > 0  # the expert walks to the table first
+    assert np.allclose(action[0, 17:], [0, 0, 0, 0.78])
+    env.close()
+
+
+def test_an_unknown_scene_is_a_one_line_error():
+    with pytest.raises(UserError, match="--scene must be one of"):
+        AssemblyConfig(scene="g1-reach-far")

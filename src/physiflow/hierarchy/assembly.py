@@ -182,10 +182,9 @@ class Assembly:
         else:
             s2, s1 = upper_systems(cfg.name, cfg.upper, dt, env=env)
         self.system2, self.system1 = Timed(s2), Timed(s1)
-        # What System 0 falls back to, as wide as System 1's rows: the scripted System 1
-        # also sends a whole-body System 0 its walk; the learned ones send arm targets.
-        scripted = cfg.name == "psi0" and cfg.vla is None
-        self.safe = env.safe_command()[: 14 + env.body_command_dim if scripted else 14]
+        # What System 0 falls back to, as wide as System 1's rows (arm targets, and to a
+        # whole-body System 0 maybe its walk too).
+        self.safe = env.safe_command()[: getattr(s1, "width", 14)]
         self.executor = Executor(cfg.mode, self.safe, env.lookahead, cfg.staleness)
         if cfg.dual:
             zero = np.zeros((1, len(env.act_idx)))

@@ -56,7 +56,7 @@ class Faults:
 
 @dataclass(frozen=True)
 class EvalArgs:
-    """Run an assembly on ``g1-reach-standing`` under the virtual clock; one JSON object."""
+    """Run an assembly on a hierarchy scene under the virtual clock; one JSON object."""
 
     assembly: Literal["psi0", "physiflow"] = "psi0"
     """Whose System 2 and System 1: Psi0's (``--vla``) or PhysiFlow's (``--physiflow``)."""
@@ -81,6 +81,12 @@ class EvalArgs:
     """Instruction templates ({color}, {hand}; joiners {0}, {1}), one a line, instead of the
     training ones."""
     episode_s: float = 10.0
+    scene: Literal["g1-reach-standing", "g1-reach-wholebody"] = "g1-reach-standing"
+    """The robot and scene: the standing G1 with the balls in reach, or the whole-body
+    System 0 (``--system0`` a ``g1-wholebody`` checkpoint) with the table out of reach."""
+    option: tuple[str, ...] = ()
+    """Scene options PATH=VALUE on top of the evaluation's own, e.g. ``task_weights=1,0,0``
+    (touches only) or ``table_distance=0.4``."""
     ablation: Literal["none", "coupled", "dual"] = "none"
     faults: Faults = dataclasses.field(default_factory=Faults)
     events: Path | None = None
@@ -99,6 +105,7 @@ def scene_options(args) -> tuple[str, ...]:
         f"push.enabled={str(args.push).lower()}",
         f"impossible_prob={1.0 if args.impossible else 0.0}",
         f"episode_s={args.episode_s}",
+        *getattr(args, "option", ()),
     )
 
 
@@ -163,6 +170,9 @@ class RecordArgs:
     """Instruction templates and joiners, one a line (the format of ``hierarchy eval
     --instructions``), instead of the scene's own: a wider set of phrasings to train on,
     e.g. ``benchmarks/instructions/reach_train_wide.txt``."""
+    scene: Literal["g1-reach-standing", "g1-reach-wholebody"] = "g1-reach-standing"
+    """``g1-reach-wholebody``: the table out of reach, the expert walking there, ``--system0``
+    a ``g1-wholebody`` checkpoint; the action records the walk too."""
 
 
 def run_record(args: RecordArgs) -> dict:
@@ -179,6 +189,7 @@ def run_record(args: RecordArgs) -> dict:
         compositions=_compositions(args.compositions),
         templates=templates,
         connectors=connectors,
+        scene=args.scene,
     )
 
 

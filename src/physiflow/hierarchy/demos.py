@@ -39,10 +39,20 @@ recorded at 500 Hz under ``g1-balance`` scored 0.40 single-step under ``system0-
 1 kHz and 0.55 under the recording's own System 0 and rate, same model and scenes)."""
 
 
+def features(scene: str) -> dict[str, Feature]:
+    """What a frame of ``scene`` records: on ``g1-reach-wholebody`` the action goes on past
+    the arm targets with the walk the expert sent down (base velocity, torso, height)."""
+    width = 14 + (7 if scene == "g1-reach-wholebody" else 0)
+    return {**FEATURES, "action": Feature("float32", (width,))}
+
+
 def _frame(env, obs, action) -> dict[str, np.ndarray]:
+    act = env.arm_now
+    if env.body_command_dim:
+        act = np.concatenate([act, env.command, env.torso_command], axis=1)
     return {
         "observation.state": env.arm_state(),
-        "action": env.arm_now,
+        "action": act,
         "observation.step": env.active,
         "observation.at_goal": env.success() & env.possible,
         "observation.possible": env.possible,
@@ -65,13 +75,14 @@ def record_demos(
     progress: bool = True,
     templates=None,
     connectors=None,
+    scene: str = "g1-reach-standing",
 ) -> dict:
-    """Record ``episodes`` episodes of the scripted System 1 over ``system0``."""
+    """Record ``episodes`` episodes of the scripted System 1 over ``system0`` on ``scene``."""
     policy = load_policy(system0)
     observed = tuple(o for o in options if o.split("=", 1)[0].strip() in OBSERVATION_OPTIONS)
     return record(
         lambda env: policy.actor(env),
-        "g1-reach-standing",
+        scene,
         episodes,
         Path(out),
         seed=seed,
@@ -81,7 +92,7 @@ def record_demos(
         env_options=tuple(options),
         env_kwargs={"compositions": compositions, "templates": templates, "connectors": connectors},
         frame=_frame,
-        frame_features=FEATURES,
+        frame_features=features(scene),
         keep=lambda info, i: not info["fell"][i],
         observation_options=observed,
     )

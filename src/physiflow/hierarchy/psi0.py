@@ -39,6 +39,9 @@ def observe(env, image: bool) -> dict:
     obs = {
         "state": env.arm_state()[0].astype(np.float32),
         "command": env.arm_now[0].copy(),
+        # What holding still means below the arms: standing (a whole-body System 0's base
+        # velocity, torso and height; nothing for the standing scene's).
+        "body": env.safe_command()[14:],
         "instruction": env.instructions[0],
     }
     if image:
@@ -81,6 +84,11 @@ class ScriptedSystem1:
         self.poses: np.ndarray | None = None
         self.t0 = 0.0
 
+    @property
+    def width(self) -> int:
+        """Columns of its chunks: the arm targets, and a whole-body System 0's walk."""
+        return 14 + self.env.body_command_dim
+
     def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
         t, dt = obs["t"], self.env.spec.control_dt
         if self.poses is None:
@@ -89,7 +97,7 @@ class ScriptedSystem1:
             k = min(int(round((t - self.t0) / dt)), self.horizon - 1)
             start = self.poses[k]
         if plan.refused:  # hold still
-            hold = np.concatenate([obs["command"], self.env.safe_command()[14:]])
+            hold = np.concatenate([obs["command"], obs["body"]])
             return np.repeat(hold[None], self.horizon, axis=0)
         steps = self.env.steps[0]
         step = steps[min(plan.step, len(steps) - 1)]  # System 2's step, not the env's
@@ -296,6 +304,12 @@ class Psi0System1:
         if seed is not None:
             self.generator.manual_seed(seed)
 
+    @property
+    def width(self) -> int:
+        """Columns of its chunks: the dataset's actions (arm targets, and for a VLA trained
+        on ``g1-reach-wholebody`` demonstrations the base velocity, torso and height)."""
+        return len(self.vla.q01)
+
     @torch.no_grad()
     def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
         c = plan.conditioning
@@ -303,7 +317,8 @@ class Psi0System1:
         kvs = [(torch.as_tensor(c[f"k{i}"]), torch.as_tensor(c[f"v{i}"])) for i in range(n)]
         keep = torch.as_tensor(c["keep"])
         if plan.refused:  # hold still
-            return np.repeat(obs["command"][None], self.vla.model.cfg.chunk, axis=0)
+            hold = np.concatenate([obs["command"], obs["body"]])[: self.width]
+            return np.repeat(hold[None], self.vla.model.cfg.chunk, axis=0)
         m, state, step = self.vla.model, self.vla.state(obs), torch.tensor([plan.step])
         if guide is None:
             chunk = self.sample(kvs, keep, state, self.generator, step)

@@ -266,4 +266,3 @@ class G1ReachStanding(StandingReach, G1Balance):
 
     def _task_obs(self) -> np.ndarray:
         return np.concatenate([self.arm_now, self.arm_ahead], axis=1)
-

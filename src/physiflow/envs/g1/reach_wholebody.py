@@ -57,7 +57,10 @@ class ReachWholeBodyConfig(WholeBodyConfig, StandingReachScene):
     """The expert's arm starts out when the ball is this much farther than ``stand_off_m``
     (reaching while the last steps are taken); before that the arms stay home."""
     curriculum: Curriculum = field(default_factory=lambda: Curriculum(enabled=False))
-    push: PushConfig = field(default_factory=lambda: PushConfig(enabled=False))
+    push: PushConfig = field(
+        default_factory=lambda: PushConfig(enabled=False, force_n=(30.0, 100.0))
+    )
+    """``g1-wholebody``'s pushes, off unless asked for (as the hierarchy's other scene)."""
 
     def __post_init__(self) -> None:
         WholeBodyConfig.__post_init__(self)

@@ -210,7 +210,7 @@ def _multistep_dataset(root, episodes, action=None):
     keys = ("step", "at_goal", "possible", "num_steps")
     features = {
         "observation.state": Feature("float32", (2,)),
-        "action": Feature("float32", (1,)),
+        "action": Feature("float32", (1 if action is None else action(0, 1).shape[1],)),
         "observation.images.head": Feature("image", (8, 8, 3)),
         **{f"observation.{k}": Feature("float32", (1,)) for k in keys},
     }
@@ -232,6 +232,31 @@ def _multistep_dataset(root, episodes, action=None):
         )
     w.close()
     return root
+
+
+def test_init_reshaped_continues_on_wider_actions(tmp_path, capsys):
+    """``--init-reshaped``: a VLA continued on demonstrations whose actions are wider (the
+    whole-body scene's walk after the arm targets) keeps every tensor but the action layers,
+    which start afresh and are named; without it the mismatch is a one-line error."""
+    from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
+
+    episodes = [([0] * 6, [0, 0, 0, 1, 1, 1], 1, 1)] * 2  # each reaches its goal
+    narrow = _multistep_dataset(tmp_path / "n", episodes)
+    wide = _multistep_dataset(
+        tmp_path / "w", episodes, action=lambda e, t: np.zeros((t, 3), np.float32)
+    )
+    base = ["train", "vla", "--language", "learned", *TINY, "--chunk", "2", "--steps", "1"]
+    assert main([*base, "--dataset", str(narrow), "--out", str(tmp_path / "a")]) == 0
+    init = ["--dataset", str(wide), "--init", str(tmp_path / "a")]
+    assert main([*base, *init, "--out", str(tmp_path / "b")]) != 0
+    assert "does not match the model" in capsys.readouterr().err
+    assert main([*base, *init, "--init-reshaped", "--out", str(tmp_path / "c")]) == 0
+    out = capsys.readouterr().out
+    assert "model.action_in.weight" in out and "started afresh" in out
+    a, c = (load_checkpoint(latest_checkpoint(tmp_path / r / "checkpoints")) for r in "ac")
+    assert c.model["model.action_out.weight"].shape[0] == 3
+    kept = [k for k in a.model if a.model[k].shape == c.model[k].shape]
+    assert len(kept) == len(a.model) - 3
 
 
 def test_a_chunk_label_ends_with_its_step(tmp_path):

@@ -48,6 +48,10 @@ class VLATrainConfig(FitConfig):
     """Start from this VLA's weights (a run or checkpoint directory) instead of at random:
     the same architecture flags, tensors this model has and it lacks (a newer option's) keep
     their initial values. Its data normalisation is recomputed from --dataset."""
+    init_reshaped: bool = False
+    """With ``--init``: tensors whose shape differs from the checkpoint's start afresh (each
+    is named) instead of being an error, e.g. the action layers of a VLA of arm targets
+    continued on ``g1-reach-wholebody`` demonstrations, whose actions also carry the walk."""
     model: VLAConfig = field(default_factory=VLAConfig)
     """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
     clause_labels: bool = False
@@ -308,11 +312,14 @@ def build(
     return model, words_module
 
 
-def warm_start(modules: dict[str, nn.Module], source: Path, kind: str = "vla") -> None:
+def warm_start(
+    modules: dict[str, nn.Module], source: Path, kind: str = "vla", reshaped: bool = False
+) -> None:
     """Each of ``modules``' tensors from the ``kind`` checkpoint at ``source``
     (``VLATrainConfig.init``, ``PhysiFlowTrainConfig.init``) where it has them; a one-line
     error for another kind of checkpoint or a tensor of another shape (another architecture,
-    or another vocabulary of learned words)."""
+    or another vocabulary of learned words). With ``reshaped``, a tensor of another shape
+    keeps its initial value instead, and each is named (``VLATrainConfig.init_reshaped``)."""
     from physiflow.utils.loaders import resolve_checkpoint
 
     c = ckpt.load_checkpoint(resolve_checkpoint(source))
@@ -325,7 +332,16 @@ def warm_start(modules: dict[str, nn.Module], source: Path, kind: str = "vla") -
     for name, module in modules.items():
         n = len(name) + 1
         state = {k[n:]: v for k, v in c.model.items() if k.startswith(name + ".")}
-        new = {k: v for k, v in module.state_dict().items() if k not in state}
+        own = module.state_dict()
+        if reshaped:
+            other = sorted(k for k, v in state.items() if k in own and v.shape != own[k].shape)
+            for k in other:
+                print(
+                    f"--init-reshaped: {name}.{k} {tuple(state.pop(k).shape)} -> "
+                    f"{tuple(own[k].shape)}, started afresh",
+                    flush=True,
+                )
+        new = {k: v for k, v in own.items() if k not in state}
         ckpt.load_into(module, {**state, **new}, c.path)  # the new tensors as built
         fresh += len(new)
     print(f"started from {c.path} ({fresh} new tensors at their initial values)", flush=True)
@@ -375,7 +391,7 @@ def _fit(cfg: VLATrainConfig, run: Run, data: VLAData) -> dict:
     )
     modules = {"model": model} | ({"words": word_emb} if word_emb is not None else {})
     if cfg.init is not None and ckpt.latest_checkpoint(run.out / "checkpoints") is None:
-        warm_start(modules, cfg.init)  # a resumed run has its own weights
+        warm_start(modules, cfg.init, reshaped=cfg.init_reshaped)  # (a resumed run: its own)
     # The flow expert reads only the keys and values of the backbone's last layer, so that
     # layer's output half gets no gradient; with head "both" the expert also sits out the
     # token pre-training steps.

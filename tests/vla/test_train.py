@@ -238,6 +238,8 @@ def test_init_reshaped_continues_on_wider_actions(tmp_path, capsys):
     """``--init-reshaped``: a VLA continued on demonstrations whose actions are wider (the
     whole-body scene's walk after the arm targets) keeps every tensor but the action layers,
     which start afresh and are named; without it the mismatch is a one-line error."""
+    import torch
+
     from physiflow.utils.checkpoint import latest_checkpoint, load_checkpoint
 
     episodes = [([0] * 6, [0, 0, 0, 1, 1, 1], 1, 1)] * 2  # each reaches its goal
@@ -246,17 +248,28 @@ def test_init_reshaped_continues_on_wider_actions(tmp_path, capsys):
         tmp_path / "w", episodes, action=lambda e, t: np.zeros((t, 3), np.float32)
     )
     base = ["train", "vla", "--language", "learned", *TINY, "--chunk", "2", "--steps", "1"]
+    base += ["--lr", "1e-12"]
     assert main([*base, "--dataset", str(narrow), "--out", str(tmp_path / "a")]) == 0
     init = ["--dataset", str(wide), "--init", str(tmp_path / "a")]
     assert main([*base, *init, "--out", str(tmp_path / "b")]) != 0
     assert "does not match the model" in capsys.readouterr().err
     assert main([*base, *init, "--init-reshaped", "--out", str(tmp_path / "c")]) == 0
     out = capsys.readouterr().out
-    assert "model.action_in.weight" in out and "started afresh" in out
+    assert "model.action_in.weight" in out and "the shared block kept" in out
+    assert "0 new tensors" in out
     a, c = (load_checkpoint(latest_checkpoint(tmp_path / r / "checkpoints")) for r in "ac")
     assert c.model["model.action_out.weight"].shape[0] == 3
-    kept = [k for k in a.model if a.model[k].shape == c.model[k].shape]
-    assert len(kept) == len(a.model) - 3
+    reshaped = [k for k in a.model if a.model[k].shape != c.model[k].shape]
+    assert sorted(reshaped) == [
+        "model.action_in.weight",
+        "model.action_out.bias",
+        "model.action_out.weight",
+    ]
+    # (one step at a negligible lr: the checkpoint's values where the shapes overlap)
+    for k in reshaped:
+        old = a.model[k]
+        block = tuple(slice(0, n) for n in old.shape)
+        torch.testing.assert_close(c.model[k][block], old, rtol=0, atol=1e-6)
 
 
 def test_a_chunk_label_ends_with_its_step(tmp_path):

@@ -85,11 +85,17 @@ class PhysiFlowSystem1:
         if seed is not None:
             self.generator.manual_seed(seed)
 
+    @property
+    def width(self) -> int:
+        """Columns of its motion: arm targets (and on ``g1-reach-wholebody`` the walk)."""
+        return len(self.upper.q01)
+
     @torch.no_grad()
     def __call__(self, plan: Plan, obs: dict, guide: Guide | None = None) -> np.ndarray:
         m = self.upper.model
         if plan.refused:  # hold still
-            return np.repeat(obs["command"][None], m.cfg.chunk, axis=0)
+            hold = np.concatenate([obs["command"], obs["body"]])[: self.width]
+            return np.repeat(hold[None], m.cfg.chunk, axis=0)
         z, state = torch.as_tensor(plan.conditioning["z"]), self.upper.state(obs)
         if guide is None:
             chunk = self.sample(z, state, self.generator)
@@ -120,6 +126,8 @@ def physiflow_systems(checkpoint, dt: float, seed: int = 0, env=None):
         cfg = loaded.model.cfg
         image = tuple(env.spec.extras.get("image_shape", ()))
         state, targets = env.arm_state().shape[1], len(env.arm_now[0])
+        if cfg.motion_dim == targets + env.body_command_dim:
+            targets = cfg.motion_dim  # the arms and a whole-body System 0's walk
         want = ((cfg.image_size, cfg.image_size, 3), cfg.state_dim, cfg.motion_dim)
         if (image, state, targets) != want:
             raise UserError(

@@ -53,6 +53,11 @@ class PhysiFlowTrainConfig(FitConfig):
     """Start from this PhysiFlow run's (or checkpoint's) weights with a fresh optimiser and
     schedule, the same architecture flags; tensors a newer option adds keep their initial
     values. Its ViT comes with it, so it does not combine with --vit."""
+    init_reshaped: bool = False
+    """With ``--init``: a tensor whose shape differs from the checkpoint's (each is named)
+    keeps the checkpoint's values where the shapes overlap and its initial values elsewhere:
+    the motion layers of a model of arm targets continued on ``g1-reach-wholebody``
+    demonstrations, whose motion also carries the walk, keep their arm columns."""
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     model: PhysiFlowConfig = field(default_factory=PhysiFlowConfig)
 
@@ -182,7 +187,7 @@ def train_physiflow(cfg: PhysiFlowTrainConfig) -> dict:
         )
     own = resume and ckpt.latest_checkpoint(Path(cfg.out) / "checkpoints") is not None
     if cfg.init is not None and not own:  # before the run directory: a bad --init, no run
-        warm_start({"model": model}, cfg.init, "physiflow")
+        warm_start({"model": model}, cfg.init, "physiflow", reshaped=cfg.init_reshaped)
     run = Run(cfg.out, to_plain(dataclasses.replace(cfg, resume=None)), resume=resume,
               device=cfg.device, tensorboard=False, keep=2)  # fmt: skip
     try:

@@ -49,9 +49,11 @@ class VLATrainConfig(FitConfig):
     the same architecture flags, tensors this model has and it lacks (a newer option's) keep
     their initial values. Its data normalisation is recomputed from --dataset."""
     init_reshaped: bool = False
-    """With ``--init``: tensors whose shape differs from the checkpoint's start afresh (each
-    is named) instead of being an error, e.g. the action layers of a VLA of arm targets
-    continued on ``g1-reach-wholebody`` demonstrations, whose actions also carry the walk."""
+    """With ``--init``: a tensor whose shape differs from the checkpoint's (each is named)
+    keeps the checkpoint's values where the shapes overlap and its initial values elsewhere,
+    instead of being an error: the action layers of a VLA of arm targets continued on
+    ``g1-reach-wholebody`` demonstrations, whose actions also carry the walk, keep their arm
+    columns."""
     model: VLAConfig = field(default_factory=VLAConfig)
     """The architecture (flags without a prefix: ``--width``, ``--head``, ...)."""
     clause_labels: bool = False
@@ -319,7 +321,8 @@ def warm_start(
     (``VLATrainConfig.init``, ``PhysiFlowTrainConfig.init``) where it has them; a one-line
     error for another kind of checkpoint or a tensor of another shape (another architecture,
     or another vocabulary of learned words). With ``reshaped``, a tensor of another shape
-    keeps its initial value instead, and each is named (``VLATrainConfig.init_reshaped``)."""
+    takes the checkpoint's values where the two shapes overlap and keeps its initial values
+    elsewhere, and each is named (``VLATrainConfig.init_reshaped``)."""
     from physiflow.utils.loaders import resolve_checkpoint
 
     c = ckpt.load_checkpoint(resolve_checkpoint(source))
@@ -336,9 +339,17 @@ def warm_start(
         if reshaped:
             other = sorted(k for k, v in state.items() if k in own and v.shape != own[k].shape)
             for k in other:
+                # The block the two shapes share is kept (an action layer keeps its arm
+                # columns), the rest keeps its initial value.
+                old, value = state[k], own[k].clone()
+                if old.ndim == value.ndim:
+                    shared = zip(old.shape, value.shape, strict=True)
+                    block = tuple(slice(0, min(p, q)) for p, q in shared)
+                    value[block] = old[block]
+                state[k] = value
                 print(
-                    f"--init-reshaped: {name}.{k} {tuple(state.pop(k).shape)} -> "
-                    f"{tuple(own[k].shape)}, started afresh",
+                    f"--init-reshaped: {name}.{k} {tuple(old.shape)} -> {tuple(value.shape)}: "
+                    "the shared block kept, the rest at its initial value",
                     flush=True,
                 )
         new = {k: v for k, v in own.items() if k not in state}

@@ -54,6 +54,7 @@ ROWS = {
         "none_first_20",
         "system1_stall_2s",
     ),
+    "walk": ("pushes_off", "pushes_on", "two_touches", "two_touches_system2_stall_10s"),
 }
 
 

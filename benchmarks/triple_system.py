@@ -17,7 +17,7 @@ Sections (all under the virtual clock unless named ``real``):
 - ``walk``: walk-to-reach, the table out of reach (``g1-reach-wholebody``): 100 touch
   episodes with pushes off and on under the whole-body System 0 (``--wholebody``), 20 with
   System 1 stalled 2 s while the robot walks, 20 two-touch episodes with System 2 stalled
-  10 s or crashed, and 100 under the standing scene's System 0.
+  10 s or crashed, and (``--scripted``) 100 under the standing scene's System 0.
 - ``delays``: success and chunk-boundary jump against System 1's delay d in {0, 1, 2, 5, 10,
   20} control steps for the four execution modes (20 single-step episodes each).
 - ``ablations``: the triple system, the dual system (no System 0) and the coupled loop under
@@ -190,8 +190,8 @@ def walk(a) -> dict:
     the whole-body controller (``--wholebody``). Pushes off; pushes on, every 0.5-2 s (the
     usual 3-6 s would mostly come after the episode is over); System 1 stalled while the
     robot walks; System 2 stalled 10 s or crashed in two-touch episodes (where System 2
-    must move the step on); and the standing scene's System 0, which cannot walk, on the same
-    far tables."""
+    must move the step on); and, with the scripted stack, the standing scene's System 0,
+    which cannot walk, on the same far tables."""
     kw = {
         "episodes": a.episodes,
         "mode": a.mode,
@@ -222,10 +222,11 @@ def walk(a) -> dict:
             "walk to reach, two touches, System 2 crash", faults=Faults(crash2=0.5), **two
         ),
     }
-    standing = {**kw, "scene": "g1-reach-standing"}
-    standing["option"] = (*kw["option"], "table_distance=0.4")
-    standing.pop("system0")
-    out["standing_system0"] = _eval("walk to reach, the standing System 0", **standing)
+    if SCRIPTED:  # (what the scene asks of System 0, whatever the upper systems)
+        standing = {**kw, "scene": "g1-reach-standing"}
+        standing["option"] = (*kw["option"], "table_distance=0.4")
+        standing.pop("system0")
+        out["standing_system0"] = _eval("walk to reach, the standing System 0", **standing)
     return out
 
 

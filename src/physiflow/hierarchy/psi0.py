@@ -368,6 +368,13 @@ class System0:
                 f"{getattr(policy, 'checkpoint', policy)} is not a PPO checkpoint; System 0 "
                 "needs a g1-balance-style policy (kind ppo)"
             )
+        need = "g1-wholebody" if env.body_command_dim else "g1-balance-style"
+        try:
+            policy.check_env(env.spec, env.name)
+        except UserError as e:
+            raise UserError(
+                f"--system0 {policy.checkpoint.path}: {e}; {env.name} needs a {need} System 0"
+            ) from None
         self.env, self.executor = env, executor
         self.act = policy.actor(env)
 

@@ -221,6 +221,10 @@ class DemoArgs:
     """Psi0: None: the scripted expert as System 1 and an oracle System 2."""
     physiflow: Path = PHYSIFLOW
     system0: Path = SYSTEM0
+    scene: Literal["g1-reach-standing", "g1-reach-wholebody"] = "g1-reach-standing"
+    """``g1-reach-wholebody``: the table out of reach, ``--system0`` a ``g1-wholebody``
+    checkpoint, and an instruction such as "walk to the table and touch the red ball with
+    your right hand"."""
     video: bool = True
     progress: bool = True
 
@@ -242,7 +246,7 @@ def run_demo(args: DemoArgs) -> dict:
         out = args.out.with_name(f"{args.out.name}-{n}")
     out.mkdir(parents=True, exist_ok=True)
     scene = (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3")
-    env = make_env((*scene, *upper_options(cfg)), args.seed)
+    env = make_env((*scene, *upper_options(cfg)), args.seed, scene=cfg.scene)
     cfg = dataclasses.replace(cfg, timings=Faults(stall2=args.stall2).apply(cfg.timings, 0.02))
     assembly = Assembly(cfg, env)
     frames: list[np.ndarray] = []

@@ -42,7 +42,9 @@ recorded at 500 Hz under ``g1-balance`` scored 0.40 single-step under ``system0-
 def features(scene: str) -> dict[str, Feature]:
     """What a frame of ``scene`` records: on ``g1-reach-wholebody`` the action goes on past
     the arm targets with the walk the expert sent down (base velocity, torso, height)."""
-    width = 14 + (7 if scene == "g1-reach-wholebody" else 0)
+    from physiflow.envs.g1.reach_wholebody import G1ReachWholeBody
+
+    width = 14 + (G1ReachWholeBody.body_command_dim if scene == G1ReachWholeBody.name else 0)
     return {**FEATURES, "action": Feature("float32", (width,))}
 
 

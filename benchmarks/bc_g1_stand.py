@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from physiflow.envs import make
-from physiflow.il.policy import bc_actor, load_bc, student_actor
+from physiflow.il.policy import StudentActor, bc_actor, load_bc
 from physiflow.il.record import record
 from physiflow.il.train_bc import BCConfig, train_bc
 from physiflow.rl.config import preset
@@ -266,7 +266,7 @@ def distill(work: Path, teacher_steps: int, iterations: int) -> None:
     policy = load_bc(c)
     student_result = brief(
         evaluate(
-            lambda _env: student_actor(policy, c.meta["history"]),
+            lambda _env: StudentActor(policy, c.meta["history"]),
             ENV,
             EVAL_EPISODES,
             EVAL_SEED,

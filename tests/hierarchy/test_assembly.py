@@ -64,7 +64,7 @@ def test_the_ablations_run_under_the_same_delays():
 
 def test_a_checkpoint_of_the_wrong_kind_for_a_role_is_a_one_line_error(tmp_path):
     env = make_env(("push.enabled=false",))
-    with pytest.raises(UserError, match="System 0 needs a g1-balance-style policy"):
+    with pytest.raises(UserError, match="System 0 needs a PPO policy or its distilled student"):
         System0(load_policy("checkpoints/vla-g1-reach-flow"), env, None)
     with pytest.raises(UserError, match="need a vla checkpoint"):
         psi0_systems(SYSTEM0, 0.02)

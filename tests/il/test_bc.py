@@ -154,6 +154,17 @@ def test_distill_a_privileged_teacher_into_a_student(tmp_path, capsys):
     assert main(["eval", str(student), "--episodes", "2"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 2 and "success_rate" in result
+    # a new episode in the same env starts the history again: the first action is the same
+    from physiflow.utils.loaders import load_policy
+
+    act = load_policy(student).actor(None)
+    first, later = (
+        {"policy": np.full((1, act.model.spec.obs_dim // 3), v, np.float32)} for v in (0.1, 2.0)
+    )
+    a = act(first)
+    assert not np.allclose(act(later), act(first))  # the history is in what it reads
+    act.reset()
+    np.testing.assert_allclose(act(first), a)
 
 
 def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_demos):

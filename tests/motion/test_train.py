@@ -149,6 +149,44 @@ def test_the_goal_label_is_the_last_target_of_the_step(dataset):
         np.testing.assert_allclose(data.batch(np.array([i]))["goal"][0].numpy(), want)
 
 
+def test_goal_travel_is_the_walk_left_in_the_step(tmp_path, capsys):
+    """``--goal-travel``: the goal's base-velocity columns are the velocities summed to the end
+    of the step, times the frame time, in units of 0.5 m; the arm columns stay the held
+    target. Worked by hand: steps 0,0,0,1,1,1 with vx 0.5,0.5,0,0.25,0.25,0.25 at 50 fps."""
+    from physiflow.motion.model import PhysiFlowConfig
+    from physiflow.motion.train import PhysiFlowTrainConfig, _data
+    from tests.vla.test_train import _multistep_dataset
+
+    vx = np.array([0.5, 0.5, 0.0, 0.25, 0.25, 0.25], np.float32)
+
+    def action(e, t):
+        a = np.zeros((t, 21), np.float32)
+        a[:, 14] = vx[:t]
+        a[:, 0] = np.arange(t)
+        return a
+
+    root = _multistep_dataset(tmp_path / "w", [([0, 0, 0, 1, 1, 1], 1, 1, 2)], action=action)
+    cfg = PhysiFlowTrainConfig(dataset=root, model=PhysiFlowConfig(chunk=2, goal_travel=True))
+    data = _data(cfg)
+    goal = data.batch(np.arange(6))["goal"].numpy()
+    np.testing.assert_allclose(goal[:, 14], [0.04, 0.02, 0.0, 0.03, 0.02, 0.01], atol=1e-6)
+    np.testing.assert_allclose(goal[:, 0], data.to_unit(action(0, 6)[[2, 2, 2, 5, 5, 5]])[:, 0])
+    narrow = _multistep_dataset(tmp_path / "n", [([0] * 4, 1, 1, 1)])
+    assert (
+        _run(
+            "physiflow",
+            "--dataset",
+            str(narrow),
+            "--goal-travel",
+            "--out",
+            str(tmp_path / "r"),
+            *TINY,
+        )
+        == 2
+    )
+    assert "--goal-travel needs walking demonstrations" in capsys.readouterr().err
+
+
 def test_a_dataset_without_step_labels_is_a_one_line_error(tmp_path, capsys):
     from physiflow.il.dataset import DatasetWriter, Feature
 

@@ -226,6 +226,7 @@ class Assembly:
         self.possible, self.instruction = bool(self.env.possible[0]), self.env.instructions[0]
         self.system2.reset()
         self.system1.reset(seed)  # its sampling noise too: an episode is a function of its seed
+        self.system0.reset()
         self.executor.__init__(self.cfg.mode, self.safe, self.env.lookahead, self.cfg.staleness)
         timings = self.cfg.timings
         if self.cfg.coupled:

@@ -363,10 +363,11 @@ class System0:
     still, upright."""
 
     def __init__(self, policy, env, executor: Executor):
-        if getattr(policy, "kind", None) != "ppo":
+        if getattr(policy, "kind", None) not in ("ppo", "student"):
             raise UserError(
-                f"{getattr(policy, 'checkpoint', policy)} is not a PPO checkpoint; System 0 "
-                "needs a g1-balance-style policy (kind ppo)"
+                f"{getattr(policy, 'checkpoint', policy)} is a "
+                f"{getattr(policy, 'kind', '?')} checkpoint; System 0 needs a PPO policy or "
+                "its distilled student (kind ppo or student)"
             )
         need = "g1-wholebody" if env.body_command_dim else "g1-balance-style"
         try:
@@ -377,6 +378,11 @@ class System0:
             ) from None
         self.env, self.executor = env, executor
         self.act = policy.actor(env)
+
+    def reset(self) -> None:
+        """A new episode: a student's observation history starts again."""
+        if hasattr(self.act, "reset"):
+            self.act.reset()
 
     def __call__(self, chunk: Chunk | None, t: float, obs: dict) -> np.ndarray:
         rows = self.executor.targets(chunk, t)

@@ -322,6 +322,7 @@ def run_real(args: RealArgs) -> dict:
         while time.time() - start < budget:
             env.reset(seed=args.seed + i)
             executor.__init__(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
+            system0.reset()
             for channel in (s1, s2):  # no reply of the last episode may count in this one
                 channel.drain()
 

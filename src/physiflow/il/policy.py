@@ -40,22 +40,27 @@ def bc_actor(model: BCPolicy, m: float = 0.01):
     return act
 
 
-def student_actor(model: BCPolicy, history: int):
-    """obs dict -> action: the student with its observation history."""
-    from physiflow.il.distill import History
+class StudentActor:
+    """obs dict -> action: the student with its observation history. ``reset()`` starts the
+    history again (a new episode in the same env: no observations of the last one in it)."""
 
-    state: dict[str, History | None] = {"hist": None}
+    def __init__(self, model: BCPolicy, history: int):
+        self.model, self.history = model, history
+        self.hist = None
+
+    def reset(self) -> None:
+        self.hist = None
 
     @torch.no_grad()
-    def act(obs: dict[str, np.ndarray]) -> np.ndarray:
-        p = obs["policy"]
-        if state["hist"] is None or state["hist"].buf.shape[0] != len(p):
-            state["hist"] = History(len(p), p.shape[1], history)
-            state["hist"].reset(p)
-        x = state["hist"].push(p)
-        return model(torch.from_numpy(x))[:, 0].numpy()
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        from physiflow.il.distill import History
 
-    return act
+        p = obs["policy"]
+        if self.hist is None or self.hist.buf.shape[0] != len(p):
+            self.hist = History(len(p), p.shape[1], self.history)
+            self.hist.reset(p)
+        x = self.hist.push(p)
+        return self.model(torch.from_numpy(x))[:, 0].numpy()
 
 
 class BCLoaded:
@@ -102,7 +107,7 @@ class StudentLoaded(BCLoaded):
         return self.model.spec.obs_dim // self.history
 
     def actor(self, env, options: ActOptions = DEFAULT_OPTIONS):
-        return student_actor(self.model, self.history)
+        return StudentActor(self.model, self.history)
 
     def warm_start(self, model: ActorCritic) -> tuple[str, ...]:
         raise UserError(

@@ -97,6 +97,12 @@ class PhysiFlowConfig:
     to 4.5 cm of the ball and then away to 25 cm. At 1, 70 min: 0.55 of 100 held-out
     single-step scenes against 0.39 without (docs/results/assemblies.md). 0: no readout (the
     plain CVAE; checkpoints from before the readout load as 0)."""
+    goal_travel: bool = False
+    """On walking demonstrations (arm targets, then base velocity, torso and height), the
+    goal readout's base-velocity columns ask z for the travel left to the end of the step
+    (``VLAData.goal_travel``) rather than the velocity held there, which is standing still in
+    every one of them: z is asked how far the walk still goes, so that System 1, which does
+    not see the image, can tell when to stop."""
     refuse_over_steps: bool = False
     """Train the refuse head on the largest of its answers over an impossible multi-step
     instruction's steps, each read with its own step (the clause FiLM picks), rather than on

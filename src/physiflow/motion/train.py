@@ -78,6 +78,10 @@ def _resolve(cfg, cls):
     return resumed(cfg, from_plain(cls, saved))
 
 
+ARM_TARGETS, WALK = 14, slice(14, 17)
+"""A motion's columns: the arm targets, then (on walking data) the base velocity."""
+
+
 def _data(cfg) -> VLAData:
     if cfg.dataset is None:
         raise UserError("this trainer needs --dataset and --out (or --resume RUN)")
@@ -87,6 +91,14 @@ def _data(cfg) -> VLAData:
             f"dataset {cfg.dataset} has no step labels; PhysiFlow's System 2 learns steps, "
             "done and refusal from a `physiflow hierarchy record` dataset"
         )
+    if cfg.model.goal_travel:
+        width = data.ds.features["action"]["shape"][0]
+        if width < WALK.stop:
+            raise UserError(
+                f"--goal-travel needs walking demonstrations ({ARM_TARGETS} arm targets, then "
+                f"the base velocity); {cfg.dataset}'s actions have {width} columns"
+            )
+        data.goal_travel(WALK)
     return data
 
 

@@ -63,6 +63,17 @@ def init_world(device: str = "auto") -> World:
     return World(rank, size, resolved)
 
 
+def close_world() -> None:
+    """Leave the process group once every rank has got here (the end of a run that succeeded
+    on all of them). Without it a rank that exits first closes gloo's sockets under the
+    other's feet, which can abort it (SIGABRT) after its work is done."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
+
 def broadcast_parameters(module: torch.nn.Module) -> None:
     """Rank 0's parameters and buffers everywhere (the same start on every rank)."""
     import torch.distributed as dist

@@ -29,7 +29,7 @@ import torch
 from physiflow import __version__
 from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
-from physiflow.utils.distributed import World, init_world
+from physiflow.utils.distributed import World, close_world, init_world
 from physiflow.utils.logging import MetricsLogger, truncate_metrics
 
 
@@ -183,10 +183,12 @@ class Run:
         )
 
     def finish(self, summary: dict[str, Any]) -> dict[str, Any]:
-        """Write ``summary.json`` (rank 0) and release the directory."""
+        """Write ``summary.json`` (rank 0), release the directory and, under ``torchrun``, leave
+        the process group with the other ranks."""
         if self.is_main:
             ckpt.write_json_atomic(self.out / "summary.json", summary)
         self.close()
+        close_world()
         return summary
 
     def close(self) -> None:

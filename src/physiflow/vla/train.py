@@ -31,6 +31,8 @@ from physiflow.vla.tokenizer import ActionTokenizer
 
 IMAGE_KEY = "observation.images.head"
 STEP_KEY, GOAL_KEY = "observation.step", "observation.at_goal"
+TRAVEL_SCALE = 0.5
+"""Travel of the goal readout (``VLAData.goal_travel``) in units of 0.5 m (or rad)."""
 POSSIBLE_KEY, COUNT_KEY = "observation.possible", "observation.num_steps"
 DONE_WINDOW = 15
 """Frames after a step was completed in which "is the previous step done?" is asked (yes)."""
@@ -173,6 +175,7 @@ class VLAData:
                     end = i + 1
                 self.until[i] = end
         self.frames = np.arange(len(ds))
+        self.travel: slice | None = None  # see goal_travel
         self.failed_episodes = 0
         if self.multistep and failed_demos == "drop":
             ok = self.episode_succeeded()
@@ -235,9 +238,23 @@ class VLAData:
         if self.multistep:
             out.update(self._step_labels(idx, rng or np.random.default_rng(0)))
             # The step's goal: the target the expert held at the end of the step's segment.
-            goal = self.ds.arrays["action"][self.until[idx] - 1]
-            out["goal"] = torch.from_numpy(self.to_unit(goal)).float()
+            goal = self.to_unit(self.ds.arrays["action"][self.until[idx] - 1])
+            if self.travel is not None:  # the walk: how far the base still goes in the step
+                cols = self.travel
+                goal[:, cols] = (self.walked[self.until[idx] - 1] - self.walked[idx]
+                                 + self._walk[idx]) / TRAVEL_SCALE  # fmt: skip
+            out["goal"] = torch.from_numpy(goal).float()
         return out
+
+    def goal_travel(self, cols: slice) -> None:
+        """Make the goal's columns ``cols`` (base velocity, read from the actions) the travel
+        left to the end of the step, the velocities summed over its frames times the frame
+        time (m, m, rad; / ``TRAVEL_SCALE``), instead of the velocity held at its end, which
+        is standing still in every walking demonstration and so says nothing of where to
+        stop."""
+        walk = self.ds.arrays["action"][:, cols] / self.ds.fps
+        self.travel, self._walk = cols, walk
+        self.walked = np.cumsum(walk, axis=0)  # within a step's frames the differences count
 
     def _step_labels(self, idx: np.ndarray, rng: np.random.Generator) -> dict:
         """The expert's step, and the done head's question and answer for each sample: "is

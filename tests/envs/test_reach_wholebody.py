@@ -112,6 +112,9 @@ def test_an_unknown_scene_is_a_one_line_error():
 
 
 def test_a_system0_of_the_other_scene_is_a_one_line_error():
-    cfg = AssemblyConfig(name="psi0", vla=None, scene="g1-reach-wholebody")  # system0-reach
+    assert AssemblyConfig(scene="g1-reach-wholebody").system0 == Path("checkpoints/g1-wholebody")
+    cfg = AssemblyConfig(
+        name="psi0", vla=None, scene="g1-reach-wholebody", system0=Path("checkpoints/system0-reach")
+    )
     with pytest.raises(UserError, match="needs a g1-wholebody System 0"):
         evaluate(cfg, 1, progress=False)

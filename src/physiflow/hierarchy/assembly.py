@@ -50,13 +50,23 @@ ASSEMBLY_TIMINGS = {
 periods)."""
 
 
+SYSTEM0 = {
+    "g1-reach-standing": Path("checkpoints/system0-reach"),
+    "g1-reach-wholebody": Path("checkpoints/g1-wholebody"),
+}
+"""Each scene's System 0 when none is named: the arm-tracking balance policy, and the
+whole-body student."""
+
+
 @dataclass(frozen=True)
 class AssemblyConfig:
     name: Literal["psi0", "physiflow"] = "psi0"
     """Whose upper systems: ``psi0`` (the VLA's backbone as System 2, its flow expert as
     System 1) or ``physiflow`` (the CVAE's latents as System 2, the latent flow as System 1)."""
-    system0: Path = Path("checkpoints/system0-reach")
-    """A PPO checkpoint for legs and waist (``g1-balance``'s observation layout)."""
+    system0: Path | None = None
+    """The legs-and-waist policy (PPO, or a distilled student) of the scene's observation
+    layout; None: the scene's own (``SYSTEM0``: ``checkpoints/system0-reach`` standing,
+    ``checkpoints/g1-wholebody`` walking)."""
     vla: Path | None = Path("checkpoints/psi0-vla")
     """Psi0: the VLA whose backbone is System 2 and whose flow expert is System 1; None: the
     scripted expert as System 1 and the env's own step as System 2 (an oracle)."""
@@ -88,6 +98,8 @@ class AssemblyConfig:
             raise UserError(f"--name must be psi0 or physiflow, got {self.name!r}")
         if self.scene not in SCENES:
             raise UserError(f"--scene must be one of {', '.join(SCENES)}, got {self.scene!r}")
+        if self.system0 is None:
+            object.__setattr__(self, "system0", SYSTEM0[self.scene])
 
     @classmethod
     def from_args(cls, args, **kw) -> AssemblyConfig:

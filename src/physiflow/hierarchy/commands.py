@@ -15,10 +15,9 @@ from typing import Literal
 import numpy as np
 
 from physiflow.errors import UserError
-from physiflow.hierarchy.assembly import AssemblyConfig, evaluate
+from physiflow.hierarchy.assembly import SYSTEM0, AssemblyConfig, evaluate
 from physiflow.hierarchy.runtime import Timings
 
-SYSTEM0 = Path("checkpoints/system0-reach")
 VLA = Path("checkpoints/psi0-vla")
 PHYSIFLOW = Path("checkpoints/physiflow")
 
@@ -65,7 +64,8 @@ class EvalArgs:
     oracle."""
     physiflow: Path = PHYSIFLOW
     """PhysiFlow: the CVAE / latent-flow checkpoint (``physiflow train physiflow``)."""
-    system0: Path = SYSTEM0
+    system0: Path | None = None
+    """None: the scene's own (``checkpoints/system0-reach``, ``checkpoints/g1-wholebody``)."""
     mode: Literal["sync", "latest", "ensemble", "rtc"] = "ensemble"
     episodes: int = 100
     seed: int = 10_000
@@ -158,7 +158,8 @@ class RecordArgs:
 
     out: Path
     episodes: int = 3000
-    system0: Path = SYSTEM0
+    system0: Path | None = None
+    """None: the scene's own (``checkpoints/system0-reach``, ``checkpoints/g1-wholebody``)."""
     seed: int = 1
     num_envs: int = 16
     compositions: tuple[str, ...] = ("train",)
@@ -182,7 +183,7 @@ def run_record(args: RecordArgs) -> dict:
     return record_demos(
         args.out,
         args.episodes,
-        args.system0,
+        args.system0 or SYSTEM0[args.scene],
         seed=args.seed,
         num_envs=args.num_envs,
         options=(*DEMO_OPTIONS, *args.option),
@@ -220,7 +221,8 @@ class DemoArgs:
     vla: Path | None = VLA
     """Psi0: None: the scripted expert as System 1 and an oracle System 2."""
     physiflow: Path = PHYSIFLOW
-    system0: Path = SYSTEM0
+    system0: Path | None = None
+    """None: the scene's own (``checkpoints/system0-reach``, ``checkpoints/g1-wholebody``)."""
     scene: Literal["g1-reach-standing", "g1-reach-wholebody"] = "g1-reach-standing"
     """``g1-reach-wholebody``: the table out of reach, ``--system0`` a ``g1-wholebody``
     checkpoint, and an instruction such as "walk to the table and touch the red ball with

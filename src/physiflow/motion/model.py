@@ -102,7 +102,9 @@ class PhysiFlowConfig:
     goal readout's base-velocity columns ask z for the travel left to the end of the step
     (``VLAData.goal_travel``) rather than the velocity held there, which is standing still in
     every one of them: z is asked how far the walk still goes, so that System 1, which does
-    not see the image, can tell when to stop."""
+    not see the image, can tell when to stop. Measured on ``g1-reach-wholebody`` (35 min
+    on from ``training/physiflow-walk3``): 0.58 of 100 held-out scenes, against 0.62 without
+    (docs/results/hierarchy.md): no gain shown."""
     refuse_over_steps: bool = False
     """Train the refuse head on the largest of its answers over an impossible multi-step
     instruction's steps, each read with its own step (the clause FiLM picks), rather than on

@@ -118,3 +118,9 @@ def test_a_system0_of_the_other_scene_is_a_one_line_error():
     )
     with pytest.raises(UserError, match="needs a g1-wholebody System 0"):
         evaluate(cfg, 1, progress=False)
+
+
+def test_upper_systems_that_send_no_walk_are_a_one_line_error():
+    cfg = AssemblyConfig(name="psi0", vla=Path("checkpoints/psi0-vla"), scene="g1-reach-wholebody")
+    with pytest.raises(UserError, match="sends arm targets only"):
+        evaluate(cfg, 1, progress=False)

@@ -193,6 +193,14 @@ class Assembly:
             s2, s1 = ScriptedSystem2(env), ScriptedSystem1(env)
         else:
             s2, s1 = upper_systems(cfg.name, cfg.upper, dt, env=env)
+            if env.body_command_dim and s1.width == 14:
+                flag = "--vla" if cfg.name == "psi0" else "--physiflow"
+                raise UserError(
+                    f"{flag} {cfg.upper} sends arm targets only; on {cfg.scene} the table is "
+                    "out of reach and the robot would never walk: use a model trained on its "
+                    "walking demonstrations (e.g. --vla training/psi0-vla-walk or --physiflow "
+                    "training/physiflow-walk5)"
+                )
         self.system2, self.system1 = Timed(s2), Timed(s1)
         # What System 0 falls back to, as wide as System 1's rows (arm targets, and to a
         # whole-body System 0 maybe its walk too).

@@ -53,10 +53,10 @@ class StudentActor:
 
     @torch.no_grad()
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        from physiflow.il.distill import History
-
         p = obs["policy"]
         if self.hist is None or self.hist.buf.shape[0] != len(p):
+            from physiflow.il.distill import History
+
             self.hist = History(len(p), p.shape[1], self.history)
             self.hist.reset(p)
         x = self.hist.push(p)

@@ -240,9 +240,8 @@ class VLAData:
             # The step's goal: the target the expert held at the end of the step's segment.
             goal = self.to_unit(self.ds.arrays["action"][self.until[idx] - 1])
             if self.travel is not None:  # the walk: how far the base still goes in the step
-                cols = self.travel
-                goal[:, cols] = (self.walked[self.until[idx] - 1] - self.walked[idx]
-                                 + self._walk[idx]) / TRAVEL_SCALE  # fmt: skip
+                left = self.walked[self.until[idx]] - self.walked[idx]
+                goal[:, self.travel] = left / TRAVEL_SCALE
             out["goal"] = torch.from_numpy(goal).float()
         return out
 
@@ -253,8 +252,8 @@ class VLAData:
         is standing still in every walking demonstration and so says nothing of where to
         stop."""
         walk = self.ds.arrays["action"][:, cols] / self.ds.fps
-        self.travel, self._walk = cols, walk
-        self.walked = np.cumsum(walk, axis=0)  # within a step's frames the differences count
+        # walked[i]: the travel before frame i; a difference within one step is that step's.
+        self.travel, self.walked = cols, np.concatenate([np.zeros_like(walk[:1]), walk.cumsum(0)])
 
     def _step_labels(self, idx: np.ndarray, rng: np.random.Generator) -> dict:
         """The expert's step, and the done head's question and answer for each sample: "is

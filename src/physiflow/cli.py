@@ -142,6 +142,13 @@ class _PPOStart:
     resume: Path | None = None
 
 
+def _emit(result) -> None:
+    """One JSON line on stdout, in one write: the ranks of a torchrun job print at the same
+    moment into one pipe, and a print's text and its newline, written apart, interleave."""
+    sys.stdout.write(json.dumps(result) + "\n")
+    sys.stdout.flush()
+
+
 def _train_ppo(argv: list[str]) -> int:
     from physiflow.rl.config import choose_preset, from_dict, preset, with_task_flags
     from physiflow.rl.runner import PPORunner
@@ -176,7 +183,7 @@ def _train_ppo(argv: list[str]) -> int:
     if not resume:  # (once the run is set up: a bad flag's error stays one line)
         logging.getLogger("physiflow.cli").info(chosen)
     summary = runner.train()
-    print(json.dumps(summary))
+    _emit(summary)
     return 0
 
 
@@ -215,9 +222,9 @@ def _record(argv: list[str]) -> int:
             env_kwargs=env_kwargs,
         )
     except KeyboardInterrupt:
-        print(json.dumps({"dataset": str(args.out), "interrupted": True}))
+        _emit({"dataset": str(args.out), "interrupted": True})
         return 130
-    print(json.dumps(result))
+    _emit(result)
     return 0
 
 
@@ -246,7 +253,7 @@ def _train_bc(argv: list[str]) -> int:
     from physiflow.il.train_bc import BCConfig, train_bc
 
     cfg = tyro.cli(BCConfig, args=argv, prog="physiflow train bc")
-    print(json.dumps(train_bc(cfg)))
+    _emit(train_bc(cfg))
     return 0
 
 
@@ -254,7 +261,7 @@ def _train_distill(argv: list[str]) -> int:
     from physiflow.il.distill import DistillConfig, distill
 
     cfg = tyro.cli(DistillConfig, args=argv, prog="physiflow train distill")
-    print(json.dumps(distill(cfg)))
+    _emit(distill(cfg))
     return 0
 
 
@@ -273,7 +280,7 @@ def _dataset_trainer(name: str, target: str):
             prog=f"physiflow train {name}",
             config=(tyro.conf.OmitArgPrefixes,),
         )
-        print(json.dumps(getattr(mod, train)(cfg)))
+        _emit(getattr(mod, train)(cfg))
         return 0
 
     return run
@@ -304,7 +311,7 @@ def _eval(argv: list[str]) -> int:
             zero_action(spec), args.env, args.episodes, seed=args.seed, env_kwargs=options
         )
         result["baseline"] = args.baseline
-        print(json.dumps(result))
+        _emit(result)
         return 0
     if args.path is None:
         raise UserError("eval needs a run or checkpoint directory (or --baseline pd --env NAME)")
@@ -332,7 +339,7 @@ def _eval(argv: list[str]) -> int:
     if args.video is not None:
         result["video"] = str(args.video)
         result["video_frames"] = record_video(actor, env, args.video, args.seed, kwargs)
-    print(json.dumps(result))
+    _emit(result)
     return 0
 
 
@@ -341,7 +348,7 @@ def _plot(argv: list[str]) -> int:
 
     args = tyro.cli(PlotArgs, args=argv, prog="physiflow plot")
     plot_runs(list(args.runs), args.output, metric=args.metric, title=args.title)
-    print(json.dumps({"plot": str(args.output)}))
+    _emit({"plot": str(args.output)})
     return 0
 
 
@@ -351,7 +358,7 @@ def _demo(argv: list[str]) -> int:
     from physiflow.hierarchy.commands import DemoArgs, run_demo
 
     args = tyro.cli(DemoArgs, args=argv, prog="physiflow demo")
-    print(json.dumps(run_demo(args)))
+    _emit(run_demo(args))
     return 0
 
 
@@ -369,7 +376,7 @@ def _hierarchy(argv: list[str]) -> int:
         raise UserError(f"`physiflow hierarchy` needs one of {sorted(subcommands)}; got {got}")
     args_type, run = subcommands[argv[0]]
     args = tyro.cli(args_type, args=argv[1:], prog=f"physiflow hierarchy {argv[0]}")
-    print(json.dumps(run(args)))
+    _emit(run(args))
     return 0
 
 
@@ -395,7 +402,7 @@ def _demo_cartpole(argv: list[str]) -> int:
         plot=str(out / "learning_curve.png"),
         run=str(out),
     )
-    print(json.dumps(result))
+    _emit(result)
     return 0
 
 
@@ -413,11 +420,11 @@ def _export(argv: list[str]) -> int:
         src = resolve_checkpoint(args.path)
         load_policy(src)  # a checkpoint that loads: its kind is known and its tensors fit
         dest = copy_for_inference(src, args.output)
-        print(json.dumps({"checkpoint": str(dest), "source": str(src)}))
+        _emit({"checkpoint": str(dest), "source": str(src)})
         return 0
     policy = load_policy(args.path)
     export(policy, args.output)
-    print(json.dumps({"onnx": str(args.output), "checkpoint": str(policy.checkpoint.path)}))
+    _emit({"onnx": str(args.output), "checkpoint": str(policy.checkpoint.path)})
     return 0
 
 
@@ -437,7 +444,7 @@ def _bench(argv: list[str]) -> int:
         raise UserError(f"`physiflow bench` needs one of {sorted(BENCHES)}; got {got}")
     module = importlib.import_module(BENCHES[argv[0]])
     args = tyro.cli(module.Args, args=argv[1:], prog=f"physiflow bench {argv[0]}")
-    print(json.dumps(module.run(args)))
+    _emit(module.run(args))
     return 0
 
 

@@ -2,12 +2,11 @@
 ``g1-walk``'s and ``g1-balance``'s policies on the same episodes, walking while the arms reach,
 and a video.
 
-The policies are trained with the CLI (the teacher's run resumable: kill and ``--resume`` at
-will; the distillation, 74 min here, is not):
+The policies are trained with the CLI (both runs resumable: kill and ``--resume`` at will):
 
     physiflow train ppo --preset g1-wholebody --out training/g1-wholebody-teacher
-    physiflow train distill --teacher training/g1-wholebody-teacher --num-envs 64 --iterations 100 \\
-        --epochs-per-iteration 2 --history 10 --hidden-sizes 512 512 256 \\
+    physiflow train distill --teacher training/g1-wholebody-teacher --num-envs 64 \\
+        --iterations 100 --epochs-per-iteration 2 --history 10 --hidden-sizes 512 512 256 \\
         --out training/g1-wholebody-student
     physiflow export checkpoint training/g1-wholebody-student -o checkpoints/g1-wholebody
 

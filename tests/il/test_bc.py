@@ -98,55 +98,79 @@ def test_dataset_that_does_not_fit_the_env(tmp_path, pendulum_demos, capsys):
     assert code == 2 and "observation.state" in err and len(err.strip().splitlines()) == 1
 
 
-def test_distill_a_privileged_teacher_into_a_student(tmp_path, capsys):
-    teacher = tmp_path / "teacher"
-    assert (
-        main(
-            [
-                "train",
-                "ppo",
-                "--preset",
-                "debug",
-                "--env",
-                "g1-stand",
-                "--num-envs",
-                "4",
-                "--actor-obs",
-                "policy",
-                "privileged",
-                "--total-steps",
-                "256",
-                "--out",
-                str(teacher),
-            ]
-        )
-        == 0
+@pytest.fixture(scope="module")
+def g1_teacher(tmp_path_factory):
+    """A PPO policy on g1-stand reading the privileged group, trained for 256 steps."""
+    teacher = tmp_path_factory.mktemp("teacher") / "run"
+    args = ["train", "ppo", "--preset", "debug", "--env", "g1-stand", "--num-envs", "4"]
+    args += ["--actor-obs", "policy", "privileged", "--total-steps", "256", "--out", str(teacher)]
+    assert main(args) == 0
+    return teacher
+
+
+def _distill(out, *flags) -> int:
+    args = ["train", "distill", "--out", str(out), "--num-envs", "4"]
+    args += ["--steps-per-iteration", "10", "--teacher-iterations", "1", "--history", "3"]
+    return main([*args, "--no-progress", *flags])
+
+
+def test_stack_history_is_what_the_student_saw():
+    from physiflow.il.distill import History, stack_history
+
+    rng = np.random.default_rng(0)
+    steps, envs, dim, k = 12, 3, 2, 4
+    obs = rng.normal(size=(steps, envs, dim)).astype(np.float32)
+    first = rng.random((steps, envs)) < 0.2
+    first[0] = True
+    hist, seen = History(envs, dim, k), []
+    for t in range(steps):
+        hist.reset(obs[t], first[t])
+        seen.append(hist.push(obs[t]).copy())
+    np.testing.assert_array_equal(stack_history(obs, first, k), np.stack(seen))
+    # by hand: env 0 with an episode starting at step 2 sees [o2, o2, o2, o2], then [o2, o2, o2, o3]
+    one = np.zeros((4, 1, 1), np.float32) + np.arange(4, dtype=np.float32)[:, None, None]
+    starts = np.array([[True], [False], [True], [False]])
+    got = stack_history(one, starts, 4)[:, 0]
+    np.testing.assert_array_equal(got, [[0, 0, 0, 0], [0, 0, 0, 1], [2, 2, 2, 2], [2, 2, 2, 3]])
+
+
+def test_distill_killed_then_resumed_keeps_its_aggregate(tmp_path, g1_teacher, caplog):
+    from physiflow.utils import checkpoint as ckpt
+
+    part = tmp_path / "part"
+    flags = ["--teacher", str(g1_teacher), "--save-interval", "1"]
+    assert _distill(part, *flags, "--iterations", "2") == 0  # as if killed after iteration 2
+    saved = ckpt.load_data(ckpt.latest_checkpoint(part / "checkpoints"))
+    assert tuple(saved["obs"].shape[:2]) == (20, 4) and int(saved["rows"]) == 80
+    assert main(["train", "distill", "--resume", str(part), "--iterations", "3",
+                 "--no-progress"]) == 0  # fmt: skip
+    rows = [json.loads(line) for line in (part / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3]
+    assert [r["buffer"] for r in rows] == [40, 80, 120]  # the aggregate carried on
+    assert [r["actor"] for r in rows] == ["teacher", "student", "student"]
+    last = ckpt.latest_checkpoint(part / "checkpoints")
+    data = ckpt.load_data(last)
+    assert torch.equal(data["obs"][:20], saved["obs"]) and torch.equal(
+        data["labels"][:20], saved["labels"]
     )
+    assert json.loads((part / "config.json").read_text())["iterations"] == 3
+    # a checkpoint shipped without its aggregate resumes with a warning, from the student's states
+    (last / ckpt.DATA).unlink()
+    with caplog.at_level("WARNING", logger="physiflow"):
+        assert main(["train", "distill", "--resume", str(part), "--iterations", "4",
+                     "--no-progress"]) == 0  # fmt: skip
+    assert "aggregate starts again" in caplog.text
+    rows = [json.loads(line) for line in (part / "metrics.jsonl").read_text().splitlines()]
+    assert [r["buffer"] for r in rows] == [40, 80, 120, 40]
+    # the shipped form has no aggregate
+    main(["export", "checkpoint", str(part), "-o", str(tmp_path / "shipped")])
+    assert ckpt.load_data(tmp_path / "shipped") is None
+
+
+def test_distill_a_privileged_teacher_into_a_student(tmp_path, g1_teacher, capsys):
+    teacher = g1_teacher
     student = tmp_path / "student"
-    assert (
-        main(
-            [
-                "train",
-                "distill",
-                "--teacher",
-                str(teacher),
-                "--out",
-                str(student),
-                "--num-envs",
-                "4",
-                "--iterations",
-                "3",
-                "--steps-per-iteration",
-                "10",
-                "--teacher-iterations",
-                "1",
-                "--history",
-                "3",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    assert _distill(student, "--teacher", str(teacher), "--iterations", "3") == 0
     rows = [json.loads(line) for line in (student / "metrics.jsonl").read_text().splitlines()]
     assert [r["actor"] for r in rows] == ["teacher", "student", "student"]
     assert rows[-1]["buffer"] == 3 * 10 * 4  # every visited state labelled and kept

@@ -5,12 +5,14 @@ state (true velocities, contact forces, pushes, physics parameters) is distilled
 student that sees only what a robot senses — the ``policy`` observation and a short history of
 it. The student acts (after ``teacher_iterations`` of the teacher acting, as DAgger's beta
 schedule), the teacher labels every visited state, the labels are aggregated, and the student
-is refit with the text's L2 loss.
+is refit with the text's L2 loss. Runs checkpoint every ``save_interval`` iterations with the
+aggregate and continue with ``--resume``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,11 +23,14 @@ import torch
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
+from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.loaders import load_policy
-from physiflow.utils.optim import adamw, optimizer_state
-from physiflow.utils.run import Run
+from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
+from physiflow.utils.run import Run, saved_config
 from physiflow.utils.seeding import seed_everything
+
+log = logging.getLogger("physiflow")
 
 
 @dataclass(frozen=True)
@@ -36,9 +41,14 @@ class DistillConfig:
     env: str | None = None
     """Defaults to the teacher's env."""
     out: Path | None = None
+    resume: Path | None = None
+    """Continue the run in this directory from its latest checkpoint (an iteration boundary):
+    the student, its optimizer and the labelled states aggregated so far. The envs start new
+    episodes there, as a resumed PPO run's G1 envs do."""
     seed: int = 0
     num_envs: int = 32
-    iterations: int = 20
+    iterations: int | None = None
+    """DAgger iterations: 20 for a new run; on --resume, the run's own unless given."""
     steps_per_iteration: int = 100
     """Control steps per env per iteration."""
     teacher_iterations: int = 2
@@ -52,7 +62,21 @@ class DistillConfig:
     """AdamW's decoupled weight decay on weight matrices (biases and norms never decay)."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     max_buffer: int = 500_000
+    save_interval: int = 10
+    """Iterations between checkpoints (and after the last). Each holds the aggregate, one
+    policy observation and one label per env step (about 0.25 GB at the default buffer on
+    g1-wholebody), which a committed checkpoint leaves out."""
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.iterations is None and self.resume is None:
+            object.__setattr__(self, "iterations", 20)
+        counts = (self.num_envs, self.steps_per_iteration, self.history, self.save_interval)
+        if min(counts) < 1 or (self.iterations is not None and self.iterations < 1):
+            raise UserError(
+                "--num-envs, --iterations, --steps-per-iteration, --history and "
+                "--save-interval must be >= 1"
+            )
 
 
 class History:
@@ -71,9 +95,89 @@ class History:
         return self.buf.reshape(len(obs), -1)
 
 
+def stack_history(obs: np.ndarray, first: np.ndarray, k: int) -> np.ndarray:
+    """What ``History`` hands the student at every step of a recorded stream: ``obs`` [T, N,
+    D] the policy observations, ``first`` [T, N] True where an episode starts (its first
+    observation fills the slots before it). Returns [T, N, k * D], oldest first. Steps before
+    the stream's start count as its first step."""
+    steps, envs, dim = obs.shape
+    t = np.arange(steps)[:, None]
+    start = np.maximum.accumulate(np.where(first, t, 0), axis=0)  # the episode's first step
+    out = np.empty((steps, envs, k, dim), dtype=obs.dtype)
+    for j in range(k):  # slot j holds step t - (k - 1 - j), not before the episode's first
+        out[:, :, j] = obs[np.maximum(t - (k - 1 - j), start), np.arange(envs)]
+    return out.reshape(steps, envs, k * dim)
+
+
+class Aggregate:
+    """DAgger's data: every visited state and the teacher's label for it, the newest
+    ``max_rows`` kept. Stored as the policy observations of each step (with where episodes
+    start) rather than the students' stacked inputs, ``history`` times smaller, so that it fits
+    in a checkpoint; ``arrays`` stacks them."""
+
+    def __init__(self, history: int, num_envs: int, max_rows: int):
+        self.history, self.max_rows = history, max_rows
+        # the steps whose rows can be kept, and the ones before them that their history reads
+        self.keep = -(-max_rows // num_envs) + history - 1
+        self.obs: list[np.ndarray] = []
+        self.first: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        self.rows = 0
+        """Rows kept (at most ``max_rows``)."""
+
+    def append(self, obs: np.ndarray, first: np.ndarray, label: np.ndarray) -> None:
+        self.obs.append(obs.astype(np.float32, copy=True))
+        self.first.append(first.copy())
+        self.labels.append(label.astype(np.float32, copy=True))
+        self.rows = min(self.rows + len(obs), self.max_rows)
+        if len(self.obs) > self.keep:
+            del self.obs[0], self.first[0], self.labels[0]
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs [rows, history * D] and labels [rows, A], oldest first."""
+        x = stack_history(np.stack(self.obs), np.stack(self.first), self.history)
+        y = np.stack(self.labels)
+        return (
+            x.reshape(-1, x.shape[-1])[-self.rows :],
+            y.reshape(-1, y.shape[-1])[-self.rows :],
+        )
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {
+            "obs": torch.from_numpy(np.stack(self.obs)),
+            "first": torch.from_numpy(np.stack(self.first)),
+            "labels": torch.from_numpy(np.stack(self.labels)),
+            "rows": torch.tensor(self.rows),
+        }
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.obs = list(state["obs"].numpy())
+        self.first = list(state["first"].numpy())
+        self.labels = list(state["labels"].numpy())
+        self.rows = int(state["rows"])
+
+
+def resumed(cfg: DistillConfig) -> DistillConfig:
+    """``--resume RUN``: the run's saved config, with this invocation's ``--iterations`` if
+    given."""
+    if cfg.resume is None:
+        return cfg
+    saved = saved_config(cfg.resume)
+    fields = {f.name for f in dataclasses.fields(DistillConfig)}
+    d = {k: v for k, v in saved.items() if k in fields}
+    for key in ("teacher", "out"):
+        d[key] = None if d.get(key) is None else Path(d[key])
+    d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    if cfg.iterations is not None:
+        d["iterations"] = cfg.iterations
+    d.update(resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
+    return DistillConfig(**d)
+
+
 def distill(cfg: DistillConfig) -> dict:
+    cfg = resumed(cfg)
     if cfg.teacher is None:
-        raise UserError("train distill needs --teacher DIR and --out DIR")
+        raise UserError("train distill needs --teacher DIR and --out DIR (or --resume RUN)")
     torch.set_num_threads(1)
     gen = seed_everything(cfg.seed)
     loaded = load_policy(cfg.teacher, expect=("ppo",))
@@ -81,7 +185,10 @@ def distill(cfg: DistillConfig) -> dict:
     env_name = cfg.env or loaded.env
     env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed)
     loaded.check_env(env.spec, env_name)
-    run = Run(cfg.out, to_plain(cfg), tensorboard=False, keep=1, device="cpu")
+    config = to_plain(dataclasses.replace(cfg, resume=None))
+    run = Run(
+        cfg.out, config, resume=cfg.resume is not None, tensorboard=False, keep=1, device="cpu"
+    )
     try:
         return _dagger(cfg, run, env, env_name, teacher, tc, gen)
     finally:
@@ -90,39 +197,86 @@ def distill(cfg: DistillConfig) -> dict:
 
 
 def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) -> dict:
+    n = cfg.num_envs
     obs_dim = env.spec.obs_shapes["policy"][0]
     action_dim = env.spec.action_space.dim
     spec = BCSpec(obs_dim * cfg.history, action_dim, hidden_sizes=cfg.hidden_sizes)
     student = BCPolicy(spec)
     opt = adamw([student], cfg.lr, cfg.weight_decay)
+    data = Aggregate(cfg.history, n, cfg.max_buffer)
+    first_it = step = 0
+    wall_before = 0.0
+    c = run.latest()
+    if c is not None:
+        ckpt.load_into(student, c.model, c.path)
+        load_optimizer_state(opt, c.trainer)
+        if "shuffle_rng" in c.trainer:  # (runs from before --resume saved at their end only)
+            gen.set_state(c.trainer["shuffle_rng"])
+            torch.set_rng_state(c.trainer["torch_rng"])
+        first_it = int(c.trainer_extra.get("iteration", c.config["iterations"]))
+        step, wall_before = int(c.meta["step"]), float(c.trainer_extra.get("wall_s", 0.0))
+        saved = ckpt.load_data(c.path)
+        if saved is None:
+            log.warning(
+                "%s has no %s (a committed checkpoint leaves it out): DAgger's aggregate "
+                "starts again from the student's own states",
+                c.path,
+                ckpt.DATA,
+            )
+        else:
+            data.load_state_dict(saved)
     run.begin()
+    meta = {
+        "kind": "student",
+        "env": env_name,
+        "bc_spec": dataclasses.asdict(spec),
+        "history": cfg.history,
+        "teacher": str(tc.path),
+    }
 
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
-    obs = env.reset()
-    hist = History(cfg.num_envs, obs_dim, cfg.history)
+    def save(iteration: int, wall: float) -> None:
+        trainer = {
+            **optimizer_state(opt),
+            "shuffle_rng": gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }
+        extra = {"iteration": iteration, "wall_s": wall}
+        run.save(
+            step,
+            model=student.state_dict(),
+            trainer=trainer,
+            extra=extra,
+            meta=meta,
+            data=data.state_dict(),
+        )
+
+    # A resumed run's envs start new episodes, on a seed of their own.
+    obs = env.reset(seed=cfg.seed + 7919 * first_it if first_it else None)
+    hist = History(n, obs_dim, cfg.history)
     hist.reset(obs["policy"])
     x = hist.push(obs["policy"])
-    start, step = time.perf_counter(), 0
-    bar = run.progress(cfg.iterations, desc="distill", unit="it", enabled=cfg.progress)
-    for it in range(cfg.iterations):
+    first = np.ones(n, dtype=bool)
+    start = time.perf_counter()
+    wall = wall_before
+    bar = run.progress(
+        cfg.iterations, initial=first_it, desc="distill", unit="it", enabled=cfg.progress
+    )
+    for it in range(first_it, cfg.iterations):
         falls = episodes = 0
         teacher_acts = it < cfg.teacher_iterations
         for _ in range(cfg.steps_per_iteration):
             with torch.no_grad():
                 label = teacher.policy({g: torch.from_numpy(v) for g, v in obs.items()}).numpy()
                 own = student(torch.from_numpy(x))[:, 0].numpy()
-            xs.append(x.copy())
-            ys.append(label)
+            data.append(obs["policy"], first, label)
             obs, _, terminated, truncated, _ = env.step(label if teacher_acts else own)
-            done = terminated | truncated
+            first = terminated | truncated
             falls += int(terminated.sum())
-            episodes += int(done.sum())
-            if done.any():
-                hist.reset(obs["policy"], done)
+            episodes += int(first.sum())
+            if first.any():
+                hist.reset(obs["policy"], first)
             x = hist.push(obs["policy"])
-        X = np.concatenate(xs)[-cfg.max_buffer :]
-        Y = np.concatenate(ys)[-cfg.max_buffer :]
+        X, Y = data.arrays()
         if it == 0:  # normalisation from the teacher's own state distribution
             student.set_normalization(X.mean(0), X.std(0), Y.mean(0), Y.std(0))
         Xt, Yt = torch.from_numpy(X), torch.from_numpy(Y)
@@ -138,31 +292,26 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
                 total += float(loss.detach())
                 batches += 1
                 step += 1
+        wall = wall_before + time.perf_counter() - start
         run.log(
             {
                 "step": step,
                 "iteration": it + 1,
-                "wall_s": round(time.perf_counter() - start, 3),
+                "wall_s": round(wall, 3),
                 "loss/distill": total / max(batches, 1),
                 "buffer": len(X),
                 "actor": "teacher" if teacher_acts else "student",
                 "falls_per_episode": falls / max(episodes, 1) if episodes else None,
             }
         )
+        if (it + 1) % cfg.save_interval == 0 or it + 1 == cfg.iterations:
+            save(it + 1, wall)
         bar.update(1)
     bar.close()
-    meta = {
-        "kind": "student",
-        "env": env_name,
-        "bc_spec": dataclasses.asdict(spec),
-        "history": cfg.history,
-        "teacher": str(tc.path),
-    }
     summary = {
         "final_step": step,
         "iterations": cfg.iterations,
-        "buffer": len(X),
-        "wall_s": round(time.perf_counter() - start, 3),
+        "buffer": data.rows,
+        "wall_s": round(wall, 3),
     }
-    run.save(step, model=student.state_dict(), trainer=optimizer_state(opt), meta=meta)
     return run.finish(summary)

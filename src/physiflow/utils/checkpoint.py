@@ -2,7 +2,9 @@
 
 Layout (DESIGN.md): ``config.json`` (the resolved training config), ``model.safetensors``,
 ``trainer_state.safetensors`` (optimizer, RNG, step, normaliser statistics; JSON-able extras
-in its metadata) and ``meta.json`` (step, model spec, versions). Each checkpoint is written to a
+in its metadata) and ``meta.json`` (step, model spec, versions); optionally ``data.safetensors``,
+training data a trainer continues from (DAgger's aggregate), read only on resume and never
+part of a shipped checkpoint. Each checkpoint is written to a
 temporary sibling directory, fsynced, and renamed into place, so a crash leaves either the old
 state or the new one. ``latest`` is a symlink swapped atomically.
 """
@@ -24,6 +26,7 @@ from torch import Tensor
 from physiflow.errors import UserError
 
 FILES = ("config.json", "model.safetensors", "trainer_state.safetensors", "meta.json")
+DATA = "data.safetensors"
 
 
 @dataclass
@@ -74,9 +77,11 @@ def save_checkpoint(
     meta: dict[str, Any],
     keep: int | None = None,
     link_latest: bool = True,
+    data: dict[str, Tensor] | None = None,
 ) -> Path:
     """Write ``root/name`` atomically, point ``root/latest`` at it (unless not
-    ``link_latest``: a checkpoint shipped on its own), prune to ``keep``."""
+    ``link_latest``: a checkpoint shipped on its own), prune to ``keep``. ``data``: tensors
+    the trainer continues from, in ``DATA`` (``load_data``)."""
     root.mkdir(parents=True, exist_ok=True)
     final = root / name
     tmp = root / f".tmp-{name}-{os.getpid()}"
@@ -91,7 +96,11 @@ def save_checkpoint(
         metadata={"extra": json.dumps(trainer_extra)},
     )
     _write_json(tmp / "meta.json", meta)
-    for f in ("model.safetensors", "trainer_state.safetensors"):
+    written = ["model.safetensors", "trainer_state.safetensors"]
+    if data is not None:
+        save_file(_contiguous(data), str(tmp / DATA))
+        written.append(DATA)
+    for f in written:
         with open(tmp / f, "rb") as fh:
             os.fsync(fh.fileno())
     _fsync_dir(tmp)
@@ -207,6 +216,12 @@ def load_checkpoint(path: Path) -> Checkpoint:
             f"checkpoint file {path / 'trainer_state.safetensors'}: bad metadata ({e})"
         ) from None
     return Checkpoint(path, config, model, trainer, extra, meta)
+
+
+def load_data(path: Path) -> dict[str, Tensor] | None:
+    """A checkpoint's ``DATA`` (None when it has none: committed checkpoints leave it out)."""
+    file = Path(path) / DATA
+    return _read_tensors(file)[0] if file.is_file() else None
 
 
 def load_into(module: torch.nn.Module, state: dict[str, Tensor], source: Path) -> None:

@@ -129,10 +129,12 @@ class Run:
         meta: dict[str, Any],
         trainer: dict[str, torch.Tensor] | None = None,
         extra: dict[str, Any] | None = None,
+        data: dict[str, torch.Tensor] | None = None,
     ) -> Path | None:
         """Write ``checkpoints/<step>`` atomically and point ``latest`` at it (rank 0 only).
         ``meta`` names the checkpoint's ``kind``, which picks its loader
-        (``physiflow.utils.loaders``); step and versions are added here."""
+        (``physiflow.utils.loaders``); step and versions are added here. ``data``: training
+        data the run continues from (``checkpoint.load_data``)."""
         if not self.is_main:
             return None
         meta = {
@@ -151,6 +153,7 @@ class Run:
             trainer_extra=extra or {},
             meta=meta,
             keep=self.keep,
+            data=data,
         )
 
     # -- progress and metrics -----------------------------------------------------------------

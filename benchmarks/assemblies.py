@@ -8,6 +8,7 @@ per second of robot time, chunk-boundary jump, the arm targets' mean squared jer
 each assembly's upper systems cost to train (from their runs' ``summary.json``).
 
     python benchmarks/assemblies.py run single twostep stalls delays
+    python benchmarks/assemblies.py run walk   # the walking models; System 0 the student
     python benchmarks/assemblies.py table
     python benchmarks/assemblies.py video      # docs/assemblies.mp4: both on one episode
     python benchmarks/assemblies.py gap        # System 1's flow loss, prior's z vs posterior's
@@ -41,6 +42,18 @@ TRAINING = {
     "physiflow": [ROOT / "training" / "physiflow-siglip", ROOT / "training" / "physiflow-film"],
 }
 """The runs that trained each assembly's System 2 and System 1."""
+WALK = {
+    "psi0": ("--vla", ROOT / "training" / "psi0-vla-walk"),
+    "physiflow": ("--physiflow", ROOT / "training" / "physiflow-walk5"),
+}
+"""The ``walk`` section's upper systems: each assembly's model continued on the walking scene's
+demonstrations, whose actions carry the walk (the shipped ones send arm targets only, which
+that scene refuses); ``--walk-vla`` / ``--walk-physiflow`` name others."""
+WALK_TRAINING = {
+    "psi0": [ROOT / "training" / "psi0-vla-walk"],
+    "physiflow": [ROOT / "training" / f"physiflow-walk{k}" for k in ("", "2", "3", "5")],
+}
+"""The runs that continued them there (each from the one before)."""
 ROWS = {
     "single": ("pushes_off", "pushes_on"),
     "twostep": ("train_compositions", "held_out_compositions", "unseen_phrasings"),
@@ -91,9 +104,9 @@ def _share(c: dict) -> str:
     return f"{c['success']:.2f} success"
 
 
-def _training_cost(assembly: str) -> dict:
+def _training_cost(runs: list[Path]) -> dict:
     out = {}
-    for run in TRAINING[assembly]:
+    for run in runs:
         summary = run / "summary.json"
         if summary.exists():
             s = json.loads(summary.read_text())
@@ -102,7 +115,10 @@ def _training_cost(assembly: str) -> dict:
 
 
 def table() -> dict:
-    result: dict = {"training": {a: _training_cost(a) for a in ASSEMBLIES}}
+    result: dict = {
+        "training": {a: _training_cost(TRAINING[a]) for a in ASSEMBLIES},
+        "training_walk": {a: _training_cost(WALK_TRAINING[a]) for a in ASSEMBLIES},
+    }
     for section, rows in ROWS.items():
         for row in rows:
             cells = {}
@@ -225,6 +241,9 @@ def main() -> None:
     )
     p.add_argument("--physiflow", type=Path, default=ROOT / "checkpoints" / "physiflow")
     p.add_argument("--dataset", type=Path, default=ROOT / "data" / "reach-standing-plan")
+    p.add_argument("--walk-vla", type=Path, default=WALK["psi0"][1])
+    p.add_argument("--walk-physiflow", type=Path, default=WALK["physiflow"][1])
+    p.add_argument("--workers", type=int, default=0, help="per evaluation (0: one per core)")
     a = p.parse_args()
     if a.action == "gap":
         from physiflow.motion.train import latent_gap
@@ -244,6 +263,10 @@ def main() -> None:
             for assembly in a.assembly or ASSEMBLIES:
                 cmd = [sys.executable, str(HERE / "triple_system.py"), section]
                 cmd += ["--assembly", assembly, "--episodes", str(a.episodes)]
+                cmd += ["--workers", str(a.workers)]
+                if section == "walk":
+                    flag = WALK[assembly][0]
+                    cmd += [flag, str(a.walk_vla if assembly == "psi0" else a.walk_physiflow)]
                 subprocess.run(cmd, check=True)
     table()
 

@@ -114,7 +114,11 @@ def test_a_resumed_dataset_run_keeps_its_own_length_unless_given_one():
 
 
 def test_a_resumed_bc_run_keeps_its_own_epochs_unless_given_them(tmp_path):
-    from physiflow.il.train_bc import BCConfig, resumed
+    from physiflow.il.train_bc import BCConfig
+    from physiflow.utils.run import resumed_flat
+
+    def resumed(cfg):
+        return resumed_flat(cfg, ("dataset", "out", "resume"), "epochs")
 
     run = tmp_path / "run"
     run.mkdir()

@@ -27,7 +27,7 @@ from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.loaders import load_policy
 from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
-from physiflow.utils.run import Run, saved_config
+from physiflow.utils.run import Run, resumed_flat
 from physiflow.utils.seeding import seed_everything
 
 log = logging.getLogger("physiflow")
@@ -157,25 +157,8 @@ class Aggregate:
         self.rows = int(state["rows"])
 
 
-def resumed(cfg: DistillConfig) -> DistillConfig:
-    """``--resume RUN``: the run's saved config, with this invocation's ``--iterations`` if
-    given."""
-    if cfg.resume is None:
-        return cfg
-    saved = saved_config(cfg.resume)
-    fields = {f.name for f in dataclasses.fields(DistillConfig)}
-    d = {k: v for k, v in saved.items() if k in fields}
-    for key in ("teacher", "out"):
-        d[key] = None if d.get(key) is None else Path(d[key])
-    d["hidden_sizes"] = tuple(d["hidden_sizes"])
-    if cfg.iterations is not None:
-        d["iterations"] = cfg.iterations
-    d.update(resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
-    return DistillConfig(**d)
-
-
 def distill(cfg: DistillConfig) -> dict:
-    cfg = resumed(cfg)
+    cfg = resumed_flat(cfg, ("teacher", "out"), "iterations")
     if cfg.teacher is None:
         raise UserError("train distill needs --teacher DIR and --out DIR (or --resume RUN)")
     torch.set_num_threads(1)

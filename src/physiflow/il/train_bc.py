@@ -22,7 +22,7 @@ from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.distributed import parameter_checksum, wrap_ddp
 from physiflow.utils.optim import adamw, check_step_size, load_optimizer_state, optimizer_state
-from physiflow.utils.run import Run, saved_config
+from physiflow.utils.run import Run, resumed_flat
 from physiflow.utils.seeding import seed_everything
 
 
@@ -74,24 +74,8 @@ class _Objective(nn.Module):
         return bc_loss(self.policy.normalized(obs) * keep, target * keep)
 
 
-def resumed(cfg: BCConfig) -> BCConfig:
-    """``--resume RUN``: the run's saved config, with this invocation's ``--epochs`` if given."""
-    if cfg.resume is None:
-        return cfg
-    saved = saved_config(cfg.resume)
-    fields = {f.name for f in dataclasses.fields(BCConfig)}
-    d = {k: v for k, v in saved.items() if k in fields}
-    for key in ("dataset", "out", "resume"):
-        d[key] = None if d.get(key) is None else Path(d[key])
-    d["hidden_sizes"] = tuple(d["hidden_sizes"])
-    if cfg.epochs is not None:
-        d["epochs"] = cfg.epochs
-    d.update(resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
-    return BCConfig(**d)
-
-
 def train_bc(cfg: BCConfig) -> dict:
-    cfg = resumed(cfg)
+    cfg = resumed_flat(cfg, ("dataset", "out", "resume"), "epochs")
     if cfg.dataset is None or cfg.env is None:
         raise UserError("train bc needs --dataset, --env and --out (or --resume RUN)")
     data = Dataset(cfg.dataset)  # before the run directory: a bad dataset leaves nothing

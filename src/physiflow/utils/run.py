@@ -19,6 +19,7 @@ touches the directory.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -45,6 +46,25 @@ def saved_config(run: Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise UserError(f"--resume {run}: config.json cannot be read ({e})") from None
+
+
+def resumed_flat(cfg, paths: tuple[str, ...], length: str):
+    """``--resume RUN`` for a flat trainer config (behaviour cloning, distillation): the run's
+    saved config (the fields named in ``paths`` as paths), with this invocation's ``length``
+    field (``epochs``, ``iterations``) if given and its progress bar, in its own directory."""
+    if cfg.resume is None:
+        return cfg
+    cls = type(cfg)
+    saved = saved_config(cfg.resume)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    d = {k: v for k, v in saved.items() if k in fields}
+    for key in paths:
+        d[key] = None if d.get(key) is None else Path(d[key])
+    d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    if getattr(cfg, length) is not None:
+        d[length] = getattr(cfg, length)
+    d.update(resume=cfg.resume, out=cfg.resume, progress=cfg.progress)
+    return cls(**d)
 
 
 class Run:

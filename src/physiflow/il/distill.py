@@ -26,7 +26,7 @@ from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.loaders import load_policy
-from physiflow.utils.optim import adamw, load_optimizer_state, optimizer_state
+from physiflow.utils.optim import adamw, optimizer_state
 from physiflow.utils.run import Run, resumed_flat
 from physiflow.utils.seeding import seed_everything
 
@@ -189,10 +189,8 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
     data = Aggregate(cfg.history, n, cfg.max_buffer)
     first_it = step = 0
     wall_before = 0.0
-    c = run.latest()
+    c = run.restore(student, opt)
     if c is not None:
-        ckpt.load_into(student, c.model, c.path)
-        load_optimizer_state(opt, c.trainer)
         if "shuffle_rng" in c.trainer:  # (runs from before --resume saved at their end only)
             gen.set_state(c.trainer["shuffle_rng"])
             torch.set_rng_state(c.trainer["torch_rng"])

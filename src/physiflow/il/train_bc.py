@@ -18,10 +18,9 @@ from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
 from physiflow.il.dataset import Dataset
-from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.distributed import parameter_checksum, wrap_ddp
-from physiflow.utils.optim import adamw, check_step_size, load_optimizer_state, optimizer_state
+from physiflow.utils.optim import adamw, check_step_size, optimizer_state
 from physiflow.utils.run import Run, resumed_flat
 from physiflow.utils.seeding import seed_everything
 
@@ -121,10 +120,8 @@ def _fit(cfg: BCConfig, run: Run, data: Dataset, obs_dim: int, action_dim: int) 
     opt = adamw([model], cfg.lr, cfg.weight_decay)
     epoch = step = 0
     wall_before = 0.0
-    c = run.latest()
+    c = run.restore(model, opt)
     if c is not None:
-        ckpt.load_into(model, c.model, c.path)
-        load_optimizer_state(opt, c.trainer)
         epoch, step = int(c.trainer_extra["epoch"]), int(c.meta["step"])
         wall_before = float(c.trainer_extra["wall_s"])
     run.begin()

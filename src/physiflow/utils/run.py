@@ -32,6 +32,7 @@ from physiflow.errors import UserError
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.distributed import World, close_world, init_world
 from physiflow.utils.logging import MetricsLogger, truncate_metrics
+from physiflow.utils.optim import load_optimizer_state
 
 
 def saved_config(run: Path) -> dict[str, Any]:
@@ -139,6 +140,15 @@ class Run:
         c = None if path is None else ckpt.load_checkpoint(path)
         if self.is_main:
             truncate_metrics(self.out / "metrics.jsonl", 0 if c is None else int(c.meta["step"]))
+        return c
+
+    def restore(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer):
+        """``latest()``, loaded into ``model`` and ``optimizer`` (a trainer with one of each);
+        the checkpoint, for the rest of its state, or None."""
+        c = self.latest()
+        if c is not None:
+            ckpt.load_into(model, c.model, c.path)
+            load_optimizer_state(optimizer, c.trainer)
         return c
 
     def save(

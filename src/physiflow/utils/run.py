@@ -3,6 +3,7 @@ trainer (PPO, behaviour cloning, distillation, the VLA).
 
     run = Run(cfg.out, to_plain(cfg), resume=resume, device=cfg.device)
     c = run.latest()                      # the checkpoint to continue from, when resuming
+    c = run.restore(model, optimizer)     # ... or the same, loaded into a model and optimizer
     run.begin()                           # set-up worked: config.json, metrics
     with run.progress(total, initial=step, desc="bc") as bar:
         ...

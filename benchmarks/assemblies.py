@@ -43,15 +43,19 @@ TRAINING = {
 }
 """The runs that trained each assembly's System 2 and System 1."""
 WALK = {
-    "psi0": ("--vla", ROOT / "training" / "psi0-vla-walk"),
-    "physiflow": ("--physiflow", ROOT / "training" / "physiflow-walk5"),
+    "psi0": ROOT / "training" / "psi0-vla-walk-student",
+    "physiflow": ROOT / "training" / "physiflow-walk-student2",
 }
 """The ``walk`` section's upper systems: each assembly's model continued on the walking scene's
 demonstrations, whose actions carry the walk (the shipped ones send arm targets only, which
-that scene refuses); ``--walk-vla`` / ``--walk-physiflow`` name others."""
+that scene refuses), the last of them recorded under the section's System 0, the shipped
+student; ``--walk-vla`` / ``--walk-physiflow`` name others."""
 WALK_TRAINING = {
-    "psi0": [ROOT / "training" / "psi0-vla-walk"],
-    "physiflow": [ROOT / "training" / f"physiflow-walk{k}" for k in ("", "2", "3", "5")],
+    "psi0": [ROOT / "training" / f"psi0-vla-walk{k}" for k in ("", "-student")],
+    "physiflow": [
+        ROOT / "training" / f"physiflow-walk{k}"
+        for k in ("", "2", "3", "5", "-student", "-student2")
+    ],
 }
 """The runs that continued them there (each from the one before)."""
 ROWS = {
@@ -241,8 +245,8 @@ def main() -> None:
     )
     p.add_argument("--physiflow", type=Path, default=ROOT / "checkpoints" / "physiflow")
     p.add_argument("--dataset", type=Path, default=ROOT / "data" / "reach-standing-plan")
-    p.add_argument("--walk-vla", type=Path, default=WALK["psi0"][1])
-    p.add_argument("--walk-physiflow", type=Path, default=WALK["physiflow"][1])
+    p.add_argument("--walk-vla", type=Path, default=WALK["psi0"])
+    p.add_argument("--walk-physiflow", type=Path, default=WALK["physiflow"])
     p.add_argument("--workers", type=int, default=0, help="per evaluation (0: one per core)")
     a = p.parse_args()
     if a.action == "gap":
@@ -264,9 +268,10 @@ def main() -> None:
                 cmd = [sys.executable, str(HERE / "triple_system.py"), section]
                 cmd += ["--assembly", assembly, "--episodes", str(a.episodes)]
                 cmd += ["--workers", str(a.workers)]
-                if section == "walk":
-                    flag = WALK[assembly][0]
-                    cmd += [flag, str(a.walk_vla if assembly == "psi0" else a.walk_physiflow)]
+                if section == "walk" and assembly == "psi0":
+                    cmd += ["--vla", str(a.walk_vla)]
+                elif section == "walk":
+                    cmd += ["--physiflow", str(a.walk_physiflow)]
                 subprocess.run(cmd, check=True)
     table()
 

@@ -104,6 +104,16 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
     reach_s: tuple[float, float] = (0.6, 1.2)
     """Time for a hand to go out to a reach pose (and back), seconds."""
     reach_hold_s: tuple[float, float] = (0.3, 1.5)
+    torso_sigma: float = 0.1
+    """Width of the torso reward, exp(-|roll, pitch, yaw error|^2 / sigma), in rad^2. Until
+    27.6M steps of the teacher it was 0.05, under which a 0.5 rad lean earned exp(-5): no
+    gradient towards the far end of the commands."""
+    height_sigma: float = 0.02
+    """Width of the height reward, exp(-error^2 / sigma), in m^2: its slope is steepest at a
+    10 cm error and still 0.5 of that at 19 cm, so every command of the 20 cm range pulls.
+    Until 27.6M steps of the teacher it was 0.005, under which a command 16 cm below standing
+    earned exp(-5) whatever the policy did, and the teacher never crouched (0.76 m for every
+    command from 0.60 to 0.78)."""
     fall_height: float = 0.4
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(30.0, 100.0)))
     curriculum: Curriculum = field(default_factory=Curriculum)
@@ -114,6 +124,8 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
         for name in ("command_roll", "command_pitch", "command_torso_yaw"):
             check_range(name, getattr(self, name), -math.pi / 2)
         check_range("command_height", self.command_height, self.fall_height, strict=True)
+        check_positive("torso_sigma", self.torso_sigma)
+        check_positive("height_sigma", self.height_sigma)
         if not 0.0 <= self.neutral_torso_prob <= 1.0:
             raise UserError(f"neutral_torso_prob must lie in [0, 1], got {self.neutral_torso_prob}")
         c = self.curriculum
@@ -353,8 +365,8 @@ class G1WholeBody(G1Walk, G1Balance):
         e = self._errors()
         self._heading.push(e["yaw_rate"])
         values.update(
-            torso=rw.tracking(rw.squared_norm(e["torso"]), sigma=0.05),
-            height=rw.tracking(e["height"] ** 2, sigma=0.005),
+            torso=rw.tracking(rw.squared_norm(e["torso"]), sigma=self.cfg.torso_sigma),
+            height=rw.tracking(e["height"] ** 2, sigma=self.cfg.height_sigma),
         )
         tracking = ("tracking_lin_vel", "tracking_ang_vel", "torso", "height")
         self._score += sum(values[name] for name in tracking) / len(tracking)

@@ -46,12 +46,15 @@ class ReachWholeBodyConfig(WholeBodyConfig, StandingReachScene):
     stand_off_m: float = 0.25
     """How far in front of the pelvis the expert stops with the named ball (the middle of
     the standing scene's workspace, 0.18-0.32 m)."""
-    walk_speed: float = 0.4
+    walk_speed: float = 0.5
     """The expert's fastest forward command, m/s."""
     approach_gain: float = 1.5
     """Forward command per metre still to go (1/s), at least ``min_walk_speed`` until
     within ``stop_tolerance_m``."""
-    min_walk_speed: float = 0.1
+    min_walk_speed: float = 0.2
+    """The whole-body student hardly moves at forward commands near 0.1 m/s: with 0.4 and 0.1
+    here (the settings before) the scripted stack over it stopped short and failed in 12 of
+    100 held-out scenes, 2 with 0.5 and 0.2 (the teacher: 2 as well)."""
     stop_tolerance_m: float = 0.03
     reach_from_m: float = 0.15
     """The expert's arm starts out when the ball is this much farther than ``stand_off_m``

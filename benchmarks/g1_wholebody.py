@@ -19,6 +19,8 @@ pushes of 30-100 N, domain randomisation, random arm motions, gestures and reach
 evaluation seeds 10,000 + 100,000 k, never used in training), ``walk-reach`` (velocity
 commands up to 0.5 m/s, every episode reaching), ``causes`` (what makes each policy fall:
 the same episodes with one disturbance taken away at a time, and standing still),
+``causes-full`` (the same on the evaluation's episodes, torso commands taken away too),
+``crouch`` (the pelvis height kept for each of three height commands),
 ``curves`` (docs/g1_wholebody.png) and ``video`` (docs/g1-wholebody.mp4). ``g1-walk`` and
 ``g1-balance`` read their own columns of the same observation (``G1WholeBody.policy_view``);
 they were trained at 500 Hz physics and run here at the task's 1 kHz. Results:
@@ -78,6 +80,17 @@ CAUSES = {
 }
 """``causes``: at the curriculum's first level (the commands the teacher trains on most), each
 condition takes one thing away; the no-fall rate that rises most names the main cause."""
+CAUSES_FULL = {
+    "as evaluated": EVAL,
+    "no pushes": (*EVAL, "push.enabled=false"),
+    "no torso commands": (*EVAL, "neutral_torso_prob=1"),
+    "standing still": (*EVAL, "zero_command_prob=1"),
+    "no randomisation": (*EVAL, "randomization.enabled=false"),
+}
+"""``causes-full``: the same question on the evaluation's episodes (every range at its full
+span), with the torso commands (upright at standing height instead) taken away as well."""
+CROUCH_HEIGHTS = (0.60, 0.68, 0.76)
+"""``crouch``: pelvis heights commanded while standing still, upright, no pushes."""
 GOALS = {
     "no_fall": 0.97,
     "lin_vel_error": 0.15,
@@ -134,6 +147,52 @@ def measure(
         row["wall_s"] = round(time.perf_counter() - start, 1)
         out[name] = row
         print(name, json.dumps(row), flush=True)
+    return out
+
+
+def crouch(episodes: int, policies: tuple[str, ...]) -> dict:
+    """The pelvis height each policy keeps over the last 10 s of 20 s episodes standing
+    still, upright, with one height command held the whole episode (no pushes, no arm
+    reaches or gestures)."""
+    options = (*EVAL, "push.enabled=false", "reach_prob=0", "gesture_prob=0")
+    out = {}
+    for name in policies:
+        path = POLICIES[name]
+        if not path.exists():
+            continue
+        make_actor = actor_for(name, path)
+        rows = {}
+        for h in CROUCH_HEIGHTS:
+            heights: list[np.ndarray] = []
+
+            def factory(env, h=h, heights=heights, make_actor=make_actor):
+                act = make_actor(env)
+
+                def step(obs):
+                    # The episode's own commands are replaced before every step; the first
+                    # observation, drawn at reset, still carries the drawn ones.
+                    env.set_commands(velocity=[0.0, 0.0, 0.0], torso=[0.0, 0.0, 0.0, h])
+                    obs["policy"][:, -4:] = [0.0, 0.0, 0.0, h - env.cfg.command_height[1]]
+                    heights.append(env.sim.qpos[:, 2].copy())
+                    return act(obs)
+
+                return step
+
+            r = evaluate(
+                factory,
+                "g1-wholebody",
+                episodes,
+                seed=10_000,
+                bind_to_env=True,
+                env_kwargs={"options": options},
+            )
+            late = np.stack(heights[len(heights) // 2 :])
+            rows[f"{h:.2f}"] = {
+                "pelvis_height_m": round(float(late.mean()), 4),
+                "no_fall": r["success_rate"],
+            }
+        out[name] = rows
+        print(name, json.dumps(rows), flush=True)
     return out
 
 
@@ -200,7 +259,7 @@ def main() -> None:
         "--sections",
         nargs="+",
         default=["table", "walk-reach", "curves", "video"],
-        choices=["table", "walk-reach", "causes", "curves", "video"],
+        choices=["table", "walk-reach", "causes", "causes-full", "crouch", "curves", "video"],
     )
     parser.add_argument(
         "--teacher",
@@ -232,6 +291,14 @@ def main() -> None:
             result["causes"][label] = measure(
                 opts, args.episodes, 1, ("wholebody (teacher)", "g1-balance")
             )
+    wholebody = ("wholebody (teacher)", "wholebody (student)")
+    if "causes-full" in args.sections:
+        result["causes_full"] = {}
+        for label, opts in CAUSES_FULL.items():
+            print(f"-- {label}", flush=True)
+            result["causes_full"][label] = measure(opts, args.episodes, 1, wholebody)
+    if "crouch" in args.sections:
+        result["crouch"] = crouch(min(args.episodes, 16), wholebody)
     if "curves" in args.sections:
         result["curves"] = curves(ROOT / "docs" / "g1_wholebody.png")
     if "video" in args.sections:
@@ -248,7 +315,7 @@ def main() -> None:
             result["video"] = {"policy": name, "path": str(mp4.relative_to(ROOT)), "frames": frames}
     RESULT.parent.mkdir(parents=True, exist_ok=True)
     RESULT.write_text(json.dumps(result, indent=1))
-    tables = ("table", "walk_reach", "causes")
+    tables = ("table", "walk_reach", "causes", "causes_full", "crouch")
     print(json.dumps({k: v for k, v in result.items() if k not in tables}))
 
 

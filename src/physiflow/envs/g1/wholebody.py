@@ -46,8 +46,9 @@ class WholeBodyRewards:
     feet_phase: float = 1.0
     torso: float = 1.0
     """Tracking of the commanded torso roll, pitch and yaw."""
-    height: float = 1.0
-    """Tracking of the commanded pelvis height."""
+    height: float = 3.0
+    """Tracking of the commanded pelvis height. 1.0 until 32.2M steps of the teacher: it
+    never crouched, under the first reward width and 4.5M steps of the wider one."""
     lin_vel_z: float = -0.5
     ang_vel_xy: float = -0.05
     pose: float = -0.02

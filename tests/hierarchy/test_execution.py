@@ -48,6 +48,23 @@ def test_ensemble_weights_older_chunks_higher():
     assert play(ex, 0.2, ramp(0.1, 0.2, offset=3.0)) == pytest.approx(0.2 + 1.0)
 
 
+def two_columns(t_obs: float, offset: float) -> Chunk:
+    """An arm column and a body-command column, both the ramp plus ``offset``."""
+    c = ramp(t_obs, t_obs, offset)
+    return Chunk(c.t_obs, c.t_release, np.repeat(c.targets, 2, axis=1), DT)
+
+
+def test_ensemble_plays_the_newest_chunk_in_the_body_command_columns():
+    ex = Executor("ensemble", np.zeros(2), lookahead=1, ensemble_m=np.log(2.0), newest_columns=1)
+    ex.targets(two_columns(0.0, 0.0), 0.0)
+    rows = ex.targets(two_columns(0.1, 3.0), 0.2)
+    # The arm column votes (weights 1 and 1/2: +1), the body column is the newest chunk's.
+    assert rows[:, 0].tolist() == pytest.approx([1.2, 1.3])
+    assert rows[:, 1].tolist() == pytest.approx([3.2, 3.3])
+    with pytest.raises(UserError, match="newest_columns"):
+        Executor("ensemble", np.zeros(2), lookahead=0, newest_columns=-1)
+
+
 def test_rtc_hands_system1_the_rest_of_the_plan_with_the_delay_frozen():
     ex = Executor("rtc", np.zeros(1), lookahead=0, rtc_freeze_s=0.3)
     ex.targets(ramp(0.0, 0.0), 0.0)

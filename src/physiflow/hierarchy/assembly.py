@@ -205,7 +205,9 @@ class Assembly:
         # What System 0 falls back to, as wide as System 1's rows (arm targets, and to a
         # whole-body System 0 maybe its walk too).
         self.safe = env.safe_command()[: getattr(s1, "width", 14)]
-        self.executor = Executor(cfg.mode, self.safe, env.lookahead, cfg.staleness)
+        self.executor = Executor(
+            cfg.mode, self.safe, env.lookahead, cfg.staleness, newest_columns=env.body_command_dim
+        )
         if cfg.dual:
             zero = np.zeros((1, len(env.act_idx)))
             executor = self.executor
@@ -247,7 +249,13 @@ class Assembly:
         self.system2.reset()
         self.system1.reset(seed)  # its sampling noise too: an episode is a function of its seed
         self.system0.reset()
-        self.executor.__init__(self.cfg.mode, self.safe, self.env.lookahead, self.cfg.staleness)
+        self.executor.__init__(
+            self.cfg.mode,
+            self.safe,
+            self.env.lookahead,
+            self.cfg.staleness,
+            newest_columns=self.env.body_command_dim,
+        )
         timings = self.cfg.timings
         if self.cfg.coupled:
             # System 0 waits for System 1: in simulated time the robot's loop stands still

@@ -14,6 +14,13 @@ when every chunk arrives some delay after the observation it was computed from.
 
 Past the end of the newest chunk, every mode falls back to ``safety.upper_body_targets``:
 hold the last target, then ease to the safe pose.
+
+``newest_columns`` trailing columns (the whole-body scene's base velocity and torso command)
+follow the newest chunk in every mode, as ``latest``: they are set points of System 0's own
+feedback loop, and a vote over chunks computed up to a second apart delays the upper systems'
+steering. Ensembled, the walk's velocity fell into the range where the whole-body student
+hardly moves and Psi0 stopped short: 0.67 of 100 held-out walk-to-reach scenes against 0.81
+for ``latest``.
 """
 
 from __future__ import annotations
@@ -75,12 +82,16 @@ class Executor:
         staleness: Staleness = Staleness(),  # noqa: B008 - frozen
         ensemble_m: float = 0.1,
         rtc_freeze_s: float = 0.1,
+        newest_columns: int = 0,
     ):
         if mode not in MODES:
             raise UserError(f"execution mode must be one of {', '.join(MODES)}, got {mode!r}")
         self.mode, self.safe = mode, np.asarray(safe_pose, dtype=np.float64)
         self.lookahead, self.staleness = lookahead, staleness
         self.m, self.freeze_s = ensemble_m, rtc_freeze_s
+        if newest_columns < 0:
+            raise UserError(f"newest_columns must be >= 0, got {newest_columns}")
+        self.newest_columns = newest_columns
         self.chunks: list[Chunk] = []  # released, oldest first (ensemble keeps several)
         self.hold: np.ndarray | None = None  # sync: the targets held while waiting
         self.offset: dict[int, float] = {}  # sync: chunk id -> when its first row plays
@@ -157,4 +168,8 @@ class Executor:
         rows = acc / np.maximum(total, 1e-12)[:, None]
         for j in np.flatnonzero(total == 0):  # no chunk covers it: hold, then ease to rest
             rows[j] = upper_body_targets(newest, times[j], self.safe, self.staleness)[0]
+        if self.newest_columns:
+            k = self.newest_columns
+            latest = upper_body_targets(newest, t, self.safe, self.staleness, self.lookahead)
+            rows[:, -k:] = latest[:, -k:]
         return rows

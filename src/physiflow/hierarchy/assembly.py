@@ -198,7 +198,7 @@ class Assembly:
                 raise UserError(
                     f"{flag} {cfg.upper} sends arm targets only; on {cfg.scene} the table is "
                     "out of reach and the robot would never walk: use a model trained on its "
-                    "walking demonstrations (e.g. --vla training/psi0-vla-walk-student or "
+                    "walking demonstrations (e.g. --vla training/psi0-vla-walk-student3 or "
                     "--physiflow training/physiflow-walk-student2)"
                 )
         self.system2, self.system1 = Timed(s2), Timed(s1)

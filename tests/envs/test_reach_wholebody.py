@@ -9,7 +9,7 @@ from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.hierarchy.assembly import AssemblyConfig, evaluate
 
-TEACHER = Path("training/g1-wholebody-teacher")
+TEACHER = Path("training/g1-wholebody-student/teacher")  # fixed: the run itself trains on
 
 
 def env_with(*options, num_envs=1, seed=0):

@@ -51,10 +51,10 @@ demonstrations, whose actions carry the walk (the shipped ones send arm targets 
 that scene refuses), the last of them recorded under the section's System 0, the shipped
 student; ``--walk-vla`` / ``--walk-physiflow`` name others."""
 WALK_TRAINING = {
-    "psi0": [ROOT / "training" / f"psi0-vla-walk{k}" for k in ("", "-student")],
+    "psi0": [ROOT / "training" / f"psi0-vla-walk{k}" for k in ("", "-student", "-student3")],
     "physiflow": [
         ROOT / "training" / f"physiflow-walk{k}"
-        for k in ("", "2", "3", "5", "-student", "-student2")
+        for k in ("", "2", "3", "5", "-student", "-student2", "-student3")
     ],
 }
 """The runs that continued them there (each from the one before)."""

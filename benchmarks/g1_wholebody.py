@@ -169,10 +169,8 @@ def crouch(episodes: int, policies: tuple[str, ...]) -> dict:
                 act = make_actor(env)
 
                 def step(obs):
-                    # The episode's own commands are replaced before every step; the first
-                    # observation, drawn at reset, still carries the drawn ones.
+                    # Set before every step (the policy sees it from the second step on).
                     env.set_commands(velocity=[0.0, 0.0, 0.0], torso=[0.0, 0.0, 0.0, h])
-                    obs["policy"][:, -4:] = [0.0, 0.0, 0.0, h - env.cfg.command_height[1]]
                     heights.append(env.sim.qpos[:, 2].copy())
                     return act(obs)
 

@@ -19,8 +19,8 @@ hold the last target, then ease to the safe pose.
 follow the newest chunk in every mode, as ``latest``: they are set points of System 0's own
 feedback loop, and a vote over chunks computed up to a second apart delays the upper systems'
 steering. Ensembled, the walk's velocity fell into the range where the whole-body student
-hardly moves and Psi0 stopped short: 0.67 of 100 held-out walk-to-reach scenes against 0.81
-for ``latest``.
+hardly moves and Psi0 stopped short: 0.67 of 100 held-out walk-to-reach scenes, against 0.81
+for ``latest`` and 0.90 with these columns from the newest chunk.
 """
 
 from __future__ import annotations

@@ -18,6 +18,9 @@ Sections (all under the virtual clock unless named ``real``):
   episodes with pushes off and on under the whole-body System 0 (``--wholebody``), 20 with
   System 1 stalled 2 s while the robot walks, 20 two-touch episodes with System 2 stalled
   10 s or crashed, and (``--scripted``) 100 under the standing scene's System 0.
+- ``expert``: what the scripted expert's walk-to-reach demonstrations carry beyond the scene:
+  the size of its integral palm correction at the touch, and how far the real palm is from
+  where its planned arm pose puts it, with the scene's domain randomisation and without.
 - ``delays``: success and chunk-boundary jump against System 1's delay d in {0, 1, 2, 5, 10,
   20} control steps for the four execution modes (20 single-step episodes each).
 - ``ablations``: the triple system, the dual system (no System 0) and the coupled loop under
@@ -230,6 +233,78 @@ def walk(a) -> dict:
     return out
 
 
+def expert(a) -> dict:
+    """What the scripted expert's demonstrations ask a learned System 1 to reproduce on
+    walk-to-reach, at the touch (or the episode's end): the size of ``ReachExpert``'s integral
+    palm correction (capped at 6 cm); the distance between the palm where the expert's
+    planned arm pose puts it (kinematics at the measured body) and the real palm; and the
+    largest joint's gap between that pose and the real arm, between System 0's commanded arm
+    targets (the executor's rows) and the expert's newest targets, and between the real arm
+    and its command. With the scene's domain randomisation and without; scripted upper
+    systems over the whole-body System 0, pushes off, ``--episodes`` scenes in one process."""
+    return {
+        "randomised": _expert_touches(a, ()),
+        "not_randomised": _expert_touches(a, ("randomization.enabled=false",)),
+    }
+
+
+def _expert_touches(a, options: tuple[str, ...]) -> dict:
+    from physiflow.hierarchy.assembly import Assembly, make_env, upper_options
+    from physiflow.hierarchy.commands import assembly_config, scene_options
+
+    args = EvalArgs(
+        vla=None,
+        seed=a.seed,
+        episode_s=12.0,
+        scene="g1-reach-wholebody",
+        system0=a.wholebody,
+        option=("task_weights=1,0,0", *options),
+    )
+    cfg = assembly_config(args)
+    env = make_env((*scene_options(args), *upper_options(cfg)), a.seed, scene=args.scene)
+    asm = Assembly(cfg, env)
+    s1 = asm.system1.role
+    exp, dt = s1.expert, env.spec.control_dt
+    plan, newest, last = exp.plan, {}, {}
+
+    def keep_targets(*args, **kw):  # the expert's newest PD targets, beside its poses
+        poses, newest["targets"] = plan(*args, **kw)
+        return poses, newest["targets"]
+
+    def on_step(k, t):
+        if s1.poses is None:
+            return
+        j = min(int(round((t - s1.t0) / dt)), s1.horizon - 1)
+        pose, hand, q = s1.poses[j], env.hand[0], env.sim.qpos[0].copy()
+        arm, command = q[exp.qadr] - exp.default, env.arm_now[0]  # (what System 0 was given)
+        exp._pose(q, pose)
+        planned = exp.data.site_xpos[exp.site[hand]]
+        last.update(
+            correction_cm=100 * float(np.linalg.norm(exp.bias[0])),
+            pose_gap_cm=100 * float(np.linalg.norm(planned - env.palms()[hand][0])),
+            joint_gap_rad=float(np.abs(pose - arm).max()),
+            command_gap_rad=float(np.abs(command - newest["targets"][j]).max()),
+            tracking_gap_rad=float(np.abs(command - arm).max()),
+        )
+
+    exp.plan = keep_targets
+    rows = []
+    for seed in range(a.seed, a.seed + a.episodes):
+        last.clear()
+        ep = asm.run(seed, on_step)
+        rows.append({"seed": seed, "success": bool(ep.success), **last})
+        print(json.dumps(rows[-1]), flush=True)
+    touched = [r for r in rows if r["success"]]
+    keys = [k for k in rows[0] if k not in ("seed", "success")]
+    return {
+        "episodes": len(rows),
+        "success_rate": len(touched) / len(rows),
+        **{f"median_{k}": float(np.median([r[k] for r in touched])) for k in keys},
+        "correction_at_cap": float(np.mean([r["correction_cm"] > 5.95 for r in touched])),
+        "rows": rows,
+    }
+
+
 def delays(a) -> dict:
     out = {}
     for mode in ("sync", "latest", "ensemble", "rtc"):
@@ -313,7 +388,8 @@ def plot(a) -> dict:
 
 
 SECTIONS = {
-    f.__name__: f for f in (single, twostep, refusal, stalls, walk, delays, ablations, real, plot)
+    f.__name__: f
+    for f in (single, twostep, refusal, stalls, walk, expert, delays, ablations, real, plot)
 }
 
 

@@ -117,6 +117,11 @@ def test_demonstrations_record_the_walk_with_the_arms():
     env.reset()
     action = _frame(env, None, None)["action"]
     assert action.shape == (1, 21) and action[0, 14] > 0  # the expert walks to the table first
+    # The expert's own slow walks are raised to walk_start, as commands from above are.
+    env.sim.qpos[0, 0] = env.step_target(0, env.steps[0][0])[0] - env.cfg.stand_off_m - 0.1
+    assert 0.2 <= env.approach(0)[0] < 0.4
+    env.step(np.zeros((1, 15)))
+    assert env.command[0, 0] == pytest.approx(env.cfg.walk_start)
     assert np.allclose(action[0, 17:], [0, 0, 0, 0.78])
     env.close()
 

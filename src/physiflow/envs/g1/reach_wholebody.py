@@ -149,18 +149,22 @@ class G1ReachWholeBody(StandingReach, G1WholeBody):
         pelvis height) for every env (``set_commands``: NaN refused, out of range clipped);
         with ``obs``, write them into its ``policy`` group too. A forward command in
         [``walk_start`` / 2, ``walk_start``) is raised to ``walk_start``."""
-        walk = self.cfg.walk_start
-        if walk > 0:
-            velocity = np.array(velocity, dtype=np.float64)  # (a copy: the caller's is kept)
-            vx = velocity[..., 0]
-            vx[(vx >= walk / 2) & (vx < walk)] = walk  # (NaN stays, and is refused)
-        self.set_commands(velocity=velocity, torso=torso)
+        self.set_commands(velocity=self._walk_start(velocity), torso=torso)
         if obs is not None:
             start = self.spec.obs_shapes["policy"][0] - self._task_obs_dim()
             obs["policy"][:, start : start + 3] = self.command
             torso_obs = self.torso_command.copy()
             torso_obs[:, 3] -= self.cfg.command_height[1]
             obs["policy"][:, -4:] = torso_obs
+
+    def _walk_start(self, velocity) -> np.ndarray:
+        """``velocity`` [..., 3] with forward commands in [``walk_start`` / 2, ``walk_start``)
+        raised to ``walk_start`` (a copy: the caller's is kept; NaN stays, to be refused)."""
+        velocity = np.array(velocity, dtype=np.float64)
+        walk, vx = self.cfg.walk_start, velocity[..., 0]
+        if walk > 0:
+            vx[(vx >= walk / 2) & (vx < walk)] = walk
+        return velocity
 
     # -- the scripted expert's walking --------------------------------------------------------
     def _to_go(self, i: int, step: Step) -> float:
@@ -200,7 +204,8 @@ class G1ReachWholeBody(StandingReach, G1WholeBody):
         for i in idx:
             velocity[i] = self.approach(i)[:3]
         upright = np.tile(self._neutral_torso(), (len(velocity), 1))
-        self.set_commands(velocity=velocity, torso=upright)
+        # (raised as the hierarchy's commands are: demonstrations walk as the scene will)
+        self.set_commands(velocity=self._walk_start(velocity), torso=upright)
 
     # -- observation, metrics, episodes -------------------------------------------------------
     def _task_obs(self) -> np.ndarray:

@@ -241,7 +241,8 @@ def expert(a) -> dict:
     largest joint's gap between that pose and the real arm, between System 0's commanded arm
     targets (the executor's rows) and the expert's newest targets, and between the real arm
     and its command. With the scene's domain randomisation and without; scripted upper
-    systems over the whole-body System 0, pushes off, ``--episodes`` scenes in one process."""
+    systems over the whole-body System 0 executed by ``--mode``, pushes off, ``--episodes``
+    scenes in one process."""
     return {
         "randomised": _expert_touches(a, ()),
         "not_randomised": _expert_touches(a, ("randomization.enabled=false",)),
@@ -255,6 +256,7 @@ def _expert_touches(a, options: tuple[str, ...]) -> dict:
     args = EvalArgs(
         vla=None,
         seed=a.seed,
+        mode=a.mode,
         episode_s=12.0,
         scene="g1-reach-wholebody",
         system0=a.wholebody,

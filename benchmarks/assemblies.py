@@ -44,7 +44,7 @@ TRAINING = {
 """The runs that trained each assembly's System 2 and System 1."""
 WALK = {
     "psi0": ROOT / "training" / "psi0-vla-walk-student3",
-    "physiflow": ROOT / "training" / "physiflow-walk-student3",
+    "physiflow": ROOT / "training" / "physiflow-walk-student4",
 }
 """The ``walk`` section's upper systems: each assembly's model continued on the walking scene's
 demonstrations, whose actions carry the walk (the shipped ones send arm targets only, which

@@ -199,7 +199,7 @@ class Assembly:
                     f"{flag} {cfg.upper} sends arm targets only; on {cfg.scene} the table is "
                     "out of reach and the robot would never walk: use a model trained on its "
                     "walking demonstrations (e.g. --vla training/psi0-vla-walk-student3 or "
-                    "--physiflow training/physiflow-walk-student3)"
+                    "--physiflow training/physiflow-walk-student4)"
                 )
         self.system2, self.system1 = Timed(s2), Timed(s1)
         # What System 0 falls back to, as wide as System 1's rows (arm targets, and to a

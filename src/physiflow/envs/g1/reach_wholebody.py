@@ -57,8 +57,9 @@ class ReachWholeBodyConfig(WholeBodyConfig, StandingReachScene):
     100 held-out scenes, 2 with 0.5 and 0.2 (the teacher: 2 as well)."""
     stop_tolerance_m: float = 0.03
     walk_start: float = 0.4
-    """Forward commands from above (``command_body``) between half this and this (m/s) are
-    raised to it; 0: sent as they are. From standing, the whole-body student hardly walks
+    """Forward commands from above (``command_body``) and the scripted expert's own (so that
+    demonstrations walk as the scene will) between half this and this (m/s) are raised to
+    it; 0: sent as they are. From standing, the whole-body student hardly walks
     below 0.4 m/s (0.02 m/s at 0.2, 0.07 at 0.3, 0.18 at 0.4: ``benchmarks/g1_wholebody.py
     --sections speed``), and upper systems easing off near the table stopped short: on 100
     held-out walk-to-reach scenes the scripted stack rose from 0.83 to 0.95 with 0.4, Psi0

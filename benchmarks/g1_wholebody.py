@@ -91,9 +91,9 @@ CAUSES_FULL = {
 """``causes-full``: the same question on the evaluation's episodes (every range at its full
 span), with the torso commands (upright at standing height instead) taken away as well."""
 CROUCH_HEIGHTS = (0.60, 0.68, 0.76)
-SPEED_COMMANDS = (0.1, 0.2, 0.25, 0.3, 0.4, 0.5)
-"""Forward commands (m/s) of the ``speed`` section: the walk-to-reach expert's range."""
 """``crouch``: pelvis heights commanded while standing still, upright, no pushes."""
+SPEED_COMMANDS = (0.1, 0.2, 0.25, 0.3, 0.4, 0.5)
+"""``speed``: forward commands (m/s) held from standing, the walk-to-reach expert's range."""
 GOALS = {
     "no_fall": 0.97,
     "lin_vel_error": 0.15,

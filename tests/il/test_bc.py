@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from physiflow.cli import main
+from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, TemporalEnsembler, bc_loss
 from tests.helpers import torchrun_two_ranks
 
@@ -189,6 +190,44 @@ def test_distill_a_privileged_teacher_into_a_student(tmp_path, g1_teacher, capsy
     assert not np.allclose(act(later), act(first))  # the history is in what it reads
     act.reset()
     np.testing.assert_allclose(act(first), a)
+
+
+def test_a_student_may_read_the_estimated_velocity_too(tmp_path, g1_teacher, capsys):
+    from physiflow.envs import make
+    from physiflow.utils.loaders import load_policy
+
+    student = tmp_path / "student"
+    assert _distill(student, "--teacher", str(g1_teacher), "--iterations", "2",
+                    "--student-obs", "policy", "velocity") == 0  # fmt: skip
+    loaded = load_policy(student)
+    env = make("g1-stand", num_envs=1)
+    policy_dim = env.spec.obs_shapes["policy"][0]
+    assert loaded.groups == ("policy", "velocity")
+    assert loaded.model.spec.obs_dim == 3 * (policy_dim + 3)
+    loaded.check_env(env.spec, "g1-stand")
+    obs = env.reset(seed=0)
+    act = loaded.actor(env)
+    a = act(obs)
+    act.reset()
+    np.testing.assert_allclose(act(obs), a)
+    act.reset()
+    assert not np.allclose(act({**obs, "velocity": obs["velocity"] + 1.0}), a)  # it reads it
+    env.close()
+    # an env without the group is refused in one line naming it
+    with pytest.raises(UserError, match="velocity") as e:
+        loaded.check_env(make("Pendulum-v1").spec, "Pendulum-v1")
+    assert "\n" not in str(e.value)
+    capsys.readouterr()
+    assert main(["eval", str(student), "--episodes", "1"]) == 0
+
+
+@pytest.mark.parametrize("groups", [("policy", "privileged"), ("policy", "sonar")])
+def test_a_student_refuses_privileged_and_unknown_groups(tmp_path, g1_teacher, groups, capsys):
+    code = _distill(tmp_path / "s", "--teacher", str(g1_teacher), "--iterations", "1",
+                    "--student-obs", *groups)  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and groups[1] in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "s" / "checkpoints").exists()
 
 
 def test_ppo_starts_from_a_bc_policy_and_warms_up_the_critic(tmp_path, pendulum_demos):

@@ -2,11 +2,12 @@
 
 PhysiFlow's System 0 is a teacher-student motion tracker: a teacher trained with privileged
 state (true velocities, contact forces, pushes, physics parameters) is distilled into a
-student that sees only what a robot senses — the ``policy`` observation and a short history of
-it. The student acts (after ``teacher_iterations`` of the teacher acting, as DAgger's beta
-schedule), the teacher labels every visited state, the labels are aggregated, and the student
-is refit with the text's L2 loss. Runs checkpoint every ``save_interval`` iterations with the
-aggregate and continue with ``--resume``.
+student that sees only what a robot senses — the ``policy`` observation (and, with
+``--student-obs policy velocity``, a state estimator's noisy base velocity, as ``g1-balance``'s
+actor reads it) and a short history of it. The student acts (after ``teacher_iterations`` of
+the teacher acting, as DAgger's beta schedule), the teacher labels every visited state, the
+labels are aggregated, and the student is refit with the text's L2 loss. Runs checkpoint every
+``save_interval`` iterations with the aggregate and continue with ``--resume``.
 """
 
 from __future__ import annotations
@@ -55,6 +56,10 @@ class DistillConfig:
     """Iterations in which the teacher acts (beta = 1) before the student takes over."""
     history: int = 3
     """Policy observations the student sees (this one and the ones before it)."""
+    student_obs: tuple[str, ...] = ("policy",)
+    """Observation groups the student reads, concatenated in this order, each step of its
+    history. ``velocity`` is the noisy base velocity a state estimator gives a real robot (the
+    actor of ``g1-stand`` / ``g1-balance`` reads it); ``privileged`` is the teacher's alone."""
     epochs_per_iteration: int = 3
     batch_size: int = 512
     lr: float = 1e-3
@@ -77,6 +82,11 @@ class DistillConfig:
                 "--num-envs, --iterations, --steps-per-iteration, --history and "
                 "--save-interval must be >= 1"
             )
+        if not self.student_obs or "privileged" in self.student_obs:
+            raise UserError(
+                f"--student-obs {' '.join(self.student_obs) or '(none)'}: a student reads what a "
+                "robot senses, e.g. policy or policy velocity; privileged is the teacher's"
+            )
 
 
 class History:
@@ -93,6 +103,13 @@ class History:
         self.buf = np.roll(self.buf, -1, axis=1)
         self.buf[:, -1] = obs
         return self.buf.reshape(len(obs), -1)
+
+
+def student_input(obs: dict[str, np.ndarray], groups: tuple[str, ...]) -> np.ndarray:
+    """One step of what a student reads: the observation ``groups`` side by side."""
+    if len(groups) == 1:
+        return obs[groups[0]]
+    return np.concatenate([obs[g] for g in groups], axis=1)
 
 
 def stack_history(obs: np.ndarray, first: np.ndarray, k: int) -> np.ndarray:
@@ -168,6 +185,13 @@ def distill(cfg: DistillConfig) -> dict:
     env_name = cfg.env or loaded.env
     env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed)
     loaded.check_env(env.spec, env_name)
+    for g in cfg.student_obs:
+        if g not in env.spec.obs_shapes:
+            env.close()
+            raise UserError(
+                f"--student-obs {g}: {env_name} has no such observation group "
+                f"(it has {', '.join(sorted(env.spec.obs_shapes))})"
+            )
     config = to_plain(dataclasses.replace(cfg, resume=None))
     run = Run(
         cfg.out, config, resume=cfg.resume is not None, tensorboard=False, keep=1, device="cpu"
@@ -180,8 +204,8 @@ def distill(cfg: DistillConfig) -> dict:
 
 
 def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) -> dict:
-    n = cfg.num_envs
-    obs_dim = env.spec.obs_shapes["policy"][0]
+    n, groups = cfg.num_envs, tuple(cfg.student_obs)
+    obs_dim = sum(env.spec.obs_shapes[g][0] for g in groups)
     action_dim = env.spec.action_space.dim
     spec = BCSpec(obs_dim * cfg.history, action_dim, hidden_sizes=cfg.hidden_sizes)
     student = BCPolicy(spec)
@@ -212,6 +236,7 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
         "env": env_name,
         "bc_spec": dataclasses.asdict(spec),
         "history": cfg.history,
+        "obs_groups": list(groups),
         "teacher": str(tc.path),
     }
 
@@ -233,9 +258,10 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
 
     # A resumed run's envs start new episodes, on a seed of their own.
     obs = env.reset(seed=cfg.seed + 7919 * first_it if first_it else None)
+    seen = student_input(obs, groups)
     hist = History(n, obs_dim, cfg.history)
-    hist.reset(obs["policy"])
-    x = hist.push(obs["policy"])
+    hist.reset(seen)
+    x = hist.push(seen)
     first = np.ones(n, dtype=bool)
     start = time.perf_counter()
     wall = wall_before
@@ -249,14 +275,15 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
             with torch.no_grad():
                 label = teacher.policy({g: torch.from_numpy(v) for g, v in obs.items()}).numpy()
                 own = student(torch.from_numpy(x))[:, 0].numpy()
-            data.append(obs["policy"], first, label)
+            data.append(seen, first, label)
             obs, _, terminated, truncated, _ = env.step(label if teacher_acts else own)
             first = terminated | truncated
             falls += int(terminated.sum())
             episodes += int(first.sum())
+            seen = student_input(obs, groups)
             if first.any():
-                hist.reset(obs["policy"], first)
-            x = hist.push(obs["policy"])
+                hist.reset(seen, first)
+            x = hist.push(seen)
         X, Y = data.arrays()
         if it == 0:  # normalisation from the teacher's own state distribution
             student.set_normalization(X.mean(0), X.std(0), Y.mean(0), Y.std(0))

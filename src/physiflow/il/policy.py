@@ -41,11 +41,12 @@ def bc_actor(model: BCPolicy, m: float = 0.01):
 
 
 class StudentActor:
-    """obs dict -> action: the student with its observation history. ``reset()`` starts the
-    history again (a new episode in the same env: no observations of the last one in it)."""
+    """obs dict -> action: the student with its observation history (of the ``groups`` it
+    reads, side by side). ``reset()`` starts the history again (a new episode in the same env:
+    no observations of the last one in it)."""
 
-    def __init__(self, model: BCPolicy, history: int):
-        self.model, self.history = model, history
+    def __init__(self, model: BCPolicy, history: int, groups: tuple[str, ...] = ("policy",)):
+        self.model, self.history, self.groups = model, history, groups
         self.hist = None
 
     def reset(self) -> None:
@@ -53,10 +54,10 @@ class StudentActor:
 
     @torch.no_grad()
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        p = obs["policy"]
-        if self.hist is None or self.hist.buf.shape[0] != len(p):
-            from physiflow.il.distill import History
+        from physiflow.il.distill import History, student_input
 
+        p = student_input(obs, self.groups)
+        if self.hist is None or self.hist.buf.shape[0] != len(p):
             self.hist = History(len(p), p.shape[1], self.history)
             self.hist.reset(p)
         x = self.hist.push(p)
@@ -103,11 +104,30 @@ class StudentLoaded(BCLoaded):
         return int(self.checkpoint.meta["history"])
 
     @property
+    def groups(self) -> tuple[str, ...]:
+        """The observation groups it reads (students from before the choice read ``policy``)."""
+        return tuple(self.checkpoint.meta.get("obs_groups", ("policy",)))
+
+    @property
     def obs_dim(self) -> int:
         return self.model.spec.obs_dim // self.history
 
+    def check_env(self, spec, env_name: str) -> None:
+        if self.groups == ("policy",):
+            return super().check_env(spec, env_name)
+        missing = [g for g in self.groups if g not in spec.obs_shapes]
+        got = sum(spec.obs_shapes[g][0] for g in self.groups if g not in missing)
+        if missing or got != self.obs_dim:
+            raise UserError(
+                f"student policy reads observation groups {', '.join(self.groups)} of "
+                f"{self.obs_dim} values together, but {env_name} gives "
+                f"{'no ' + ', '.join(missing) if missing else got} "
+                f"(observation groups: {', '.join(sorted(spec.obs_shapes))})"
+            )
+        check_actions(spec, env_name, self.model.spec.action_dim, f"{self.kind} policy")
+
     def actor(self, env, options: ActOptions = DEFAULT_OPTIONS):
-        return StudentActor(self.model, self.history)
+        return StudentActor(self.model, self.history, self.groups)
 
     def warm_start(self, model: ActorCritic) -> tuple[str, ...]:
         raise UserError(

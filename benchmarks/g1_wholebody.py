@@ -14,6 +14,10 @@ then measured here:
 
     python benchmarks/g1_wholebody.py [--episodes 100] [--seeds 3] [--sections ...]
 
+Another student or teacher is measured on the same episodes with ``--student PATH`` /
+``--teacher PATH``; ``--policies`` names the rows to run and ``--tag NAME`` writes them to
+``results/g1_wholebody_NAME.json`` instead of the main result file.
+
 Sections: ``table`` (every policy on the same 20 s episodes of the full command ranges, with
 pushes of 30-100 N, domain randomisation, random arm motions, gestures and reaches;
 evaluation seeds 10,000 + 100,000 k, never used in training), ``walk-reach`` (velocity
@@ -311,10 +315,29 @@ def main() -> None:
         help="the teacher's run or checkpoint directory (a copy of one checkpoint keeps a run "
         "that is still training from changing it between sections)",
     )
+    parser.add_argument(
+        "--student",
+        type=Path,
+        default=POLICIES["wholebody (student)"],
+        help="the student's run or checkpoint directory",
+    )
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        choices=["student", "teacher", "g1-walk", "g1-balance"],
+        help="the rows of the table and walk-reach sections to run (default: all)",
+    )
+    parser.add_argument(
+        "--tag", help="write to results/g1_wholebody_TAG.json, not the main result file"
+    )
     args = parser.parse_args()
     POLICIES["wholebody (teacher)"] = args.teacher.resolve()
+    POLICIES["wholebody (student)"] = args.student.resolve()
+    short = {"student": "wholebody (student)", "teacher": "wholebody (teacher)"}
+    rows = tuple(short.get(p, p) for p in args.policies or ())
+    out = RESULT if args.tag is None else RESULT.with_name(f"g1_wholebody_{args.tag}.json")
     torch.set_num_threads(1)
-    result = json.loads(RESULT.read_text()) if RESULT.exists() else {}
+    result = json.loads(out.read_text()) if out.exists() else {}
     result["goals"] = GOALS
     for section in args.sections:  # what each section's numbers were measured with
         result.setdefault("measured", {})[section] = {
@@ -322,11 +345,12 @@ def main() -> None:
             "episodes": args.episodes,
             "seeds": args.seeds if section == "table" else 1,
             "teacher": _where(args.teacher),
+            "student": _where(args.student),
         }
     if "table" in args.sections:
-        result["table"] = measure(EVAL, args.episodes, args.seeds)
+        result["table"] = measure(EVAL, args.episodes, args.seeds, rows)
     if "walk-reach" in args.sections:
-        result["walk_reach"] = measure(WALK_REACH, args.episodes, 1)
+        result["walk_reach"] = measure(WALK_REACH, args.episodes, 1, rows)
     if "causes" in args.sections:
         result["causes"] = {}
         for label, opts in CAUSES.items():
@@ -358,8 +382,8 @@ def main() -> None:
                 env_kwargs={"options": (*EVAL, "reach_prob=1")},
             )
             result["video"] = {"policy": name, "path": str(mp4.relative_to(ROOT)), "frames": frames}
-    RESULT.parent.mkdir(parents=True, exist_ok=True)
-    RESULT.write_text(json.dumps(result, indent=1))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
     tables = ("table", "walk_reach", "causes", "causes_full", "crouch", "speed")
     print(json.dumps({k: v for k, v in result.items() if k not in tables}))
 

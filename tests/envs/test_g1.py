@@ -146,6 +146,32 @@ def test_randomisation_gives_each_env_its_own_physics():
     assert calm.sim.models[0] is calm.sim.models[1]
 
 
+@pytest.mark.parametrize("name", ["g1-wholebody", "g1-reach"])
+def test_the_physics_model_without_meshes_steps_as_the_full_one_to_the_bit(name):
+    import copy
+
+    a, b = make(name, num_envs=3, seed=4), make(name, num_envs=3, seed=4)
+    full = b.robot.visual
+    assert a.robot.model.nmesh == 0 and full.nmesh > 0 and a.robot.model.nbuffer < 1e6
+    assert (a.robot.model.ngeom, a.robot.model.nbody) == (full.ngeom, full.nbody)
+    b.sim.models = [copy.copy(full) for _ in b.sim.models]  # b steps the model with meshes
+    b.sim._datas = [mujoco.MjData(full) for _ in b.sim._datas]
+    oa, ob = a.reset(seed=1), b.reset(seed=1)
+    for ma, mb in zip(a.sim.models, b.sim.models, strict=True):  # the same randomised physics
+        mb.geom_friction[:], mb.body_mass[:] = ma.geom_friction, ma.body_mass
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        action = rng.normal(0.0, 0.5, size=(3, a.spec.action_space.dim))
+        oa, ra = a.step(action)[:2]
+        ob, rb = b.step(action)[:2]
+    np.testing.assert_array_equal(a.sim.state, b.sim.state)
+    np.testing.assert_array_equal(a.sim.sensordata, b.sim.sensordata)
+    np.testing.assert_array_equal(ra, rb)
+    for group in oa:
+        np.testing.assert_array_equal(oa[group], ob[group])
+    assert a.render().std() > 0  # drawn with the meshes
+
+
 def test_same_seed_same_trajectory():
     a, b = make("g1-stand", num_envs=2, seed=5), make("g1-stand", num_envs=2, seed=5)
     a.reset(), b.reset()

@@ -57,10 +57,12 @@ class G1Config:
 
 @dataclass
 class _View:
-    """A renderer and the scratch MjData it draws from, made on first use."""
+    """A renderer, the model with meshes and the scratch MjData it draws from, made on first
+    use."""
 
     renderer: mujoco.Renderer
     data: mujoco.MjData
+    model: mujoco.MjModel
 
 
 class G1Env:
@@ -228,8 +230,8 @@ class G1Env:
     def _view(self, height: int, width: int, key: str = "scene") -> _View:
         view = self._views.get((key, height, width))
         if view is None:
-            m = self.robot.model
-            view = _View(mujoco.Renderer(m, height, width), mujoco.MjData(m))
+            m = self.robot.visual
+            view = _View(mujoco.Renderer(m, height, width), mujoco.MjData(m), m)
             self._views[key, height, width] = view
         return view
 
@@ -259,7 +261,7 @@ class G1Env:
         camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         camera.trackbodyid = self.robot.pelvis_body
         camera.distance, camera.elevation, camera.azimuth = 2.5, -15, 135
-        mujoco.mj_forward(self.robot.model, self._pose(view, index))
+        mujoco.mj_forward(view.model, self._pose(view, index))
         return self._draw(view, camera)
 
     def close(self) -> None:

@@ -582,8 +582,9 @@ class ReachTask:
 
     def camera_images(self, idx: np.ndarray | None = None) -> np.ndarray:
         """Head-camera RGB images [len(idx), S, S, 3] uint8 (MUJOCO_GL=egl without a display)."""
-        m, s = self.robot.model, self.cfg.image_size
+        s = self.cfg.image_size
         view = self._view(s, s, "head")
+        m = view.model
         idx = np.arange(self.num_envs) if idx is None else np.asarray(idx)
         out = np.zeros((len(idx), s, s, 3), dtype=np.uint8)
         for j, i in enumerate(idx):
@@ -603,7 +604,7 @@ class ReachTask:
         camera = mujoco.MjvCamera()
         camera.lookat[:] = (0.15, 0.0, 0.95)
         camera.distance, camera.azimuth, camera.elevation = 1.7, 150.0, -20.0
-        mujoco.mj_forward(self.robot.model, self._pose(view, index))
+        mujoco.mj_forward(view.model, self._pose(view, index))
         return self._draw(view, camera, reflections=True)
 
 

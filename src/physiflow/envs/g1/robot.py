@@ -4,6 +4,12 @@ The scene is MuJoCo Playground's feet-only G1 (capsule feet in explicit contact 
 flat floor: the cheapest collision model that still stands and walks), edited with
 ``mujoco.MjSpec``: physics timestep, integrator, and PD gains per joint group. Nothing is
 copied into this repository.
+
+Its 59 mesh geoms only draw the robot: none collides and none has mass. The model the physics
+steps has them as massless points, and no meshes or textures (``without_visual_meshes``):
+0.1 MB instead of 83 MB, so that domain randomisation's model per env costs next to nothing
+and the scene compiles in a tenth of the time. The full model is compiled for rendering only
+(``G1Model.visual``). Both step alike, to the bit.
 """
 
 from __future__ import annotations
@@ -143,6 +149,34 @@ def g1_spec(
     return spec
 
 
+def without_visual_meshes(spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """``spec`` with every mesh geom that cannot touch anything (no contype, no conaffinity,
+    in no contact pair) and has no mass made a massless point, the meshes no geom uses any
+    longer deleted, and the textures. Bodies, joints, sites, sensors and geom indices are
+    unchanged; the physics is the same, to the bit (the geoms' own frames and bounding spheres
+    are not)."""
+    paired = {n for p in spec.pairs for n in (p.geomname1, p.geomname2)}
+    keep = set()
+    for g in spec.geoms:
+        if g.type != mujoco.mjtGeom.mjGEOM_MESH:
+            continue
+        drawn_only = g.contype == 0 and g.conaffinity == 0 and (not g.name or g.name not in paired)
+        if drawn_only and g.density == 0 and not (g.mass > 0):
+            g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+            g.size = [1e-3, 0.0, 0.0]
+            g.meshname = ""
+        else:
+            keep.add(g.meshname)
+    for mesh in list(spec.meshes):
+        if mesh.name not in keep:
+            spec.delete(mesh)
+    for material in spec.materials:  # textures only colour pixels
+        material.textures = [""] * len(material.textures)
+    for texture in list(spec.textures):
+        spec.delete(texture)
+    return spec
+
+
 @dataclass
 class G1Model:
     """A compiled G1 and the indices every task needs, resolved once."""
@@ -158,6 +192,17 @@ class G1Model:
     torso_body: int
     pelvis_body: int
     sensor_adr: dict[str, slice]
+    visual_spec: mujoco.MjSpec | None = None
+    """The scene with its meshes, compiled by ``visual`` on first use."""
+    _visual: mujoco.MjModel | None = None
+
+    @property
+    def visual(self) -> mujoco.MjModel:
+        """The model with the robot's meshes, for rendering; ``model``'s state (qpos, qvel,
+        mocap) poses it identically."""
+        if self._visual is None:
+            self._visual = self.model if self.visual_spec is None else self.visual_spec.compile()
+        return self._visual
 
     @staticmethod
     def build(
@@ -170,8 +215,9 @@ class G1Model:
         spec = g1_spec(sim_dt, gains, solver_iterations)
         if edit is not None:
             edit(spec)
+        visual_spec = spec.copy()
         try:
-            m = spec.compile()
+            m = without_visual_meshes(spec).compile()
         except ValueError as e:  # MuJoCo's compiler error, e.g. a missing mesh or a bad size
             detail = " ".join(str(e).split())
             raise UserError(f"the G1 scene failed to compile: {detail}") from None
@@ -195,6 +241,7 @@ class G1Model:
             torso_body=m.body("torso_link").id,
             pelvis_body=m.body("pelvis").id,
             sensor_adr=sensor_adr,
+            visual_spec=visual_spec,
         )
 
     def group_indices(self, group: str) -> np.ndarray:

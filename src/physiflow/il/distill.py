@@ -24,6 +24,7 @@ import torch
 from physiflow.envs import make
 from physiflow.errors import UserError
 from physiflow.il.bc import BCPolicy, BCSpec, bc_loss
+from physiflow.il.policy import student_input
 from physiflow.utils import checkpoint as ckpt
 from physiflow.utils.config import to_plain
 from physiflow.utils.loaders import load_policy
@@ -103,13 +104,6 @@ class History:
         self.buf = np.roll(self.buf, -1, axis=1)
         self.buf[:, -1] = obs
         return self.buf.reshape(len(obs), -1)
-
-
-def student_input(obs: dict[str, np.ndarray], groups: tuple[str, ...]) -> np.ndarray:
-    """One step of what a student reads: the observation ``groups`` side by side."""
-    if len(groups) == 1:
-        return obs[groups[0]]
-    return np.concatenate([obs[g] for g in groups], axis=1)
 
 
 def stack_history(obs: np.ndarray, first: np.ndarray, k: int) -> np.ndarray:

@@ -40,6 +40,13 @@ def bc_actor(model: BCPolicy, m: float = 0.01):
     return act
 
 
+def student_input(obs: dict[str, np.ndarray], groups: tuple[str, ...]) -> np.ndarray:
+    """One step of what a student reads: the observation ``groups`` side by side."""
+    if len(groups) == 1:
+        return obs[groups[0]]
+    return np.concatenate([obs[g] for g in groups], axis=1)
+
+
 class StudentActor:
     """obs dict -> action: the student with its observation history (of the ``groups`` it
     reads, side by side). ``reset()`` starts the history again (a new episode in the same env:
@@ -54,10 +61,10 @@ class StudentActor:
 
     @torch.no_grad()
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        from physiflow.il.distill import History, student_input
-
         p = student_input(obs, self.groups)
         if self.hist is None or self.hist.buf.shape[0] != len(p):
+            from physiflow.il.distill import History
+
             self.hist = History(len(p), p.shape[1], self.history)
             self.hist.reset(p)
         x = self.hist.push(p)

@@ -160,7 +160,7 @@ def without_visual_meshes(spec: mujoco.MjSpec) -> mujoco.MjSpec:
     for g in spec.geoms:
         if g.type != mujoco.mjtGeom.mjGEOM_MESH:
             continue
-        drawn_only = g.contype == 0 and g.conaffinity == 0 and (not g.name or g.name not in paired)
+        drawn_only = g.contype == 0 and g.conaffinity == 0 and g.name not in paired
         if drawn_only and g.density == 0 and not (g.mass > 0):
             g.type = mujoco.mjtGeom.mjGEOM_SPHERE
             g.size = [1e-3, 0.0, 0.0]

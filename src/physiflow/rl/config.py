@@ -351,10 +351,11 @@ def _continuous() -> TrainConfig:
     # ppo.md): an initial std of each dimension's half-range (1 on Hopper, 0.4 on Humanoid),
     # and the policy clipping its actions with PPO scoring the clipped action (sum of the six
     # returns 14,302) ahead of the env clipping with PPO scoring the unclipped sample
-    # (9,641) and of a tanh squash (7,678). A penalty of 0.1 on Gaussian means outside the box
-    # (rl_games' bounds loss): without it the means drift past the bounds, where nearly every
-    # sample is clipped onto the bound and learns nothing (Walker2d, 1M steps, seeds 10-12:
-    # median 5,379 with it, 4,363 without).
+    # (9,641) and of a tanh squash (7,678). A penalty of 0.01 on Gaussian means outside the
+    # box (rl_games' bounds loss): without it the means drift past the bounds, where nearly
+    # every sample is clipped onto the bound and learns nothing. 1M steps, seeds 10-12,
+    # medians of Hopper / Walker2d: 3,682 / 5,028 with 0.01; 2,565 / 5,379 with 0.1 (Hopper
+    # swinging by up to 1,700 late in a run); 3,316 / 4,363 without.
     return TrainConfig(
         env="Hopper-v5",
         total_steps=1_000_000,
@@ -381,7 +382,7 @@ def _continuous() -> TrainConfig:
             normalize_obs=True,
             obs_norm_update="step",
             scale_rewards=True,
-            bound_coef=0.1,
+            bound_coef=0.01,
         ),
     )
 

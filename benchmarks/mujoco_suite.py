@@ -82,25 +82,31 @@ ZOO = {
 
 
 class Clock:
-    """Wall clock with the evaluation time taken out."""
+    """Wall clock and this process's CPU time, with the evaluation time taken out. On a core
+    of its own the two agree; the CPU time also holds when something else shares the core."""
 
     def __init__(self) -> None:
-        self.start, self.paused = time.perf_counter(), 0.0
+        self.start = (time.perf_counter(), time.process_time())
+        self.paused = [0.0, 0.0]
 
     def pause(self):
         clock = self
 
         class _Paused:
             def __enter__(self):
-                self.t = time.perf_counter()
+                self.t = (time.perf_counter(), time.process_time())
 
             def __exit__(self, *exc):
-                clock.paused += time.perf_counter() - self.t
+                clock.paused[0] += time.perf_counter() - self.t[0]
+                clock.paused[1] += time.process_time() - self.t[1]
 
         return _Paused()
 
     def elapsed(self) -> float:
-        return time.perf_counter() - self.start - self.paused
+        return time.perf_counter() - self.start[0] - self.paused[0]
+
+    def cpu(self) -> float:
+        return time.process_time() - self.start[1] - self.paused[1]
 
 
 # -- learners -------------------------------------------------------------------------------
@@ -131,7 +137,7 @@ def run_physiflow(task: str, seed: int, steps: int, ppo: dict | None = None) -> 
 
     runner = PPORunner(cfg, cfg.out)
     runner.train(callback=every)
-    wall = clock.elapsed()
+    wall, cpu = clock.elapsed(), clock.cpu()
     final = _eval_physiflow(runner.model, task, seed)
     runner.close()
     curve = [
@@ -144,6 +150,7 @@ def run_physiflow(task: str, seed: int, steps: int, ppo: dict | None = None) -> 
         "preset": name,
         "why": reason,
         "wall_s": round(wall, 1),
+        "cpu_s": round(cpu, 1),
         "eval_return": final,
         "evals": [*evals, (runner.global_step, final)],
         "curve": curve[:: max(1, len(curve) // 200)],
@@ -204,11 +211,12 @@ def run_sb3(task: str, seed: int, steps: int, zoo: bool = False) -> dict:
                     evals.append((n, evaluate()))
 
     model.learn(steps, callback=Progress())
-    wall = clock.elapsed()
+    wall, cpu = clock.elapsed(), clock.cpu()
     final = evaluate()
     return {
         "seed": seed,
         "wall_s": round(wall, 1),
+        "cpu_s": round(cpu, 1),
         "eval_return": final,
         "evals": [*evals, (int(model.num_timesteps), final)],
         "curve": curve[:: max(1, len(curve) // 200)],
@@ -285,11 +293,17 @@ def summarize(runs: dict, randoms: dict[str, float]) -> dict:
                 "median_return": statistics.median(returns),
                 "median_wall_s": statistics.median(r["wall_s"] for r in rs),
             }
+            if all("cpu_s" in r for r in rs):  # runs from before 2026-12-25 lack it
+                row[learner]["median_cpu_s"] = statistics.median(r["cpu_s"] for r in rs)
             normalised.setdefault(learner, {})[task] = [(x - zero) / (ref - zero) for x in returns]
         if "physiflow" in row:
             row["wall_ratio"] = round(
                 row["physiflow"]["median_wall_s"] / row["sb3"]["median_wall_s"], 3
             )
+            if "median_cpu_s" in row["physiflow"] and "median_cpu_s" in row["sb3"]:
+                row["cpu_ratio"] = round(
+                    row["physiflow"]["median_cpu_s"] / row["sb3"]["median_cpu_s"], 3
+                )
             row["physiflow_at_least_sb3"] = (
                 row["physiflow"]["median_return"] >= row["sb3"]["median_return"]
             )

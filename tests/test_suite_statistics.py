@@ -1,6 +1,7 @@
 """The MuJoCo suite's aggregate statistics, against numbers worked out by hand."""
 
 import importlib.util
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,20 @@ def test_scores_are_normalised_to_random_and_sb3():
     assert row["physiflow_at_least_sb3"] and row["wall_ratio"] == 1.0
     # physiflow's normalised scores are 2, 1, 1.5: their IQM over three runs is the middle one
     assert summary["aggregate_iqm"]["physiflow"]["iqm"] == pytest.approx(1.5)
+    assert "cpu_ratio" not in row  # runs without CPU times (older files)
+    for learner, cpus in (("sb3", (40.0, 20.0, 30.0)), ("physiflow", (9.0, 12.0, 6.0))):
+        for r, cpu in zip(runs["T"][learner], cpus, strict=True):
+            r["cpu_s"] = cpu
+    assert suite.summarize(runs, {"T": 0.0})["table"]["T"]["cpu_ratio"] == 0.3  # 9 / 30
+
+
+def test_the_clock_leaves_out_what_runs_while_paused():
+    clock = suite.Clock()
+    with clock.pause():
+        end = time.process_time() + 0.1
+        while time.process_time() < end:  # an evaluation's CPU and wall time
+            pass
+    assert clock.cpu() < 0.05 and clock.elapsed() < 0.05
 
 
 def test_a_run_counts_against_the_preset_it_effectively_ran():

@@ -258,3 +258,78 @@ def test_nan_or_misshapen_commands_are_refused_before_anything_changes(kw, match
         np.testing.assert_array_equal(a, b)
     assert not e.external.any()
     e.close()
+
+
+@pytest.fixture(scope="module")
+def prior_env():
+    e = make(
+        "g1-wholebody", num_envs=2, seed=0, options=("posture_prior=true", "push.enabled=false")
+    )
+    e.reset()
+    return e
+
+
+def test_the_posture_prior_lowers_the_pelvis_with_flat_feet_under_the_hips(prior_env):
+    """Each row of the crouch table, posed on a fixed upright pelvis: the sole is as much
+    higher against the pelvis as the row's drop, flat, and as far forward as standing."""
+    import mujoco
+
+    env = prior_env
+    r, m = env.robot, env.robot.model
+    d = mujoco.MjData(m)
+    table = env.crouch
+    assert table[0].tolist() == [0.0, 0.0, 0.0, 0.0] and table[-1, 0] > 0.15
+    assert np.all(np.diff(table[:, 0]) > 0)  # more knee, lower pelvis
+    ankle = r.joint_names.index("left_ankle_pitch_joint")
+    assert r.default_joints[ankle] + table[-1, 3] >= r.joint_low[ankle]  # within the limit
+    site = m.site("left_foot").id
+
+    def sole(offsets):
+        d.qpos[:] = r.default_qpos
+        d.qpos[r.qpos_adr] += offsets
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[site] - d.qpos[:3], d.site_xmat[site].reshape(3, 3)
+
+    (x0, _, z0), _ = sole(np.zeros(len(r.joint_names)))
+    for drop in (0.05, 0.12):
+        env.torso_command[:] = (0.0, 0.0, 0.0, env.cfg.command_height[1] - drop)
+        offsets = env.posture_offsets()
+        np.testing.assert_array_equal(offsets[0], offsets[1])
+        (x, _, z), rot = sole(offsets[0])
+        assert z - z0 == pytest.approx(drop, abs=2e-3)  # the table is interpolated
+        assert x == pytest.approx(x0, abs=2e-3)
+        np.testing.assert_allclose(rot[:, 2], (0.0, 0.0, 1.0), atol=1e-6)  # flat sole
+    env.torso_command[:] = (0.1, 0.2, -0.3, env.cfg.command_height[1])  # upright: no crouch
+    offsets = env.posture_offsets()
+    legs = [r.joint_names.index(f"{s}_knee_joint") for s in ("left", "right")]
+    np.testing.assert_array_equal(offsets[:, legs], 0.0)
+    waist = [r.joint_names.index(f"waist_{j}_joint") for j in ("roll", "pitch", "yaw")]
+    np.testing.assert_allclose(offsets[:, waist], [[0.1, 0.2, -0.3]] * 2)
+
+
+def test_the_posture_prior_crouches_the_pd_loop_and_names_itself_in_the_spec(prior_env):
+    """Zero actions, a height command 14 cm below standing: the PD loop alone brings the
+    pelvis down with the prior and keeps it up without; the spec says which."""
+    plain = make("g1-wholebody", num_envs=2, seed=0, options=("push.enabled=false",))
+    heights = []
+    for env in (prior_env, plain):
+        env.reset()
+        env.set_commands(velocity=[0.0, 0.0, 0.0], torso=[0.0, 0.0, 0.0, 0.64])
+        for _ in range(25):  # 0.5 s
+            env.step(np.zeros((2, 15)))
+        heights.append(env.sim.qpos[:, 2].mean())
+    assert heights[1] - heights[0] > 0.06
+    assert prior_env.spec.action_space.reference == "posture_prior=true"
+    assert plain.spec.action_space.reference == ""
+
+
+def test_a_policy_trained_without_the_prior_is_refused_where_it_is_on(prior_env):
+    from physiflow.utils.loaders import check_actions
+
+    plain = make("g1-wholebody", num_envs=1)
+    check_actions(plain.spec, "g1-wholebody", 15, "policy")  # the same meaning: fine
+    check_actions(prior_env.spec, "g1-wholebody", 15, "policy", "posture_prior=true")
+    with pytest.raises(UserError, match="trained without a task option .* has --env-option "):
+        check_actions(prior_env.spec, "g1-wholebody", 15, "policy")
+    with pytest.raises(UserError, match="trained with --env-option posture_prior=true .* pass"):
+        check_actions(plain.spec, "g1-wholebody", 15, "policy", "posture_prior=true")

@@ -138,7 +138,7 @@ def check_spec(spec: ModelSpec, env_spec, env_name: str) -> None:
 
     for g in spec.actor_obs:
         check_obs(env_spec, env_name, g, spec.obs_shapes[g], "policy")
-    check_actions(env_spec, env_name, spec.action_space.dim, "policy")
+    check_actions(env_spec, env_name, spec.action_space.dim, "policy", spec.action_space.reference)
 
 
 @torch.no_grad()

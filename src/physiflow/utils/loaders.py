@@ -158,6 +158,19 @@ def check_obs(spec: Any, env_name: str, group: str, shape: tuple[int, ...], what
         )
 
 
-def check_actions(spec: Any, env_name: str, dim: int, what: str) -> None:
+def check_actions(spec: Any, env_name: str, dim: int, what: str, reference: str = "") -> None:
+    """A one-line error unless the policy's ``dim`` actions, offsets from ``reference``
+    (``ActionSpace.reference`` of the env it was trained on), mean the same in this env."""
     if spec.action_space.dim != dim:
         raise UserError(f"{what} outputs {dim} actions, {env_name} expects {spec.action_space.dim}")
+    here = getattr(spec.action_space, "reference", "")
+    if here == reference:
+        return
+    if not here:
+        why = f"pass it to run it on {env_name}"
+    elif not reference:
+        why = f"this {env_name} has --env-option {here}: leave it out"
+    else:
+        why = f"this {env_name} has --env-option {here}"
+    trained = f"with --env-option {reference}" if reference else "without a task option"
+    raise UserError(f"{what} was trained {trained} that sets what its actions mean; {why}")

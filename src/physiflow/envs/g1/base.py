@@ -113,7 +113,11 @@ class G1Env:
             name=self.name,
             obs_shapes=self._obs_shapes(),
             action_space=ActionSpace(
-                "continuous", shape=(na,), low=(-np.inf,) * na, high=(np.inf,) * na
+                "continuous",
+                shape=(na,),
+                low=(-np.inf,) * na,
+                high=(np.inf,) * na,
+                reference=self._action_reference(),
             ),
             max_episode_steps=cfg.max_steps,
             control_dt=cfg.ctrl_dt,
@@ -142,6 +146,11 @@ class G1Env:
 
     def _spec_extras(self) -> dict[str, Any]:
         return {}
+
+    def _action_reference(self) -> str:
+        """``ActionSpace.reference``: "" where actions are offsets from ``_passive_targets``'
+        one meaning."""
+        return ""
 
     def _mirror(self) -> Mirror | None:
         return None

@@ -116,6 +116,15 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
     earned exp(-5) whatever the policy did, and the teacher never crouched (0.76 m for every
     command from 0.60 to 0.78)."""
     fall_height: float = 0.4
+    posture_prior: bool = False
+    """The PD targets' nominal pose follows the torso and height commands, and the policy's
+    actions are offsets from it: knees, hips and ankles bent for the commanded pelvis height
+    (feet flat and under the hips, from the legs' forward kinematics, ``crouch_table``), the
+    waist turned to the commanded torso roll, pitch and yaw. A crouch to 0.60 m bends the
+    knees 1.3 rad beyond the default, 5 actions' worth at ``action_scale`` 0.25, far outside
+    what the teacher's Gaussian explores (std 0.1-0.3): without the prior it never crouched.
+    Off for the policies trained before it; a policy trained with it drives only envs with
+    it (``ActionSpace.reference``)."""
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(30.0, 100.0)))
     curriculum: Curriculum = field(default_factory=Curriculum)
     wholebody_rewards: WholeBodyRewards = field(default_factory=WholeBodyRewards)
@@ -185,6 +194,20 @@ class G1WholeBody(G1Walk, G1Balance):
         super()._setup()
         self.command[:] = 0.0
         self.torso_adr = self.robot.sensor_adr["torso_quat"]
+        if self.cfg.posture_prior:
+            if "crouch" not in _LIBRARY:
+                _LIBRARY["crouch"] = crouch_table(self.robot)
+            self.crouch = _LIBRARY["crouch"]
+            names = self.robot.joint_names
+            self.leg_cols = np.array(
+                [
+                    [names.index(f"{side}_{j}_joint") for j in ("hip_pitch", "knee", "ankle_pitch")]
+                    for side in ("left", "right")
+                ]
+            )
+            self.waist_cols = np.array(
+                [names.index(f"waist_{j}_joint") for j in ("roll", "pitch", "yaw")]
+            )
 
     # -- commands -----------------------------------------------------------------------------
     def _span(self, pair: tuple[float, float], centre: float = 0.0) -> tuple[float, float]:
@@ -311,6 +334,26 @@ class G1WholeBody(G1Walk, G1Balance):
         np.put_along_axis(offset, cols, s[:, None] * pose, axis=1)
         ref[rows] = np.clip(self.arm_default + offset, self.arm_low, self.arm_high)
         return ref
+
+    def _passive_targets(self) -> np.ndarray:
+        targets = super()._passive_targets()
+        if self.cfg.posture_prior:
+            targets += self.posture_offsets()
+        return targets
+
+    def posture_offsets(self) -> np.ndarray:
+        """[N, 29] the posture prior's offsets from the default pose for the present torso
+        and height commands (zero upright at standing height)."""
+        drop = np.maximum(self.cfg.command_height[1] - self.torso_command[:, 3], 0.0)
+        table = self.crouch
+        out = np.zeros((self.num_envs, len(self.robot.joint_names)))
+        for j in range(3):  # hip pitch, knee, ankle pitch, both legs alike
+            out[:, self.leg_cols[:, j]] = np.interp(drop, table[:, 0], table[:, 1 + j])[:, None]
+        out[:, self.waist_cols] = self.torso_command[:, :3]
+        return out
+
+    def _action_reference(self) -> str:
+        return "posture_prior=true" if self.cfg.posture_prior else ""
 
     # -- observation --------------------------------------------------------------------------
     def _task_obs_dim(self) -> int:
@@ -516,6 +559,44 @@ def reach_poses(
                 d.qpos[qadr] = np.clip(d.qpos[qadr] + dq, lo, hi)
             out[h, i] = d.qpos[qadr] - home[qadr]
     return out
+
+
+def crouch_table(robot, knee_max: float = 1.5, rows: int = 31) -> np.ndarray:
+    """[k, 4] (pelvis drop in m, hip pitch, knee and ankle pitch offsets in rad): leg poses
+    that lower the pelvis with the torso upright, the feet flat (hip + knee + ankle pitch as
+    in the default pose) and the ankle under the hip as in the default pose (the hip's offset
+    found by bisection for each knee offset), from the default pose (drop 0) to ``knee_max``
+    rad more knee bend or the ankle's joint limit, whichever comes first (about 16 cm lower
+    on the G1). Forward kinematics of the left leg; the right is its mirror image."""
+    m, names = robot.model, robot.joint_names
+    d = mujoco.MjData(m)
+    cols = [names.index(f"left_{j}_joint") for j in ("hip_pitch", "knee", "ankle_pitch")]
+    adr = robot.qpos_adr[cols]
+    site = m.site("left_foot").id
+    default = robot.default_qpos[adr]
+
+    def foot(dh: float, dk: float) -> np.ndarray:  # the sole against the pelvis, world axes
+        d.qpos[:] = robot.default_qpos
+        d.qpos[adr] = default + (dh, dk, -(dh + dk))
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[site] - d.qpos[:3]
+
+    x0, z0 = foot(0.0, 0.0)[[0, 2]]
+    out = []
+    for dk in np.linspace(0.0, knee_max, rows):
+        lo, hi = -dk, dk  # the hip offset that keeps the ankle under the hip lies between
+        sign = np.sign(foot(lo, dk)[0] - x0)
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            if np.sign(foot(mid, dk)[0] - x0) == sign:
+                lo = mid
+            else:
+                hi = mid
+        dh = 0.5 * (lo + hi)
+        if default[2] - (dh + dk) < robot.joint_low[cols[2]]:
+            break
+        out.append((foot(dh, dk)[2] - z0, dh, dk, -(dh + dk)))
+    return np.array(out)
 
 
 def _yaw(quat: np.ndarray) -> np.ndarray:

@@ -307,3 +307,31 @@ def test_two_ranks_with_torchrun_fit_like_one(tmp_path, pendulum_demos):
     assert double["final_step"] == single["final_step"]
     assert double["world_size"] == 2 and not (two / "tensorboard").exists()
     assert double["final_loss"] < 1.5 * single["final_loss"] + 0.05
+
+
+def test_a_teacher_with_the_posture_prior_is_distilled_and_run_only_with_it(tmp_path, capsys):
+    """Actions that are offsets from g1-wholebody's posture prior: the teacher and its student
+    refuse, in one line, an env without it, before anything is written or run."""
+    from physiflow.envs import make
+    from physiflow.utils.loaders import load_policy
+
+    teacher, prior = tmp_path / "teacher", "posture_prior=true"
+    args = ["train", "ppo", "--preset", "debug", "--env", "g1-wholebody", "--num-envs", "2"]
+    args += ["--env-option", prior, "--total-steps", "128", "--out", str(teacher)]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(["eval", str(teacher), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert prior in err and len(err.splitlines()) == 1
+    assert _distill(tmp_path / "s0", "--teacher", str(teacher), "--iterations", "1") == 2
+    err = capsys.readouterr().err.strip()
+    assert prior in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "s0" / "checkpoints").exists()
+    student = tmp_path / "s1"
+    flags = ("--teacher", str(teacher), "--iterations", "1", "--env-option", prior)
+    assert _distill(student, *flags) == 0
+    loaded = load_policy(student)
+    assert loaded.reference == prior
+    loaded.check_env(make("g1-wholebody", num_envs=1, options=(prior,)).spec, "g1-wholebody")
+    with pytest.raises(UserError, match=f"trained with --env-option {prior}"):
+        loaded.check_env(make("g1-wholebody", num_envs=1).spec, "g1-wholebody")

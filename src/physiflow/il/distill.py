@@ -42,6 +42,9 @@ class DistillConfig:
     teacher: Path | None = None
     env: str | None = None
     """Defaults to the teacher's env."""
+    env_option: tuple[str, ...] = ()
+    """Task options (``PATH=VALUE``) of the env the student learns in; those that set what an
+    action means (``posture_prior=true``) must be the teacher's."""
     out: Path | None = None
     resume: Path | None = None
     """Continue the run in this directory from its latest checkpoint (an iteration boundary):
@@ -177,8 +180,12 @@ def distill(cfg: DistillConfig) -> dict:
     loaded = load_policy(cfg.teacher, expect=("ppo",))
     teacher, tc = loaded.model, loaded.checkpoint
     env_name = cfg.env or loaded.env
-    env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed)
-    loaded.check_env(env.spec, env_name)
+    env = make(env_name, num_envs=cfg.num_envs, seed=cfg.seed, options=cfg.env_option)
+    try:
+        loaded.check_env(env.spec, env_name)
+    except UserError:
+        env.close()
+        raise
     for g in cfg.student_obs:
         if g not in env.spec.obs_shapes:
             env.close()
@@ -233,6 +240,8 @@ def _dagger(cfg: DistillConfig, run: Run, env, env_name: str, teacher, tc, gen) 
         "obs_groups": list(groups),
         "teacher": str(tc.path),
     }
+    if env.spec.action_space.reference:  # the task option its actions need
+        meta["action_reference"] = env.spec.action_space.reference
 
     def save(iteration: int, wall: float) -> None:
         trainer = {

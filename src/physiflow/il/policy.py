@@ -87,9 +87,16 @@ class BCLoaded:
     def obs_dim(self) -> int:
         return self.model.spec.obs_dim
 
+    @property
+    def reference(self) -> str:
+        """``ActionSpace.reference`` of the env it learned in ("" for most)."""
+        return self.checkpoint.meta.get("action_reference", "")
+
     def check_env(self, spec, env_name: str) -> None:
         check_obs(spec, env_name, "policy", (self.obs_dim,), f"{self.kind} policy")
-        check_actions(spec, env_name, self.model.spec.action_dim, f"{self.kind} policy")
+        check_actions(
+            spec, env_name, self.model.spec.action_dim, f"{self.kind} policy", self.reference
+        )
 
     def actor(self, env, options: ActOptions = DEFAULT_OPTIONS):
         return bc_actor(self.model)
@@ -131,7 +138,9 @@ class StudentLoaded(BCLoaded):
                 f"{'no ' + ', '.join(missing) if missing else got} "
                 f"(observation groups: {', '.join(sorted(spec.obs_shapes))})"
             )
-        check_actions(spec, env_name, self.model.spec.action_dim, f"{self.kind} policy")
+        check_actions(
+            spec, env_name, self.model.spec.action_dim, f"{self.kind} policy", self.reference
+        )
 
     def actor(self, env, options: ActOptions = DEFAULT_OPTIONS):
         return StudentActor(self.model, self.history, self.groups)

@@ -109,6 +109,18 @@ GOALS = {
 """The task's targets: no fall in at least 97 % of episodes, errors at most these."""
 
 
+EXTRA: tuple[str, ...] = ()
+"""``--env-option``: task options added to every section's episodes."""
+
+
+def needs(path: Path) -> tuple[str, ...]:
+    """``EXTRA``, and the task option the policy at ``path`` acts under
+    (``posture_prior=true``), if any: the same episodes, its actions meaning what they meant
+    in training."""
+    reference = getattr(load_policy(path), "reference", "")
+    return (*EXTRA, *((reference,) if reference else ()))
+
+
 def actor_for(name: str, path: Path):
     """A factory env -> act for the policy at ``path`` on g1-wholebody episodes: its own
     actor, or, for the other tasks' policies, their view of the observation."""
@@ -146,7 +158,7 @@ def measure(
                 episodes,
                 seed=10_000 + 100_000 * k,
                 bind_to_env=True,
-                env_kwargs={"options": options},
+                env_kwargs={"options": (*options, *needs(path))},
             )
             per_seed.append({"no_fall": r["success_rate"], **{m: r[m] for m in METRICS}})
         row = {key: round(float(np.mean([s[key] for s in per_seed])), 4) for key in per_seed[0]}
@@ -195,7 +207,7 @@ def held_command(
                 episodes,
                 seed=10_000,
                 bind_to_env=True,
-                env_kwargs={"options": options},
+                env_kwargs={"options": (*options, *needs(path))},
             )
             late = np.stack(readings[len(readings) // 2 :])
             rows[f"{value:.2f}"] = {key: round(float(late.mean()), 4), "no_fall": r["success_rate"]}
@@ -330,7 +342,17 @@ def main() -> None:
     parser.add_argument(
         "--tag", help="write to results/g1_wholebody_TAG.json, not the main result file"
     )
+    parser.add_argument(
+        "--env-option",
+        nargs="+",
+        default=[],
+        metavar="PATH=VALUE",
+        help="task options added to every section's episodes (a policy's own, such as "
+        "posture_prior=true, are added for it anyway)",
+    )
     args = parser.parse_args()
+    global EXTRA
+    EXTRA = tuple(args.env_option)
     POLICIES["wholebody (teacher)"] = args.teacher.resolve()
     POLICIES["wholebody (student)"] = args.student.resolve()
     short = {"student": "wholebody (student)", "teacher": "wholebody (teacher)"}
@@ -346,6 +368,7 @@ def main() -> None:
             "seeds": args.seeds if section == "table" else 1,
             "teacher": _where(args.teacher),
             "student": _where(args.student),
+            **({"env_option": list(EXTRA)} if EXTRA else {}),
         }
     if "table" in args.sections:
         result["table"] = measure(EVAL, args.episodes, args.seeds, rows)
@@ -379,7 +402,7 @@ def main() -> None:
                 "g1-wholebody",
                 mp4,
                 seed=10_001,
-                env_kwargs={"options": (*EVAL, "reach_prob=1")},
+                env_kwargs={"options": (*EVAL, "reach_prob=1", *needs(POLICIES[name]))},
             )
             result["video"] = {"policy": name, "path": str(mp4.relative_to(ROOT)), "frames": frames}
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -33,6 +33,12 @@ class PPOPolicy:
     def env(self) -> str | None:
         return self.checkpoint.meta.get("env") or self.checkpoint.config.get("env")
 
+    @property
+    def reference(self) -> str:
+        """``ActionSpace.reference`` of the env it learned in: the task option its actions
+        need ("" for most)."""
+        return self.model.spec.action_space.reference
+
     def check_env(self, spec, env_name: str) -> None:
         check_spec(self.model.spec, spec, env_name)
 

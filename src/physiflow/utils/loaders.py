@@ -52,6 +52,11 @@ class Policy(Protocol):
         """A one-line ``UserError`` unless this policy can drive an env with ``spec``."""
         ...
 
+    @property
+    def reference(self) -> str:
+        """The task option its actions need (``ActionSpace.reference``; "" for most)."""
+        ...
+
     def actor(self, env: Any, options: ActOptions = DEFAULT_OPTIONS) -> Any:
         """``obs dict -> actions`` for a fresh batch of episodes of ``env``."""
         ...

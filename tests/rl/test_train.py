@@ -69,6 +69,27 @@ def test_debug_run_writes_the_run_directory(tmp, capsys):
     assert result["std_return"] <= (500 - 8) / 2  # |G - mean| <= 492 / 2 for 3 such episodes
 
 
+@pytest.mark.parametrize("norm", ["adapt", "freeze"])
+def test_a_ppo_warm_start_adapts_or_freezes_its_observation_statistics(tmp, norm):
+    """``--init-actor-norm``: a PPO run started from another's actor keeps the loaded
+    observation statistics exactly (``freeze``), or lets them follow its own rollouts."""
+    assert _train(tmp / "a", "--normalize-obs", "--total-steps", "512") == 0
+    b = tmp / f"b-{norm}"
+    flags = ("--normalize-obs", "--total-steps", "512", "--seed", "1")
+    assert _train(b, *flags, "--init-actor", str(tmp / "a"), "--init-actor-norm", norm) == 0
+
+    def stats(run: Path) -> dict:
+        model = ckpt.load_checkpoint(ckpt.latest_checkpoint(run / "checkpoints")).model
+        return {
+            k: v for k, v in model.items() if k in ("obs_norm.policy.mean", "obs_norm.policy.var")
+        }
+
+    stats = [stats(tmp / "a"), stats(b)]
+    assert len(stats[0]) == 2
+    same = all(torch.equal(stats[0][k], stats[1][k]) for k in stats[0])
+    assert same == (norm == "freeze")
+
+
 def test_same_seed_same_metrics(tmp):
     assert _train(tmp / "a", "--seed", "3") == 0
     assert _train(tmp / "b", "--seed", "3") == 0

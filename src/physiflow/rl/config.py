@@ -239,6 +239,13 @@ class TrainConfig:
     """Start the actor from a behaviour-cloning run (same hidden sizes and activation) or
     from a PPO run (same body; its actor's observation groups first, new ones start at
     zero weight, the critic is copied where it matches)."""
+    init_actor_norm: Literal["adapt", "freeze"] = "adapt"
+    """The observation statistics a PPO ``--init-actor`` brings: ``adapt`` caps their weight
+    so that they follow a new task's observations within a few rollouts; ``freeze`` keeps
+    them as loaded, for the same task under a changed setting. There, a policy that starts
+    to fall shifts adapting statistics, and the shifted inputs make it fall more (g1-wholebody
+    under ``posture_prior=true``: the means moved by up to 2 std in 20 updates of the critic
+    alone, and the unchanged actor's mean episode length fell from 328 to 62 steps)."""
     ppo: Annotated[PPOConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=PPOConfig)
     """PPO's settings (flags without a prefix: ``--lr``, ``--clip-eps``, ...)."""
 

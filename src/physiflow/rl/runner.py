@@ -123,6 +123,8 @@ class PPORunner:
         self.frozen_norms: tuple[str, ...] = ()
         if cfg.init_actor is not None and not resume:
             self.frozen_norms = warm_start(cfg.init_actor, self.model)
+            if cfg.init_actor_norm == "freeze":
+                self.frozen_norms = tuple(dict.fromkeys((*self.frozen_norms, *p.actor_obs)))
         if self.world > 1:
             # Same weights everywhere; then each rank samples its own actions.
             broadcast_parameters(self.model)

@@ -144,3 +144,17 @@ def test_upper_systems_that_send_no_walk_are_a_one_line_error():
     cfg = AssemblyConfig(name="psi0", vla=Path("checkpoints/psi0-vla"), scene="g1-reach-wholebody")
     with pytest.raises(UserError, match="sends arm targets only"):
         evaluate(cfg, 1, progress=False)
+
+
+def test_the_walking_scene_bends_the_legs_under_the_posture_prior():
+    """``posture_prior=true`` in the scene: its PD targets are the scene's (the arms from the
+    upper systems) plus g1-wholebody's posture offsets; without it, the scene's alone."""
+    prior, plain = env_with("posture_prior=true"), env_with()
+    for env in (prior, plain):
+        env.reset()
+        env.command_body(velocity=[0.0, 0.0, 0.0], torso=[0.0, 0.2, 0.0, 0.66])
+    offsets = prior.posture_offsets()
+    assert np.abs(offsets).max() > 0.5  # the knees, for 12 cm down
+    np.testing.assert_allclose(prior._passive_targets(), plain._passive_targets() + offsets)
+    assert prior.spec.action_space.reference == "posture_prior=true"
+    assert plain.spec.action_space.reference == ""

@@ -209,6 +209,9 @@ class G1ReachWholeBody(StandingReach, G1WholeBody):
         self.set_commands(velocity=self._walk_start(velocity), torso=upright)
 
     # -- observation, metrics, episodes -------------------------------------------------------
+    def _passive_targets(self) -> np.ndarray:  # the scene's arms, g1-wholebody's prior
+        return self._with_posture(StandingReach._passive_targets(self))
+
     def _task_obs(self) -> np.ndarray:
         torso = self.torso_command.copy()
         torso[:, 3] -= self.cfg.command_height[1]

@@ -336,7 +336,10 @@ class G1WholeBody(G1Walk, G1Balance):
         return ref
 
     def _passive_targets(self) -> np.ndarray:
-        targets = super()._passive_targets()
+        return self._with_posture(super()._passive_targets())
+
+    def _with_posture(self, targets: np.ndarray) -> np.ndarray:
+        """``targets`` plus the posture prior's offsets, where the task has it on."""
         if self.cfg.posture_prior:
             targets += self.posture_offsets()
         return targets

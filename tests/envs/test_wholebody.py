@@ -108,6 +108,25 @@ def test_the_curriculum_widens_after_good_blocks_and_narrows_after_falls(env):
     assert e._block == [(False, True)]  # tracked while it stood
 
 
+def test_a_curriculum_that_starts_high_falls_to_its_minimum_not_below():
+    c = Curriculum(start=0.6, minimum=0.45, step=0.1, episodes=2)
+    e = G1WholeBody(num_envs=1, seed=1, config=WholeBodyConfig(curriculum=c))
+    levels = []
+    for _ in range(3):
+        e._block = [(False, False)] * 2
+        e._update_level()
+        levels.append(round(e.level, 6))
+    assert levels == [0.5, 0.45, 0.45]
+    floor = G1WholeBody(
+        num_envs=1, seed=1, config=WholeBodyConfig(curriculum=replace(c, minimum=None))
+    )
+    floor._block = [(False, False)] * 2
+    floor._update_level()
+    assert floor.level == 0.6  # without a minimum, the start is the floor
+    with pytest.raises(UserError, match="curriculum.minimum must lie in"):
+        WholeBodyConfig(curriculum=replace(c, minimum=0.7))
+
+
 def test_reward_terms_and_metrics_are_named(env):
     _, _, _, _, info = env.step(np.zeros((3, 15)))
     assert {"tracking_lin_vel", "torso", "height", "feet_phase"} <= set(info["reward_terms"])

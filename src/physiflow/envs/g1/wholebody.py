@@ -62,6 +62,9 @@ class Curriculum:
     enabled: bool = True
     start: float = 0.2
     """The first level: every command range at this fraction of its configured span."""
+    minimum: float | None = None
+    """The lowest level a demotion reaches; None: ``start``. Below ``start`` when a run
+    starts high (a warm start that already follows most commands) and must find its level."""
     step: float = 0.05
     episodes: int = 64
     """Finished episodes per decision."""
@@ -142,6 +145,10 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
         if not (0.0 < c.start <= 1.0 and 0.0 < c.step <= 1.0):
             raise UserError(
                 f"curriculum start and step must lie in (0, 1], got {c.start} and {c.step}"
+            )
+        if c.minimum is not None and not 0.0 < c.minimum <= c.start:
+            raise UserError(
+                f"curriculum.minimum must lie in (0, start = {c.start}], got {c.minimum}"
             )
         check_positive("curriculum.episodes", c.episodes)
         if c.gate not in ("tracking", "lasted_and_tracking"):
@@ -465,7 +472,7 @@ class G1WholeBody(G1Walk, G1Balance):
             strict = c.gate == "lasted_and_tracking"
             good = np.mean([b[1] and (b[0] or not strict) for b in block])
             if lasted < c.demote:
-                self.level = max(c.start, self.level - c.step)
+                self.level = max(c.start if c.minimum is None else c.minimum, self.level - c.step)
             elif good >= c.promote:
                 self.level = min(1.0, self.level + c.step)
 

@@ -123,9 +123,9 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
     """The PD targets' nominal pose follows the torso and height commands, and the policy's
     actions are offsets from it: knees, hips and ankles bent for the commanded pelvis height
     (feet flat and under the hips, from the legs' forward kinematics, ``crouch_table``), the
-    waist turned to the commanded torso roll, pitch and yaw. A crouch to 0.60 m bends the
-    knees 1.3 rad beyond the default, 5 actions' worth at ``action_scale`` 0.25, far outside
-    what the teacher's Gaussian explores (std 0.1-0.3): without the prior it never crouched.
+    waist turned to the commanded torso roll, pitch and yaw. A crouch of 16 cm bends the
+    knees 1.2 rad beyond the default, 4.8 actions' worth at ``action_scale`` 0.25, far outside
+    what the teacher's Gaussian explores (std 0.1-0.33): without the prior it never crouched.
     Off for the policies trained before it; a policy trained with it drives only envs with
     it (``ActionSpace.reference``)."""
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(30.0, 100.0)))

@@ -115,14 +115,36 @@ def test_rtc_inpainting_weights_by_hand():
 def test_the_scene_options_of_the_demonstrations_follow_the_model_into_the_hierarchy(tiny):
     """Demonstrations recorded with palm_frame=head say so in info.json; the model trained on
     them keeps it in its meta, and the hierarchy makes its scene with it."""
-    from physiflow.hierarchy.assembly import _WORKER, _assembly, upper_options
+    from physiflow.hierarchy.assembly import _WORKER, _assembly, trained_options
     from physiflow.il.dataset import Dataset
 
     assert Dataset(tiny.parent / "ds").env_options == ("palm_frame=head",)
     cfg = AssemblyConfig(name="physiflow", physiflow=tiny, system0=SYSTEM0)
-    assert upper_options(cfg) == ("palm_frame=head",)
+    assert trained_options(cfg) == ("palm_frame=head",)
     assembly = _assembly((cfg, ("episode_s=1",), 0, None, None, None))
     assert assembly.env.cfg.palm_frame == "head"
     _WORKER.pop("assembly").env.close()
     _WORKER.pop("init")
-    assert upper_options(AssemblyConfig(vla=None)) == ()
+    assert trained_options(AssemblyConfig(vla=None)) == ()
+
+
+def test_the_option_system0_s_actions_need_comes_with_it_into_the_scene(tmp_path):
+    """A System 0 trained under g1-wholebody's posture prior (a student's meta, or a PPO
+    model spec's action space) makes the hierarchy's scene with the prior; not in the
+    Helix-style dual ablation, which has no System 0."""
+    import json
+
+    from physiflow.hierarchy.assembly import trained_options
+
+    student, ppo = tmp_path / "student", tmp_path / "ppo"
+    for path, meta in (
+        (student, {"kind": "student", "action_reference": "posture_prior=true"}),
+        (ppo, {"model_spec": {"action_space": {"reference": "posture_prior=true"}}}),
+    ):
+        path.mkdir()
+        (path / "meta.json").write_text(json.dumps(meta))
+    for path in (student, ppo):
+        cfg = AssemblyConfig(vla=None, scene="g1-reach-wholebody", system0=path)
+        assert trained_options(cfg) == ("posture_prior=true",)
+    dual = AssemblyConfig(vla=None, scene="g1-reach-wholebody", system0=ppo, dual=True)
+    assert trained_options(dual) == ()

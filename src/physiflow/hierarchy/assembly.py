@@ -319,18 +319,27 @@ class _Frozen:
         return self.held
 
 
-def upper_options(cfg: AssemblyConfig) -> tuple[str, ...]:
-    """The scene options the upper systems' checkpoint was trained under (``env_options`` in
-    its meta, e.g. ``palm_frame=head``): the hierarchy's scene must be made with them."""
+def trained_options(cfg: AssemblyConfig) -> tuple[str, ...]:
+    """The scene options the assembly's checkpoints were trained under, which the hierarchy's
+    scene must be made with: the upper systems' (``env_options`` in their meta, e.g.
+    ``palm_frame=head``) and the one System 0's actions need (``posture_prior=true``, its
+    ``ActionSpace.reference``)."""
     from physiflow.utils.loaders import resolve_checkpoint
 
-    upper = cfg.upper
-    if upper is None or not Path(upper).exists():
-        return ()  # (the role's own loading says what is missing)
-    meta = resolve_checkpoint(upper) / "meta.json"  # the meta alone, not the weights
-    if not meta.is_file():
-        return ()
-    return tuple(json.loads(meta.read_text()).get("env_options", ()))
+    def meta(path) -> dict:  # the meta alone, not the weights
+        if path is None or not Path(path).exists():
+            return {}  # (the role's own loading says what is missing)
+        file = resolve_checkpoint(path) / "meta.json"
+        return json.loads(file.read_text()) if file.is_file() else {}
+
+    options = list(meta(cfg.upper).get("env_options", ()))
+    if not cfg.dual:
+        m = meta(cfg.system0)
+        spec = m.get("model_spec", {}).get("action_space", {})
+        reference = m.get("action_reference") or spec.get("reference", "")
+        if reference and reference not in options:
+            options.append(reference)
+    return tuple(options)
 
 
 def make_env(
@@ -375,7 +384,7 @@ def _assembly(init: tuple) -> Assembly:
         if "assembly" in _WORKER:
             _WORKER.pop("assembly").env.close()
         cfg, options, seed, compositions, templates, connectors = init
-        options = (*options, *upper_options(cfg))
+        options = (*options, *trained_options(cfg))
         _WORKER["assembly"] = Assembly(
             cfg, make_env(options, seed, compositions, templates, connectors, cfg.scene)
         )

@@ -155,7 +155,7 @@ def write_threshold(checkpoint_dir: Path, result: dict) -> Path:
 
 def upper_options_for(name: str, checkpoint: Path) -> tuple[str, ...]:
     """The scene options the upper systems were trained with (``palm_frame``...)."""
-    from physiflow.hierarchy.assembly import AssemblyConfig, upper_options
+    from physiflow.hierarchy.assembly import AssemblyConfig, trained_options
 
     kw = {"vla": checkpoint} if name == "psi0" else {"physiflow": checkpoint}
-    return upper_options(AssemblyConfig(name=name, **kw))
+    return trained_options(AssemblyConfig(name=name, **kw))

@@ -234,7 +234,7 @@ class DemoArgs:
 def run_demo(args: DemoArgs) -> dict:
     from tqdm import tqdm
 
-    from physiflow.hierarchy.assembly import Assembly, make_env, summarize, upper_options
+    from physiflow.hierarchy.assembly import Assembly, make_env, summarize, trained_options
     from physiflow.hierarchy.timeline import save
 
     text = args.instruction.strip()
@@ -248,7 +248,7 @@ def run_demo(args: DemoArgs) -> dict:
         out = args.out.with_name(f"{args.out.name}-{n}")
     out.mkdir(parents=True, exist_ok=True)
     scene = (f"push.enabled={str(args.push).lower()}", "episode_s=12", "num_steps=1,3")
-    env = make_env((*scene, *upper_options(cfg)), args.seed, scene=cfg.scene)
+    env = make_env((*scene, *trained_options(cfg)), args.seed, scene=cfg.scene)
     cfg = dataclasses.replace(cfg, timings=Faults(stall2=args.stall2).apply(cfg.timings, 0.02))
     assembly = Assembly(cfg, env)
     frames: list[np.ndarray] = []

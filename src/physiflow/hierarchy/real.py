@@ -270,7 +270,7 @@ def warm_up(env, system2, system1, system0, observe, timeout_s: float = 60.0) ->
 def run_real(args: RealArgs) -> dict:
     import torch
 
-    from physiflow.hierarchy.assembly import AssemblyConfig, make_env, upper_options
+    from physiflow.hierarchy.assembly import AssemblyConfig, make_env, trained_options
     from physiflow.hierarchy.execution import Executor
     from physiflow.hierarchy.psi0 import System0, observe
     from physiflow.hierarchy.runtime import run_episode_realtime
@@ -285,7 +285,7 @@ def run_real(args: RealArgs) -> dict:
         f"push.enabled={str(args.push).lower()}",
         f"episode_s={args.episode_s}",
     )
-    env = make_env((*options, *upper_options(cfg)), args.seed)
+    env = make_env((*options, *trained_options(cfg)), args.seed)
     executor = Executor(args.mode, np.zeros(14), env.lookahead, cfg.staleness)
     system0 = System0(load_policy(args.system0), env, executor)
     servers: list[Served] = []

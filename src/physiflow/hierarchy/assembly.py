@@ -322,24 +322,32 @@ class _Frozen:
 def trained_options(cfg: AssemblyConfig) -> tuple[str, ...]:
     """The scene options the assembly's checkpoints were trained under, which the hierarchy's
     scene must be made with: the upper systems' (``env_options`` in their meta, e.g.
-    ``palm_frame=head``) and the one System 0's actions need (``posture_prior=true``, its
-    ``ActionSpace.reference``)."""
+    ``palm_frame=head``) and the one System 0's actions need (``system0_options``)."""
+    options = list(_meta(cfg.upper).get("env_options", ()))
+    if not cfg.dual:
+        options += [o for o in system0_options(cfg.system0) if o not in options]
+    return tuple(options)
+
+
+def system0_options(path) -> tuple[str, ...]:
+    """The task option a System 0 checkpoint's actions need (``posture_prior=true``: its
+    ``ActionSpace.reference``, in a student's meta or a PPO model spec), if any."""
+    m = _meta(path)
+    reference = m.get("action_reference") or (
+        m.get("model_spec", {}).get("action_space", {}).get("reference", "")
+    )
+    return (reference,) if reference else ()
+
+
+def _meta(path) -> dict:
+    """A checkpoint's meta alone, not its weights ({} where there is none: the role's own
+    loading says what is missing)."""
     from physiflow.utils.loaders import resolve_checkpoint
 
-    def meta(path) -> dict:  # the meta alone, not the weights
-        if path is None or not Path(path).exists():
-            return {}  # (the role's own loading says what is missing)
-        file = resolve_checkpoint(path) / "meta.json"
-        return json.loads(file.read_text()) if file.is_file() else {}
-
-    options = list(meta(cfg.upper).get("env_options", ()))
-    if not cfg.dual:
-        m = meta(cfg.system0)
-        spec = m.get("model_spec", {}).get("action_space", {})
-        reference = m.get("action_reference") or spec.get("reference", "")
-        if reference and reference not in options:
-            options.append(reference)
-    return tuple(options)
+    if path is None or not Path(path).exists():
+        return {}
+    file = resolve_checkpoint(path) / "meta.json"
+    return json.loads(file.read_text()) if file.is_file() else {}
 
 
 def make_env(

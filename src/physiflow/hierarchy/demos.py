@@ -79,8 +79,12 @@ def record_demos(
     connectors=None,
     scene: str = "g1-reach-standing",
 ) -> dict:
-    """Record ``episodes`` episodes of the scripted System 1 over ``system0`` on ``scene``."""
+    """Record ``episodes`` episodes of the scripted System 1 over ``system0`` on ``scene``
+    (made with the task option System 0's actions need, if any)."""
+    from physiflow.hierarchy.assembly import system0_options
+
     policy = load_policy(system0)
+    options = (*options, *(o for o in system0_options(system0) if o not in options))
     observed = tuple(o for o in options if o.split("=", 1)[0].strip() in OBSERVATION_OPTIONS)
     return record(
         lambda env: policy.actor(env),

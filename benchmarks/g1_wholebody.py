@@ -148,7 +148,7 @@ def measure(
         if not path.exists():
             out[name] = {"missing": str(path.relative_to(ROOT))}
             continue
-        factory = actor_for(name, path)
+        factory, own = actor_for(name, path), needs(path)
         per_seed = []
         start = time.perf_counter()
         for k in range(seeds):
@@ -158,7 +158,7 @@ def measure(
                 episodes,
                 seed=10_000 + 100_000 * k,
                 bind_to_env=True,
-                env_kwargs={"options": (*options, *needs(path))},
+                env_kwargs={"options": (*options, *own)},
             )
             per_seed.append({"no_fall": r["success_rate"], **{m: r[m] for m in METRICS}})
         row = {key: round(float(np.mean([s[key] for s in per_seed])), 4) for key in per_seed[0]}
@@ -186,7 +186,7 @@ def held_command(
         path = POLICIES[name]
         if not path.exists():
             continue
-        make_actor = actor_for(name, path)
+        make_actor, own = actor_for(name, path), needs(path)
         rows = {}
         for value in values:
             readings: list[np.ndarray] = []
@@ -207,7 +207,7 @@ def held_command(
                 episodes,
                 seed=10_000,
                 bind_to_env=True,
-                env_kwargs={"options": (*options, *needs(path))},
+                env_kwargs={"options": (*options, *own)},
             )
             late = np.stack(readings[len(readings) // 2 :])
             rows[f"{value:.2f}"] = {key: round(float(late.mean()), 4), "no_fall": r["success_rate"]}

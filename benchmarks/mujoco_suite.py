@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physiflow.rl.config import choose_preset, preset, to_dict
+from physiflow.rl.config import TrainConfig, choose_preset, preset, to_dict
 from physiflow.rl.evaluate import evaluate_policy
 from physiflow.rl.runner import PPORunner
 from physiflow.utils.logging import read_metrics
@@ -407,12 +407,26 @@ def _key(task: str, learner: str, steps: int, presets: dict) -> dict:
     return json.loads(json.dumps(key))
 
 
+def _with_defaults(p: dict, defaults: dict) -> dict:
+    """``p`` with the fields it lacks taken from ``defaults``: a file written before a config
+    field existed ran as that field's default does (a new field's default keeps the old
+    behaviour)."""
+    out = dict(p)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
+
+
 def _effective(p: dict | None, steps: int) -> dict | None:
-    """A preset as a run of ``steps`` steps sees it: an lr annealing horizon no longer than the
-    run anneals over the run, as no horizon does (files from before the field lack it)."""
+    """A preset as a run of ``steps`` steps sees it: the fields of later versions at their
+    defaults, and an lr annealing horizon no longer than the run anneals over the run, as no
+    horizon does (files from before the field lack it)."""
     if p is None:
         return None
-    p = json.loads(json.dumps(p))
+    p = _with_defaults(json.loads(json.dumps(p)), to_dict(TrainConfig()))
     if (p.get("ppo", {}).get("lr_anneal_steps") or 0) <= steps:
         p.get("ppo", {}).pop("lr_anneal_steps", None)
     return p

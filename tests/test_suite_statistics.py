@@ -73,3 +73,13 @@ def test_a_run_counts_against_the_preset_it_effectively_ran():
         assert suite._matches(d, key) is counts
     short = suite._key("Hopper-v5", "physiflow", 300_000, {"Hopper-v5": now})
     assert not suite._matches({**d, "steps": 300_000}, short)
+
+
+def test_a_field_added_after_a_run_counts_at_its_default_only():
+    """A file from before a config field existed ran as the field's default does: it counts
+    against a preset that leaves the field at its default, and not against one that sets it."""
+    d = {"steps": 1_000_000, "task": "Hopper-v5", "physiflow_preset": {"ppo": {"lr": 3e-4}}}
+    for init_actor_norm, counts in (("adapt", True), ("freeze", False)):
+        now = {"init_actor_norm": init_actor_norm, "ppo": {"lr": 3e-4}}
+        key = suite._key("Hopper-v5", "physiflow", 1_000_000, {"Hopper-v5": now})
+        assert suite._matches(d, key) is counts

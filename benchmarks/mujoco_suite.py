@@ -15,8 +15,9 @@ Every 100k steps and at the end, the policy plays 10 deterministic episodes (see
 seed on; SB3 with its ``VecNormalize`` statistics frozen); the clock is paused while it does,
 so wall times are training alone. Each finished run is kept as one file under
 ``results/mujoco_suite/runs/`` as it ends; an interrupted benchmark continues from them, and
-several processes, each pinned to its own core and given its own ``--tasks``, can share the
-work. The table, the curves and the
+an unfinished run from its state at its last evaluation (kept under ``runs/mujoco_suite/``).
+Several processes, each pinned to its own core, can share the work: each claims a task and
+seed at a time. The table, the curves and the
 aggregate (scores normalised per task to 0 for a uniformly random policy and 1 for SB3's
 median at the end, the interquartile mean over all runs with 95 % stratified-bootstrap
 intervals, as in Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice") are
@@ -31,6 +32,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -53,6 +55,7 @@ HERE = Path(__file__).parent
 RESULT = HERE / "results" / "mujoco_suite.json"
 RUNS = HERE / "results" / "mujoco_suite" / "runs"
 DOCS = HERE.parent / "docs"
+SNAPSHOTS = HERE.parent / "runs" / "mujoco_suite"  # unfinished runs' states (not tracked)
 
 # rl-baselines3-zoo, hyperparams/ppo.yml (commit 22e3ff2), the v4 entries; all with
 # normalize: true (VecNormalize with gamma = the algorithm's gamma) and n_envs 1.
@@ -83,11 +86,12 @@ ZOO = {
 
 class Clock:
     """Wall clock and this process's CPU time, with the evaluation time taken out. On a core
-    of its own the two agree; the CPU time also holds when something else shares the core."""
+    of its own the two agree; the CPU time also holds when something else shares the core.
+    A resumed run's clock starts at the times its snapshot had (``wall``, ``cpu``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, wall: float = 0.0, cpu: float = 0.0) -> None:
         self.start = (time.perf_counter(), time.process_time())
-        self.paused = [0.0, 0.0]
+        self.paused = [-wall, -cpu]
 
     def pause(self):
         clock = self
@@ -110,9 +114,72 @@ class Clock:
 
 
 # -- learners -------------------------------------------------------------------------------
+#
+# A learner given a ``snapshot`` directory saves its state there at every evaluation (every
+# 100k steps): the model and optimiser, the normalisers, the evaluations and curve so far and
+# the clock. Run again, it continues from there, so a process stopped mid-run loses at most
+# 100k steps; a run that did records the steps it resumed at (``resumed_at``). Episodes under
+# way at the snapshot are not continued (the resumed run starts fresh ones), and SB3 drops the
+# rollout it had collected but not yet trained on.
 
 
-def run_physiflow(task: str, seed: int, steps: int, ppo: dict | None = None) -> dict:
+class Snapshot:
+    """A run's snapshot directory: ``state.json`` (what the run was made with, its evaluations,
+    curve and clock) beside the learner's own files. A snapshot made with other settings than
+    ``key`` is discarded."""
+
+    def __init__(self, path: Path | None, key: dict):
+        self.path, self.key = path, json.loads(json.dumps(key))
+        self.state: dict = {}
+        if path is None:
+            return
+        try:
+            state = json.loads((path / "state.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            state = {}
+        if state.get("key") != self.key:
+            shutil.rmtree(path, ignore_errors=True)
+            state = {}
+        path.mkdir(parents=True, exist_ok=True)
+        self.state = state
+
+    @property
+    def resumed(self) -> bool:
+        return bool(self.state)
+
+    def clock(self) -> Clock:
+        return Clock(self.state.get("wall_s", 0.0), self.state.get("cpu_s", 0.0))
+
+    def write(self, times: tuple, step: int, evals: list, curve: list | None = None) -> None:
+        """Record the run at ``step``; ``times``: its clock's (wall, cpu) there."""
+        if self.path is None:
+            return
+        self.state = {
+            "key": self.key,
+            "step": step,
+            "wall_s": times[0],
+            "cpu_s": times[1],
+            "evals": [list(e) for e in evals],
+            "curve": [list(c) for c in curve or []],
+            "resumed_at": self.state.get("resumed_at", []),
+        }
+        _write_atomic(self.path / "state.json", json.dumps(self.state))
+
+    def resuming(self) -> list[int]:
+        """The steps this run has resumed at, this one included."""
+        if not self.resumed:
+            return []
+        self.state["resumed_at"] = [*self.state.get("resumed_at", []), self.state["step"]]
+        return self.state["resumed_at"]
+
+    def discard(self) -> None:
+        if self.path is not None:
+            shutil.rmtree(self.path, ignore_errors=True)
+
+
+def run_physiflow(
+    task: str, seed: int, steps: int, ppo: dict | None = None, snapshot: Path | None = None
+) -> dict:
     """physiflow's default for the task; ``ppo`` replaces fields of its PPO config (for
     ``benchmarks/ppo_variants.py``)."""
     name, reason = choose_preset("auto", task)
@@ -124,28 +191,38 @@ def run_physiflow(task: str, seed: int, steps: int, ppo: dict | None = None) -> 
         total_steps=steps,
         progress=False,
         tensorboard=False,
-        out=Path(tempfile.mkdtemp()),
+        save_interval=10**9,  # checkpoints at the evaluations (and the end) only
+        out=Path(tempfile.mkdtemp()) if snapshot is None else snapshot / "run",
     )
-    evals: list[tuple[int, float]] = []
-    clock = Clock()
+    snap = Snapshot(snapshot, {"steps": steps, "seed": seed, "config": to_dict(cfg)})
+    resumed_at = snap.resuming()
+    evals: list[tuple[int, float]] = [tuple(e) for e in snap.state.get("evals", [])]
+    clock = snap.clock()
 
     def every(runner: PPORunner) -> bool:
         if runner.global_step // EVAL_EVERY > len(evals) and runner.global_step < steps:
+            times = (clock.elapsed(), clock.cpu())
             with clock.pause():
                 evals.append((runner.global_step, _eval_physiflow(runner.model, task, seed)))
+                if snapshot is not None:
+                    runner.save(times[0])
+                    snap.write(times, runner.global_step, evals)
         return False
 
-    runner = PPORunner(cfg, cfg.out)
-    runner.train(callback=every)
-    wall, cpu = clock.elapsed(), clock.cpu()
-    final = _eval_physiflow(runner.model, task, seed)
-    runner.close()
+    runner = PPORunner(cfg, cfg.out, resume=snap.resumed)
+    try:
+        runner.train(callback=every)
+        wall, cpu = clock.elapsed(), clock.cpu()
+        final = _eval_physiflow(runner.model, task, seed)
+    finally:
+        runner.close()
     curve = [
         (r["step"], round(r["episode_return_100"], 1))
         for r in read_metrics(cfg.out / "metrics.jsonl")
         if r.get("episode_return_100") is not None
     ]
-    return {
+    snap.discard()
+    out = {
         "seed": seed,
         "preset": name,
         "why": reason,
@@ -155,6 +232,7 @@ def run_physiflow(task: str, seed: int, steps: int, ppo: dict | None = None) -> 
         "evals": [*evals, (runner.global_step, final)],
         "curve": curve[:: max(1, len(curve) // 200)],
     }
+    return {**out, "resumed_at": resumed_at} if resumed_at else out
 
 
 def _eval_physiflow(model, task: str, seed: int) -> float:
@@ -162,7 +240,9 @@ def _eval_physiflow(model, task: str, seed: int) -> float:
     return round(float(result["mean_return"]), 1)
 
 
-def run_sb3(task: str, seed: int, steps: int, zoo: bool = False) -> dict:
+def run_sb3(
+    task: str, seed: int, steps: int, zoo: bool = False, snapshot: Path | None = None
+) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -181,9 +261,16 @@ def run_sb3(task: str, seed: int, steps: int, zoo: bool = False) -> dict:
                 "activation_fn": torch.nn.ReLU,
                 "net_arch": {"pi": [net["net_arch"]] * 2, "vf": [net["net_arch"]] * 2},
             }
-    clock = Clock()
-    env = VecNormalize(make_vec_env(task, n_envs=1, seed=seed), gamma=kwargs.get("gamma", 0.99))
-    model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
+    snap = Snapshot(snapshot, {"steps": steps, "seed": seed, "zoo": zoo})
+    resumed_at = snap.resuming()
+    clock = snap.clock()
+    if snap.resumed:
+        venv = make_vec_env(task, n_envs=1, seed=seed)
+        env = VecNormalize.load(str(snapshot / "vecnormalize.pkl"), venv)
+        model = PPO.load(snapshot / "model.zip", env=env, device="cpu")
+    else:
+        env = VecNormalize(make_vec_env(task, n_envs=1, seed=seed), gamma=kwargs.get("gamma", 0.99))
+        model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
 
     def evaluate() -> float:
         eval_env = VecNormalize(
@@ -194,12 +281,25 @@ def run_sb3(task: str, seed: int, steps: int, zoo: bool = False) -> dict:
         eval_env.close()
         return round(float(mean), 1)
 
-    curve: list[tuple[int, float]] = []
-    evals: list[tuple[int, float]] = []
+    curve: list[tuple[int, float]] = [tuple(c) for c in snap.state.get("curve", [])]
+    evals: list[tuple[int, float]] = [tuple(e) for e in snap.state.get("evals", [])]
 
     class Progress(BaseCallback):
+        due = False
+
         def _on_step(self) -> bool:
             return True
+
+        def _on_rollout_start(self) -> None:
+            # After the update on the rollout the evaluation saw: the model has learned from
+            # every step it has counted.
+            if self.due and snapshot is not None:
+                times = (clock.elapsed(), clock.cpu())
+                with clock.pause():
+                    self.model.save(snapshot / "model.zip")
+                    env.save(str(snapshot / "vecnormalize.pkl"))
+                    snap.write(times, int(self.num_timesteps), evals, curve)
+            self.due = False
 
         def _on_rollout_end(self) -> None:
             n = int(self.num_timesteps)
@@ -209,11 +309,15 @@ def run_sb3(task: str, seed: int, steps: int, zoo: bool = False) -> dict:
             if n // EVAL_EVERY > len(evals) and n < steps:
                 with clock.pause():
                     evals.append((n, evaluate()))
+                self.due = True
 
-    model.learn(steps, callback=Progress())
+    model.learn(
+        steps - int(model.num_timesteps), callback=Progress(), reset_num_timesteps=not snap.resumed
+    )
     wall, cpu = clock.elapsed(), clock.cpu()
     final = evaluate()
-    return {
+    snap.discard()
+    out = {
         "seed": seed,
         "wall_s": round(wall, 1),
         "cpu_s": round(cpu, 1),
@@ -221,6 +325,7 @@ def run_sb3(task: str, seed: int, steps: int, zoo: bool = False) -> dict:
         "evals": [*evals, (int(model.num_timesteps), final)],
         "curve": curve[:: max(1, len(curve) // 200)],
     }
+    return {**out, "resumed_at": resumed_at} if resumed_at else out
 
 
 def random_score(task: str, seed: int = 10_000) -> float:
@@ -244,7 +349,7 @@ def random_score(task: str, seed: int = 10_000) -> float:
 LEARNERS = {
     "physiflow": run_physiflow,
     "sb3": run_sb3,
-    "sb3-zoo": lambda task, seed, steps: run_sb3(task, seed, steps, zoo=True),
+    "sb3-zoo": lambda task, seed, steps, **kw: run_sb3(task, seed, steps, zoo=True, **kw),
 }
 
 
@@ -542,7 +647,8 @@ def main() -> None:
                     continue
                 try:
                     for learner in todo:
-                        r = LEARNERS[learner](task, seed, args.steps)
+                        snapshot = SNAPSHOTS / _run_file(task, learner, seed, args.steps).stem
+                        r = LEARNERS[learner](task, seed, args.steps, snapshot=snapshot)
                         key = _key(task, learner, args.steps, presets)
                         record = {**key, "task": task, "learner": learner}
                         record["random"] = randoms[task]

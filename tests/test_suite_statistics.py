@@ -1,6 +1,7 @@
 """The MuJoCo suite's aggregate statistics, against numbers worked out by hand."""
 
 import importlib.util
+import json
 import time
 from pathlib import Path
 
@@ -83,3 +84,60 @@ def test_a_field_added_after_a_run_counts_at_its_default_only():
         now = {"init_actor_norm": init_actor_norm, "ppo": {"lr": 3e-4}}
         key = suite._key("Hopper-v5", "physiflow", 1_000_000, {"Hopper-v5": now})
         assert suite._matches(d, key) is counts
+
+
+class _Stop(Exception):
+    """Stands for the process being killed."""
+
+
+def _stop_at_second_eval(monkeypatch, name: str, module=suite):
+    """Make ``module.name`` (an evaluation) raise on its second call, as a kill would."""
+    real, calls = getattr(module, name), []
+
+    def evaluate(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise _Stop
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, evaluate)
+
+
+@pytest.mark.parametrize("learner", ["physiflow", "sb3"])
+def test_a_run_stopped_mid_way_resumes_from_its_last_evaluation(tmp_path, monkeypatch, learner):
+    """Killed after its second evaluation, a run continues from the snapshot of its first:
+    its evaluations and clock carry on, it records where it resumed, and the snapshot is gone
+    once the run has finished."""
+    if learner == "sb3":
+        pytest.importorskip("stable_baselines3")
+        import stable_baselines3.common.evaluation as sb3_eval
+
+        _stop_at_second_eval(monkeypatch, "evaluate_policy", sb3_eval)
+    else:
+        _stop_at_second_eval(monkeypatch, "_eval_physiflow")
+    monkeypatch.setattr(suite, "EVAL_EVERY", 2048)
+    monkeypatch.setattr(suite, "EVAL_EPISODES", 1)
+    snapshot, steps = tmp_path / "snap", 3 * 2048
+    with pytest.raises(_Stop):
+        suite.LEARNERS[learner]("Hopper-v5", 0, steps, snapshot=snapshot)
+    state = json.loads((snapshot / "state.json").read_text())
+    first = state["evals"][0][0]
+    assert len(state["evals"]) == 1 and 2048 <= first < 2 * 2048 + 2048
+    assert state["cpu_s"] > 0
+    monkeypatch.undo()
+    monkeypatch.setattr(suite, "EVAL_EVERY", 2048)
+    monkeypatch.setattr(suite, "EVAL_EPISODES", 1)
+    run = suite.LEARNERS[learner]("Hopper-v5", 0, steps, snapshot=snapshot)
+    assert run["resumed_at"] == [state["step"]]
+    assert list(run["evals"][0]) == state["evals"][0] and run["evals"][-1][0] >= steps
+    assert [s for s, _ in run["evals"]] == sorted(s for s, _ in run["evals"])
+    assert run["cpu_s"] > state["cpu_s"]
+    assert not snapshot.exists()
+
+
+def test_a_snapshot_made_with_other_settings_is_discarded(tmp_path):
+    snap = suite.Snapshot(tmp_path / "s", {"steps": 10})
+    snap.write((1.0, 1.0), 5, [(5, 1.0)])
+    assert suite.Snapshot(tmp_path / "s", {"steps": 10}).resumed
+    fresh = suite.Snapshot(tmp_path / "s", {"steps": 20})
+    assert not fresh.resumed and not (tmp_path / "s" / "state.json").exists()

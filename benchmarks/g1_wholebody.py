@@ -118,7 +118,7 @@ def needs(path: Path) -> tuple[str, ...]:
     (``posture_prior=true``), if any: the same episodes, its actions meaning what they meant
     in training."""
     reference = getattr(load_policy(path), "reference", "")
-    return (*EXTRA, *((reference,) if reference else ()))
+    return (*EXTRA, *reference.split())
 
 
 def actor_for(name: str, path: Path):

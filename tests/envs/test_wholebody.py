@@ -342,6 +342,35 @@ def test_the_posture_prior_crouches_the_pd_loop_and_names_itself_in_the_spec(pri
     assert plain.spec.action_space.reference == ""
 
 
+def test_the_prior_without_the_waist_bends_the_legs_only_and_says_so(prior_env):
+    """``posture_waist=false``: the same legs, the waist at its default whatever the torso
+    command, and a reference that differs from the full prior's (a policy of one is refused
+    by the other)."""
+    from physiflow.utils.loaders import check_actions
+
+    legs_only = make(
+        "g1-wholebody", num_envs=2, seed=0, options=("posture_prior=true", "posture_waist=false")
+    )
+    r = legs_only.robot
+    waist = [r.joint_names.index(f"waist_{j}_joint") for j in ("roll", "pitch", "yaw")]
+    for env in (prior_env, legs_only):
+        env.torso_command[:] = (0.1, 0.2, -0.3, 0.66)
+    full, legs = prior_env.posture_offsets(), legs_only.posture_offsets()
+    np.testing.assert_array_equal(legs[:, waist], 0.0)
+    np.testing.assert_allclose(full[:, waist], [[0.1, 0.2, -0.3]] * 2)
+    others = np.setdiff1d(np.arange(len(r.joint_names)), waist)
+    np.testing.assert_array_equal(legs[:, others], full[:, others])
+    assert np.abs(legs).max() > 0.3  # the knees bend
+    reference = legs_only.spec.action_space.reference
+    assert reference == "posture_prior=true posture_waist=false"
+    with pytest.raises(UserError, match="posture_prior=true posture_waist=false"):
+        check_actions(prior_env.spec, "g1-wholebody", 15, "policy", reference)
+    assert (
+        make("g1-wholebody", options=tuple(reference.split())).spec.action_space.reference
+        == reference
+    )
+
+
 def test_a_policy_trained_without_the_prior_is_refused_where_it_is_on(prior_env):
     from physiflow.utils.loaders import check_actions
 

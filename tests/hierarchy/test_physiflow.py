@@ -148,3 +148,9 @@ def test_the_option_system0_s_actions_need_comes_with_it_into_the_scene(tmp_path
         assert trained_options(cfg) == ("posture_prior=true",)
     dual = AssemblyConfig(vla=None, scene="g1-reach-wholebody", system0=ppo, dual=True)
     assert trained_options(dual) == ()
+    legs = tmp_path / "legs"  # a reference of two options gives both
+    legs.mkdir()
+    reference = "posture_prior=true posture_waist=false"
+    (legs / "meta.json").write_text(json.dumps({"action_reference": reference}))
+    cfg = AssemblyConfig(vla=None, scene="g1-reach-wholebody", system0=legs)
+    assert trained_options(cfg) == ("posture_prior=true", "posture_waist=false")

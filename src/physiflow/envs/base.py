@@ -31,8 +31,9 @@ class ActionSpace:
     high: tuple[float, ...] = ()
     reference: str = ""
     """What an action is an offset from, where a task offers a choice: the task option that
-    chose it (``posture_prior=true``), or "" for the task's only meaning. A policy drives only
-    envs whose actions mean what its training env's did."""
+    chose it (``posture_prior=true``; several options are separated by spaces), or "" for the
+    task's only meaning. A policy drives only envs whose actions mean what its training env's
+    did."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("discrete", "continuous"):

@@ -336,7 +336,7 @@ def system0_options(path) -> tuple[str, ...]:
     reference = m.get("action_reference") or (
         m.get("model_spec", {}).get("action_space", {}).get("reference", "")
     )
-    return (reference,) if reference else ()
+    return tuple(reference.split())
 
 
 def _meta(path) -> dict:

@@ -128,6 +128,12 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
     what the teacher's Gaussian explores (std 0.1-0.33): without the prior it never crouched.
     Off for the policies trained before it; a policy trained with it drives only envs with
     it (``ActionSpace.reference``)."""
+    posture_waist: bool = True
+    """With ``posture_prior``, the waist's nominal pose also turns to the torso command. Off
+    for a policy started from one that learned the torso commands without the prior (the
+    34.4M-step teacher): its actions already turn the waist, and the prior's turn on top
+    overshoots (torso error 0.215 rad against its own 0.085, error rising with the command at
+    0.63 of it in roll and yaw, after 1.4M steps of fine-tuning; level 0.5, no pushes)."""
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(30.0, 100.0)))
     curriculum: Curriculum = field(default_factory=Curriculum)
     wholebody_rewards: WholeBodyRewards = field(default_factory=WholeBodyRewards)
@@ -359,11 +365,14 @@ class G1WholeBody(G1Walk, G1Balance):
         out = np.zeros((self.num_envs, len(self.robot.joint_names)))
         for j in range(3):  # hip pitch, knee, ankle pitch, both legs alike
             out[:, self.leg_cols[:, j]] = np.interp(drop, table[:, 0], table[:, 1 + j])[:, None]
-        out[:, self.waist_cols] = self.torso_command[:, :3]
+        if self.cfg.posture_waist:
+            out[:, self.waist_cols] = self.torso_command[:, :3]
         return out
 
     def _action_reference(self) -> str:
-        return "posture_prior=true" if self.cfg.posture_prior else ""
+        if not self.cfg.posture_prior:
+            return ""
+        return "posture_prior=true" + ("" if self.cfg.posture_waist else " posture_waist=false")
 
     # -- observation --------------------------------------------------------------------------
     def _task_obs_dim(self) -> int:

@@ -25,7 +25,8 @@ commands up to 0.5 m/s, every episode reaching), ``causes`` (what makes each pol
 the same episodes with one disturbance taken away at a time, and standing still),
 ``causes-full`` (the same on the evaluation's episodes, torso commands taken away too),
 ``crouch`` (the pelvis height kept for each of three height commands), ``speed`` (the
-forward speed walked for each of the slow forward commands an upper system sends),
+forward speed walked for each of the slow forward commands an upper system sends), ``torso``
+(each torso axis's error, signed, and its slope on the command, without pushes),
 ``curves`` (docs/g1_wholebody.png) and ``video`` (docs/g1-wholebody.mp4). ``g1-walk`` and
 ``g1-balance`` read their own columns of the same observation (``G1WholeBody.policy_view``);
 they were trained at 500 Hz physics and run here at the task's 1 kHz. Results:
@@ -246,6 +247,56 @@ def speed(episodes: int, policies: tuple[str, ...]) -> dict:
     return held_command(episodes, policies, SPEED_COMMANDS, command, forward, "forward_speed_m_s")
 
 
+def torso(episodes: int, policies: tuple[str, ...]) -> dict:
+    """How each policy's torso follows its commands on the evaluation's episodes without
+    pushes: per axis (roll, pitch, yaw) the mean absolute and signed error, and the slope of
+    the error on the command (0: tracked; +1: twice the command; -1: not turned at all)."""
+    options = (*EVAL, "push.enabled=false")
+    out = {}
+    for name in policies:
+        path = POLICIES[name]
+        if not path.exists():
+            continue
+        make_actor, own, rows = actor_for(name, path), needs(path), []
+
+        def factory(env, make_actor=make_actor, rows=rows):
+            act = make_actor(env)
+
+            def step(obs):
+                error = env.torso_angles() - env.torso_command[:, :3]
+                error[:, 2] = (error[:, 2] + np.pi) % (2 * np.pi) - np.pi
+                rows.append(np.c_[error, env.torso_command[:, :3]])
+                return act(obs)
+
+            return step
+
+        r = evaluate(
+            factory,
+            "g1-wholebody",
+            episodes,
+            seed=10_000,
+            bind_to_env=True,
+            env_kwargs={"options": (*options, *own)},
+        )
+        x = np.concatenate(rows)
+        e, c = x[:, :3], x[:, 3:] - x[:, 3:].mean(0)
+        slope = ((c * (e - e.mean(0))).sum(0) / np.maximum((c * c).sum(0), 1e-12)).round(3)
+        row = {
+            "no_fall": r["success_rate"],
+            "torso_error_rad": round(float(np.linalg.norm(e, axis=1).mean()), 4),
+        }
+        for i, axis in enumerate(AXES):
+            row[f"{axis}_abs"] = round(float(np.abs(e[:, i]).mean()), 4)
+            row[f"{axis}_signed"] = round(float(e[:, i].mean()), 4)
+            row[f"{axis}_slope"] = float(slope[i])
+        out[name] = row
+        print(name, json.dumps(out[name]), flush=True)
+    return out
+
+
+AXES = ("roll", "pitch", "yaw")
+
+
 def curves(png: Path) -> dict:
     """The teacher's episode return, no-fall share and curriculum level; the student's DAgger
     loss."""
@@ -316,6 +367,7 @@ def main() -> None:
             "causes-full",
             "crouch",
             "speed",
+            "torso",
             "curves",
             "video",
         ],
@@ -391,6 +443,8 @@ def main() -> None:
         result["crouch"] = crouch(min(args.episodes, 16), wholebody)
     if "speed" in args.sections:
         result["speed"] = speed(min(args.episodes, 8), wholebody)
+    if "torso" in args.sections:
+        result["torso"] = torso(min(args.episodes, 16), wholebody)
     if "curves" in args.sections:
         result["curves"] = curves(ROOT / "docs" / "g1_wholebody.png")
     if "video" in args.sections:
@@ -407,7 +461,7 @@ def main() -> None:
             result["video"] = {"policy": name, "path": str(mp4.relative_to(ROOT)), "frames": frames}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
-    tables = ("table", "walk_reach", "causes", "causes_full", "crouch", "speed")
+    tables = ("table", "walk_reach", "causes", "causes_full", "crouch", "speed", "torso")
     print(json.dumps({k: v for k, v in result.items() if k not in tables}))
 
 

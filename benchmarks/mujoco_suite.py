@@ -32,6 +32,8 @@ import argparse
 import dataclasses
 import json
 import os
+import pickle
+import random
 import shutil
 import statistics
 import sys
@@ -116,20 +118,20 @@ class Clock:
 # -- learners -------------------------------------------------------------------------------
 #
 # A learner given a ``snapshot`` directory saves its state there at every evaluation (every
-# 100k steps): the model and optimiser, the normalisers, the evaluations and curve so far and
-# the clock. Run again, it continues from there, so a process stopped mid-run loses at most
-# 100k steps; a run that did records the steps it resumed at (``resumed_at``). Episodes under
-# way at the snapshot are not continued (the resumed run starts fresh ones), and SB3 drops the
-# rollout it had collected but not yet trained on.
+# 100k steps): the model and optimiser, the normalisers, the random streams, the evaluations
+# and curve so far and the clock. Run again, it continues from there, so a process stopped
+# mid-run loses at most 100k steps; a run that did records the steps it resumed at
+# (``resumed_at``). The episodes under way at the snapshot are not continued: the resumed run
+# starts fresh ones. A snapshot that does not load, or was made with other settings or
+# package versions, is discarded and the run starts over.
 
 
 class Snapshot:
-    """A run's snapshot directory: ``state.json`` (what the run was made with, its evaluations,
-    curve and clock) beside the learner's own files. A snapshot made with other settings than
-    ``key`` is discarded."""
+    """A run's snapshot directory: ``state.json`` (what the run was made with, its step,
+    evaluations, curve and clock, and the learner's files for that step) beside those files."""
 
     def __init__(self, path: Path | None, key: dict):
-        self.path, self.key = path, json.loads(json.dumps(key))
+        self.path, self.key = path, json.loads(json.dumps(key, default=str))
         self.state: dict = {}
         if path is None:
             return
@@ -137,11 +139,17 @@ class Snapshot:
             state = json.loads((path / "state.json").read_text())
         except (OSError, json.JSONDecodeError):
             state = {}
-        if state.get("key") != self.key:
-            shutil.rmtree(path, ignore_errors=True)
-            state = {}
-        path.mkdir(parents=True, exist_ok=True)
-        self.state = state
+        if state.get("key") == self.key:
+            self.state = state
+        else:
+            self.reset()
+
+    def reset(self) -> None:
+        """Start over: an empty directory."""
+        self.state = {}
+        if self.path is not None:
+            shutil.rmtree(self.path, ignore_errors=True)
+            self.path.mkdir(parents=True)
 
     @property
     def resumed(self) -> bool:
@@ -150,8 +158,9 @@ class Snapshot:
     def clock(self) -> Clock:
         return Clock(self.state.get("wall_s", 0.0), self.state.get("cpu_s", 0.0))
 
-    def write(self, times: tuple, step: int, evals: list, curve: list | None = None) -> None:
-        """Record the run at ``step``; ``times``: its clock's (wall, cpu) there."""
+    def write(self, times: tuple, step: int, evals: list, curve=(), files=()) -> None:
+        """Record the run at ``step``: ``times``, its clock's (wall, cpu) there, and ``files``,
+        the learner's files for that step (written before; the older ones are removed)."""
         if self.path is None:
             return
         self.state = {
@@ -160,10 +169,14 @@ class Snapshot:
             "wall_s": times[0],
             "cpu_s": times[1],
             "evals": [list(e) for e in evals],
-            "curve": [list(c) for c in curve or []],
+            "curve": [list(c) for c in curve],
+            "files": list(files),
             "resumed_at": self.state.get("resumed_at", []),
         }
         _write_atomic(self.path / "state.json", json.dumps(self.state))
+        for old in self.path.iterdir():
+            if old.is_file() and old.name != "state.json" and old.name not in files:
+                old.unlink()
 
     def resuming(self) -> list[int]:
         """The steps this run has resumed at, this one included."""
@@ -171,10 +184,6 @@ class Snapshot:
             return []
         self.state["resumed_at"] = [*self.state.get("resumed_at", []), self.state["step"]]
         return self.state["resumed_at"]
-
-    def discard(self) -> None:
-        if self.path is not None:
-            shutil.rmtree(self.path, ignore_errors=True)
 
 
 def run_physiflow(
@@ -194,7 +203,22 @@ def run_physiflow(
         save_interval=10**9,  # checkpoints at the evaluations (and the end) only
         out=Path(tempfile.mkdtemp()) if snapshot is None else snapshot / "run",
     )
-    snap = Snapshot(snapshot, {"steps": steps, "seed": seed, "config": to_dict(cfg)})
+    key = {"steps": steps, "seed": seed, "config": to_dict(cfg)}
+    snap = Snapshot(snapshot, {**key, "versions": _versions()} if snapshot else key)
+    runner = None
+    if snap.resumed:  # the run's checkpoint must be the snapshot's step
+        try:
+            runner = PPORunner(cfg, cfg.out, resume=True)
+            if runner.global_step != snap.state["step"]:
+                raise ValueError(f"checkpoint at {runner.global_step}, not {snap.state['step']}")
+        except Exception as e:  # any failure to continue means starting over
+            print(f"discarding the snapshot {snapshot} ({e})", flush=True)
+            if runner is not None:
+                runner.close()
+            runner = None
+            snap.reset()
+    if runner is None:
+        runner = PPORunner(cfg, cfg.out)
     resumed_at = snap.resuming()
     evals: list[tuple[int, float]] = [tuple(e) for e in snap.state.get("evals", [])]
     clock = snap.clock()
@@ -209,10 +233,10 @@ def run_physiflow(
                     snap.write(times, runner.global_step, evals)
         return False
 
-    runner = PPORunner(cfg, cfg.out, resume=snap.resumed)
     try:
-        runner.train(callback=every)
+        runner.train(callback=every)  # (ends with a checkpoint at the last step)
         wall, cpu = clock.elapsed(), clock.cpu()
+        snap.write((wall, cpu), runner.global_step, evals)
         final = _eval_physiflow(runner.model, task, seed)
     finally:
         runner.close()
@@ -221,7 +245,6 @@ def run_physiflow(
         for r in read_metrics(cfg.out / "metrics.jsonl")
         if r.get("episode_return_100") is not None
     ]
-    snap.discard()
     out = {
         "seed": seed,
         "preset": name,
@@ -261,16 +284,31 @@ def run_sb3(
                 "activation_fn": torch.nn.ReLU,
                 "net_arch": {"pi": [net["net_arch"]] * 2, "vf": [net["net_arch"]] * 2},
             }
-    snap = Snapshot(snapshot, {"steps": steps, "seed": seed, "zoo": zoo})
-    resumed_at = snap.resuming()
-    clock = snap.clock()
+    key = {"steps": steps, "seed": seed, "zoo": zoo, "kwargs": kwargs, "versions": _versions()}
+    snap = Snapshot(snapshot, key)
+    model = None
     if snap.resumed:
-        venv = make_vec_env(task, n_envs=1, seed=seed)
-        env = VecNormalize.load(str(snapshot / "vecnormalize.pkl"), venv)
-        model = PPO.load(snapshot / "model.zip", env=env, device="cpu")
-    else:
+        step = snap.state["step"]
+        try:
+            venv = make_vec_env(task, n_envs=1, seed=seed)
+            env = VecNormalize.load(str(snapshot / f"vecnormalize-{step}.pkl"), venv)
+            model = PPO.load(snapshot / f"model-{step}.zip", env=env, device="cpu")
+            if model.num_timesteps != step:
+                raise ValueError(f"model at {model.num_timesteps} steps, not {step}")
+            # PPO.load re-seeds every stream from the run's seed: carry on from the saved ones
+            rng = pickle.loads((snapshot / f"rng-{step}.pkl").read_bytes())
+            torch.set_rng_state(rng["torch"])
+            np.random.set_state(rng["numpy"])  # noqa: NPY002 - the stream SB3 draws from
+            random.setstate(rng["random"])
+        except Exception as e:  # any failure to continue means starting over
+            print(f"discarding the snapshot {snapshot} ({e})", flush=True)
+            model = None
+            snap.reset()
+    if model is None:
         env = VecNormalize(make_vec_env(task, n_envs=1, seed=seed), gamma=kwargs.get("gamma", 0.99))
         model = PPO("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
+    resumed_at = snap.resuming()
+    clock = snap.clock()
 
     def evaluate() -> float:
         eval_env = VecNormalize(
@@ -292,13 +330,20 @@ def run_sb3(
 
         def _on_rollout_start(self) -> None:
             # After the update on the rollout the evaluation saw: the model has learned from
-            # every step it has counted.
+            # every step it has counted, and nothing collected is lost.
             if self.due and snapshot is not None:
-                times = (clock.elapsed(), clock.cpu())
+                times, n = (clock.elapsed(), clock.cpu()), int(self.num_timesteps)
                 with clock.pause():
-                    self.model.save(snapshot / "model.zip")
-                    env.save(str(snapshot / "vecnormalize.pkl"))
-                    snap.write(times, int(self.num_timesteps), evals, curve)
+                    files = (f"model-{n}.zip", f"vecnormalize-{n}.pkl", f"rng-{n}.pkl")
+                    self.model.save(snapshot / files[0])
+                    env.save(str(snapshot / files[1]))
+                    rng = {
+                        "torch": torch.get_rng_state(),
+                        "numpy": np.random.get_state(),  # noqa: NPY002
+                        "random": random.getstate(),
+                    }
+                    (snapshot / files[2]).write_bytes(pickle.dumps(rng))
+                    snap.write(times, n, evals, curve, files)
             self.due = False
 
         def _on_rollout_end(self) -> None:
@@ -316,7 +361,6 @@ def run_sb3(
     )
     wall, cpu = clock.elapsed(), clock.cpu()
     final = evaluate()
-    snap.discard()
     out = {
         "seed": seed,
         "wall_s": round(wall, 1),
@@ -474,12 +518,17 @@ def plot(runs: dict, summary: dict, curves_png: Path, aggregate_png: Path) -> No
 def _versions() -> dict[str, str]:
     """What a run's numbers depend on besides the code: the same seed lands elsewhere under
     another MuJoCo (docs/results/ppo.md, the must-show command)."""
+    from importlib.metadata import PackageNotFoundError, version
+
     import gymnasium
     import mujoco
-    import stable_baselines3
 
+    try:
+        sb3 = version("stable-baselines3")
+    except PackageNotFoundError:  # (physiflow's runs alone: ppo_variants, the tests)
+        sb3 = None
     return {
-        "stable_baselines3": stable_baselines3.__version__,
+        "stable_baselines3": sb3,
         "mujoco": mujoco.__version__,
         "gymnasium": gymnasium.__version__,
         "numpy": np.__version__,
@@ -655,6 +704,7 @@ def main() -> None:
                         record["versions"] = _versions()
                         path = _run_file(task, learner, seed, args.steps)
                         _write_atomic(path, json.dumps({**record, "run": r}))
+                        shutil.rmtree(snapshot, ignore_errors=True)  # kept until the file is
                         brief = {k: v for k, v in r.items() if k not in ("curve", "evals")}
                         print(task, learner, json.dumps(brief), flush=True)
                 finally:

@@ -78,66 +78,114 @@ def test_a_run_counts_against_the_preset_it_effectively_ran():
 
 def test_a_field_added_after_a_run_counts_at_its_default_only():
     """A file from before a config field existed ran as the field's default does: it counts
-    against a preset that leaves the field at its default, and not against one that sets it."""
-    d = {"steps": 1_000_000, "task": "Hopper-v5", "physiflow_preset": {"ppo": {"lr": 3e-4}}}
-    for init_actor_norm, counts in (("adapt", True), ("freeze", False)):
-        now = {"init_actor_norm": init_actor_norm, "ppo": {"lr": 3e-4}}
-        key = suite._key("Hopper-v5", "physiflow", 1_000_000, {"Hopper-v5": now})
-        assert suite._matches(d, key) is counts
+    against a preset that leaves the field at its default, and not against one that sets it
+    (top-level and nested fields alike)."""
+    from physiflow.rl.config import TrainConfig, to_dict
+
+    now = to_dict(TrainConfig())
+    old = json.loads(json.dumps(now))
+    del old["init_actor_norm"], old["ppo"]["bound_coef"]
+    d = {"steps": 1_000_000, "task": "Hopper-v5", "physiflow_preset": old}
+    for field, value, counts in (
+        (None, None, True),
+        ("init_actor_norm", "freeze", False),
+        ("bound_coef", 0.5, False),
+    ):
+        preset = json.loads(json.dumps(now))
+        if field == "bound_coef":
+            preset["ppo"][field] = value
+        elif field is not None:
+            preset[field] = value
+        key = suite._key("Hopper-v5", "physiflow", 1_000_000, {"Hopper-v5": preset})
+        assert suite._matches(d, key) is counts, field
 
 
 class _Stop(Exception):
     """Stands for the process being killed."""
 
 
-def _stop_at_second_eval(monkeypatch, name: str, module=suite):
-    """Make ``module.name`` (an evaluation) raise on its second call, as a kill would."""
+def _stop_at_eval(monkeypatch, name: str, at: int, module=suite):
+    """Make ``module.name`` (an evaluation) raise on call ``at``, as a kill would."""
     real, calls = getattr(module, name), []
 
     def evaluate(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 2:
+        if len(calls) == at:
             raise _Stop
         return real(*args, **kwargs)
 
     monkeypatch.setattr(module, name, evaluate)
 
 
-@pytest.mark.parametrize("learner", ["physiflow", "sb3"])
-def test_a_run_stopped_mid_way_resumes_from_its_last_evaluation(tmp_path, monkeypatch, learner):
-    """Killed after its second evaluation, a run continues from the snapshot of its first:
-    its evaluations and clock carry on, it records where it resumed, and the snapshot is gone
-    once the run has finished."""
+def _first_rollout_steps(monkeypatch, learner: str) -> list[int]:
+    """The step count at each rollout the learner starts (physiflow's or SB3's)."""
+    seen: list[int] = []
+    if learner == "sb3":
+        from stable_baselines3 import PPO
+
+        real = PPO.collect_rollouts
+
+        def collect(self, *args, **kwargs):
+            seen.append(int(self.num_timesteps))
+            return real(self, *args, **kwargs)
+
+        monkeypatch.setattr(PPO, "collect_rollouts", collect)
+    else:
+        real = suite.PPORunner._rollout
+
+        def rollout(self):
+            seen.append(int(self.global_step))
+            return real(self)
+
+        monkeypatch.setattr(suite.PPORunner, "_rollout", rollout)
+    return seen
+
+
+@pytest.mark.parametrize(
+    "learner, stop_at", [("physiflow", 2), ("physiflow", 3), ("sb3", 2)], ids=str
+)
+def test_a_run_stopped_mid_way_resumes_from_its_last_evaluation(
+    tmp_path, monkeypatch, learner, stop_at
+):
+    """Killed at an evaluation (the second of three, or the final one), a run continues from
+    its snapshot: its first rollout after the resume starts at the snapshot's step (none
+    when training had ended), its evaluations and its clock carry on, and it records where it
+    resumed."""
     if learner == "sb3":
         pytest.importorskip("stable_baselines3")
         import stable_baselines3.common.evaluation as sb3_eval
 
-        _stop_at_second_eval(monkeypatch, "evaluate_policy", sb3_eval)
+        _stop_at_eval(monkeypatch, "evaluate_policy", stop_at, sb3_eval)
     else:
-        _stop_at_second_eval(monkeypatch, "_eval_physiflow")
+        _stop_at_eval(monkeypatch, "_eval_physiflow", stop_at)
     monkeypatch.setattr(suite, "EVAL_EVERY", 2048)
     monkeypatch.setattr(suite, "EVAL_EPISODES", 1)
     snapshot, steps = tmp_path / "snap", 3 * 2048
     with pytest.raises(_Stop):
         suite.LEARNERS[learner]("Hopper-v5", 0, steps, snapshot=snapshot)
     state = json.loads((snapshot / "state.json").read_text())
-    first = state["evals"][0][0]
-    assert len(state["evals"]) == 1 and 2048 <= first < 2 * 2048 + 2048
-    assert state["cpu_s"] > 0
+    assert len(state["evals"]) == min(stop_at, 3) - 1 and state["evals"][0][0] >= 2048
+    assert state["step"] == (steps if stop_at == 3 else state["evals"][-1][0])
+    state.update(wall_s=1000.0, cpu_s=1000.0)  # the clock must go on from the snapshot's
+    (snapshot / "state.json").write_text(json.dumps(state))
     monkeypatch.undo()
     monkeypatch.setattr(suite, "EVAL_EVERY", 2048)
     monkeypatch.setattr(suite, "EVAL_EPISODES", 1)
+    rollouts = _first_rollout_steps(monkeypatch, learner)
     run = suite.LEARNERS[learner]("Hopper-v5", 0, steps, snapshot=snapshot)
+    assert rollouts[:1] == ([] if state["step"] >= steps else [state["step"]])
     assert run["resumed_at"] == [state["step"]]
-    assert list(run["evals"][0]) == state["evals"][0] and run["evals"][-1][0] >= steps
-    assert [s for s, _ in run["evals"]] == sorted(s for s, _ in run["evals"])
-    assert run["cpu_s"] > state["cpu_s"]
-    assert not snapshot.exists()
+    assert [list(e) for e in run["evals"][: len(state["evals"])]] == state["evals"]
+    assert run["evals"][-1][0] >= steps and len(run["evals"]) == 3
+    assert 1000.0 <= run["cpu_s"] < 1000.0 + 600 and run["wall_s"] >= 1000.0
 
 
 def test_a_snapshot_made_with_other_settings_is_discarded(tmp_path):
     snap = suite.Snapshot(tmp_path / "s", {"steps": 10})
-    snap.write((1.0, 1.0), 5, [(5, 1.0)])
+    (tmp_path / "s" / "model-5.zip").write_text("weights")
+    (tmp_path / "s" / "model-3.zip").write_text("older weights")
+    snap.write((1.0, 1.0), 5, [(5, 1.0)], files=("model-5.zip",))
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == ["model-5.zip", "state.json"]
     assert suite.Snapshot(tmp_path / "s", {"steps": 10}).resumed
     fresh = suite.Snapshot(tmp_path / "s", {"steps": 20})
-    assert not fresh.resumed and not (tmp_path / "s" / "state.json").exists()
+    assert not fresh.resumed and not any((tmp_path / "s").iterdir())

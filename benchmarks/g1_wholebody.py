@@ -118,9 +118,9 @@ EXTRA: tuple[str, ...] = ()
 
 
 def needs(path: Path) -> tuple[str, ...]:
-    """``EXTRA``, and the task option the policy at ``path`` acts under
-    (``posture_prior=true``), if any: the same episodes, its actions meaning what they meant
-    in training."""
+    """``EXTRA``, and the task options the policy at ``path`` acts under
+    (``posture_prior=true``, ...), if any: the same episodes, its actions meaning what they
+    meant in training."""
     reference = getattr(load_policy(path), "reference", "")
     return (*EXTRA, *reference.split())
 
@@ -253,7 +253,8 @@ def speed(episodes: int, policies: tuple[str, ...]) -> dict:
 def torso(episodes: int, policies: tuple[str, ...]) -> dict:
     """How each policy's torso follows its commands on the evaluation's episodes without
     pushes: per axis (roll, pitch, yaw) the mean absolute and signed error, and the slope of
-    the error on the command (0: tracked; +1: twice the command; -1: not turned at all)."""
+    the error on the command (0: tracked; +1: twice the command; -1: not turned at all; None
+    where the command did not vary), over each env's first episode."""
     options = (*EVAL, "push.enabled=false")
     out = {}
     for name in policies:
@@ -263,12 +264,16 @@ def torso(episodes: int, policies: tuple[str, ...]) -> dict:
         make_actor, own, rows = actor_for(name, path), needs(path), []
 
         def factory(env, make_actor=make_actor, rows=rows):
-            act = make_actor(env)
+            act, first = make_actor(env), np.ones(env.num_envs, dtype=bool)
+            previous = env.elapsed.copy()
 
             def step(obs):
-                error = env.torso_angles() - env.torso_command[:, :3]
-                error[:, 2] = (error[:, 2] + np.pi) % (2 * np.pi) - np.pi
-                rows.append(np.c_[error, env.torso_command[:, :3]])
+                # only each env's first episode: evaluate() steps every env until the last
+                # has ended, and an env's next episode has other commands
+                first[env.elapsed < previous] = False
+                previous[:] = env.elapsed
+                x = np.c_[env._errors()["torso"], env.torso_command[:, :3]]
+                rows.append(x[first])
                 return act(obs)
 
             return step
@@ -283,7 +288,8 @@ def torso(episodes: int, policies: tuple[str, ...]) -> dict:
         )
         x = np.concatenate(rows)
         e, c = x[:, :3], x[:, 3:] - x[:, 3:].mean(0)
-        slope = ((c * (e - e.mean(0))).sum(0) / np.maximum((c * c).sum(0), 1e-12)).round(3)
+        spread = (c * c).sum(0)
+        slope = (c * (e - e.mean(0))).sum(0) / np.maximum(spread, 1e-12)
         row = {
             "no_fall": r["success_rate"],
             "torso_error_rad": round(float(np.linalg.norm(e, axis=1).mean()), 4),
@@ -291,7 +297,7 @@ def torso(episodes: int, policies: tuple[str, ...]) -> dict:
         for i, axis in enumerate(AXES):
             row[f"{axis}_abs"] = round(float(np.abs(e[:, i]).mean()), 4)
             row[f"{axis}_signed"] = round(float(e[:, i].mean()), 4)
-            row[f"{axis}_slope"] = float(slope[i])
+            row[f"{axis}_slope"] = round(float(slope[i]), 3) if spread[i] > 1e-9 else None
         out[name] = row
         print(name, json.dumps(out[name]), flush=True)
     return out

@@ -173,6 +173,31 @@ def measure(
     return out
 
 
+def watched(name: str, options: tuple[str, ...], episodes: int, hook_for) -> dict:
+    """``evaluate`` of the policy ``name`` on ``options``' episodes (seed 10,000, its own task
+    options added), calling ``hook_for(env)``'s hook before each of its steps."""
+    path = POLICIES[name]
+    make_actor, own = actor_for(name, path), needs(path)
+
+    def factory(env):
+        act, hook = make_actor(env), hook_for(env)
+
+        def step(obs):
+            hook()
+            return act(obs)
+
+        return step
+
+    return evaluate(
+        factory,
+        "g1-wholebody",
+        episodes,
+        seed=10_000,
+        bind_to_env=True,
+        env_kwargs={"options": (*options, *own)},
+    )
+
+
 def held_command(
     episodes: int,
     policies: tuple[str, ...],
@@ -187,32 +212,20 @@ def held_command(
     options = (*EVAL, "push.enabled=false", "reach_prob=0", "gesture_prob=0")
     out = {}
     for name in policies:
-        path = POLICIES[name]
-        if not path.exists():
+        if not POLICIES[name].exists():
             continue
-        make_actor, own = actor_for(name, path), needs(path)
         rows = {}
         for value in values:
             readings: list[np.ndarray] = []
 
-            def factory(env, value=value, readings=readings, make_actor=make_actor):
-                act = make_actor(env)
-
-                def step(obs):
+            def hook_for(env, value=value, readings=readings):
+                def hook():
                     command(env, value)
                     readings.append(reading(env))
-                    return act(obs)
 
-                return step
+                return hook
 
-            r = evaluate(
-                factory,
-                "g1-wholebody",
-                episodes,
-                seed=10_000,
-                bind_to_env=True,
-                env_kwargs={"options": (*options, *own)},
-            )
+            r = watched(name, options, episodes, hook_for)
             late = np.stack(readings[len(readings) // 2 :])
             rows[f"{value:.2f}"] = {key: round(float(late.mean()), 4), "no_fall": r["success_rate"]}
         out[name] = rows
@@ -255,37 +268,25 @@ def torso(episodes: int, policies: tuple[str, ...]) -> dict:
     pushes: per axis (roll, pitch, yaw) the mean absolute and signed error, and the slope of
     the error on the command (0: tracked; +1: twice the command; -1: not turned at all; None
     where the command did not vary), over each env's first episode."""
-    options = (*EVAL, "push.enabled=false")
     out = {}
     for name in policies:
-        path = POLICIES[name]
-        if not path.exists():
+        if not POLICIES[name].exists():
             continue
-        make_actor, own, rows = actor_for(name, path), needs(path), []
+        rows: list[np.ndarray] = []
 
-        def factory(env, make_actor=make_actor, rows=rows):
-            act, first = make_actor(env), np.ones(env.num_envs, dtype=bool)
-            previous = env.elapsed.copy()
+        def hook_for(env, rows=rows):
+            first, previous = np.ones(env.num_envs, dtype=bool), env.elapsed.copy()
 
-            def step(obs):
+            def hook():
                 # only each env's first episode: evaluate() steps every env until the last
                 # has ended, and an env's next episode has other commands
                 first[env.elapsed < previous] = False
                 previous[:] = env.elapsed
-                x = np.c_[env._errors()["torso"], env.torso_command[:, :3]]
-                rows.append(x[first])
-                return act(obs)
+                rows.append(np.c_[env._errors()["torso"], env.torso_command[:, :3]][first])
 
-            return step
+            return hook
 
-        r = evaluate(
-            factory,
-            "g1-wholebody",
-            episodes,
-            seed=10_000,
-            bind_to_env=True,
-            env_kwargs={"options": (*options, *own)},
-        )
+        r = watched(name, (*EVAL, "push.enabled=false"), episodes, hook_for)
         x = np.concatenate(rows)
         e, c = x[:, :3], x[:, 3:] - x[:, 3:].mean(0)
         spread = (c * c).sum(0)
@@ -299,7 +300,7 @@ def torso(episodes: int, policies: tuple[str, ...]) -> dict:
             row[f"{axis}_signed"] = round(float(e[:, i].mean()), 4)
             row[f"{axis}_slope"] = round(float(slope[i]), 3) if spread[i] > 1e-9 else None
         out[name] = row
-        print(name, json.dumps(out[name]), flush=True)
+        print(name, json.dumps(row), flush=True)
     return out
 
 

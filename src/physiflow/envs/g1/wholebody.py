@@ -132,8 +132,9 @@ class WholeBodyConfig(WalkConfig, BalanceConfig):
     """With ``posture_prior``, the waist's nominal pose also turns to the torso command. Off
     for a policy started from one that learned the torso commands without the prior (the
     34.4M-step teacher): its actions already turn the waist, and the prior's turn on top
-    overshoots (torso error 0.215 rad against its own 0.085, error rising with the command at
-    0.63 of it in roll and yaw, after 1.4M steps of fine-tuning; level 0.5, no pushes)."""
+    overshoots (after 1.6M steps of fine-tuning under it, torso error 0.283 rad against the
+    teacher's 0.116, the error rising with the command at 0.65 and 0.77 of it in roll and yaw;
+    ``benchmarks/g1_wholebody.py --sections torso``, docs/results/g1.md)."""
     push: PushConfig = field(default_factory=lambda: PushConfig(force_n=(30.0, 100.0)))
     curriculum: Curriculum = field(default_factory=Curriculum)
     wholebody_rewards: WholeBodyRewards = field(default_factory=WholeBodyRewards)

@@ -29,6 +29,7 @@ written when every run has finished, or on ``--report`` from what has.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -93,26 +94,23 @@ class Clock:
 
     def __init__(self, wall: float = 0.0, cpu: float = 0.0) -> None:
         self.start = (time.perf_counter(), time.process_time())
-        self.paused = [-wall, -cpu]
+        self.before = (wall, cpu)
+        self.paused = [0.0, 0.0]
 
+    @contextlib.contextmanager
     def pause(self):
-        clock = self
-
-        class _Paused:
-            def __enter__(self):
-                self.t = (time.perf_counter(), time.process_time())
-
-            def __exit__(self, *exc):
-                clock.paused[0] += time.perf_counter() - self.t[0]
-                clock.paused[1] += time.process_time() - self.t[1]
-
-        return _Paused()
+        t = (time.perf_counter(), time.process_time())
+        try:
+            yield
+        finally:
+            self.paused[0] += time.perf_counter() - t[0]
+            self.paused[1] += time.process_time() - t[1]
 
     def elapsed(self) -> float:
-        return time.perf_counter() - self.start[0] - self.paused[0]
+        return self.before[0] + time.perf_counter() - self.start[0] - self.paused[0]
 
     def cpu(self) -> float:
-        return time.process_time() - self.start[1] - self.paused[1]
+        return self.before[1] + time.process_time() - self.start[1] - self.paused[1]
 
 
 # -- learners -------------------------------------------------------------------------------

@@ -74,6 +74,8 @@ METRICS = (
     "height_error_m",
     "arm_tracking_error_rad",
 )
+AXES = ("roll", "pitch", "yaw")
+"""The torso section's axes, in ``torso_angles`` order."""
 STILL = ("zero_command_prob=1", "neutral_torso_prob=1", "reach_prob=0")
 """Standing still, upright at standing height, the arms in random motions and gestures: the
 episodes of ``g1-balance``'s task, on which that policy is the reference."""
@@ -302,9 +304,6 @@ def torso(episodes: int, policies: tuple[str, ...]) -> dict:
         out[name] = row
         print(name, json.dumps(row), flush=True)
     return out
-
-
-AXES = ("roll", "pitch", "yaw")
 
 
 def curves(png: Path) -> dict:
